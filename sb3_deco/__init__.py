@@ -1,3 +1,13 @@
+"""sb3_deco: decentralized counterfactual multi-agent actor-critic for networked agents, SB3-style.
+
+Implements Q-Deco and V-Deco of "Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms"
+(Alg. 1 and 2) as per-agent Stable-Baselines3 learners, trained together by :class:`DecoTeam`.
+"""
+
+from sb3_deco.common.consensus import ConsensusManager
+from sb3_deco.common.team import DecoTeam
+from sb3_deco.qdeco import QDeco
+from sb3_deco.vdeco import VDeco
 from sb3_deco.version import __version__
 
-__all__ = ["__version__"]
+__all__ = ["ConsensusManager", "DecoTeam", "QDeco", "VDeco", "__version__"]

@@ -1,0 +1,236 @@
+"""MPE Cooperative Spread (``mpe2.simple_spread_v3``) with a choice of reward split (paper Sec. 5.2).
+
+``N`` agents move in the plane and should cover ``N`` landmarks while avoiding each other. This module
+wraps :func:`mpe2.simple_spread_v3.parallel_env` as a PettingZoo ``ParallelEnv`` whose per-agent
+rewards can be made *private*, so that no single agent's reward is the team objective, as the networked
+setting of the paper assumes.
+
+Notation, at the world state reached by a step (the positions mpe2 itself scores): ``lr`` is
+``local_ratio``; ``d(x, y)`` the Euclidean distance; ``a_j`` agent ``j`` and ``l_k`` landmark ``k``;
+``c_i`` the number of *other* agents colliding with agent ``i`` (``d(a_i, a_j) < size_i + size_j``,
+i.e. ``< 0.3``; an agent never collides with itself, and a colliding pair costs each of its two agents
+``-1``); ``G = -sum_k min_j d(l_k, a_j)`` mpe2's global coverage reward.
+
+Reward modes (``reward_mode``):
+
+- ``"shared"``: mpe2's rewards unchanged, ``r_i = (1 - lr) * G - lr * c_i``. Every agent gets the same
+  coverage term; only the collision term differs.
+- ``"private"`` (default): the coverage term is split by landmark, agent ``i`` owning landmark ``i``:
+  ``r_i = -N * (1 - lr) * min_j d(l_i, a_j) - lr * c_i``. Summing over ``i`` gives back ``N * (1 - lr) * G``,
+  so ``mean_i r_i`` equals mpe2's mean reward at every step, but an agent's own reward only tells it about
+  one landmark. Needs as many landmarks as agents (Spread has that).
+- ``"nearest"``: the paper's literal wording, ``r_i = -min_k d(a_i, l_k) - c_i``: the agent's distance to
+  its own closest landmark and ``-1`` per collision (no ``local_ratio`` weighting). Its mean is *not*
+  mpe2's objective (all agents may crowd one landmark), which is why ``"team_reward"`` is reported.
+
+With mpe2's ``curriculum=True`` in stage 0, mpe2 drops the collision penalty; all three modes then take
+``c_i = 0`` because the collision term is read from mpe2's scenario.
+
+Parameters (keywords; defaults follow the paper): ``N=4`` agents and landmarks, ``local_ratio=0.5``,
+``max_cycles=30`` steps per episode (then every agent is truncated), ``continuous_actions=False``
+(``Discrete(5)``: no-op, left, right, down, up; ``True`` gives ``Box(0, 1, (5,))``),
+``reward_mode="private"``, ``render_mode=None``; any other keyword (``dynamic_rescaling``,
+``curriculum``, ``terminate_on_success``, ``benchmark_data``, ...) goes to mpe2 unchanged.
+
+Observations, for ``N=4`` 24 float32 per agent: own velocity (2), own position (2), the 4 landmarks'
+positions relative to the agent (8), the 3 other agents' relative positions in agent order (6) and their
+communication (6, always zero since Spread agents are silent). :meth:`PrivateSpread.state` is the
+concatenation of all agents' observations in ``possible_agents`` order (96 floats for ``N=4``).
+
+Per-step ``infos[agent]`` (same values for every agent, added to whatever mpe2 puts there):
+
+- ``"team_reward"``: the mean over agents of mpe2's own (``"shared"``) rewards at that step, in every
+  mode, so a policy trained under ``"nearest"`` is still scored on the standard objective;
+- ``"occupied_landmarks"``: landmarks with some agent closer than 0.1, mpe2's own capture radius
+  (``Scenario.CAPTURE_RADIUS``, used by its ``benchmark_data`` and ``terminate_on_success``); the
+  sum of sizes (0.2) would count an agent merely touching a landmark;
+- ``"collisions"``: colliding agent pairs at that step (counted even when a curriculum mutes the penalty).
+
+The *team return* of an episode is ``sum_t mean_i r_i(t)``. In ``"shared"`` and ``"private"`` mode (and
+for ``"team_reward"`` in any mode) it is ``sum_t [(1 - lr) * G(t) - lr * mean_i c_i(t)]``, in units of
+(weighted) negative distance in mpe2's world coordinates, where spawns are uniform in ``[-1, 1]^2``;
+0 would mean every landmark covered exactly at every step with no collision. Measured for the uniform
+random policy with the defaults (``N=4``, ``T=30``, discrete actions; episode ``s`` = ``reset(seed=s)`` with
+actions drawn from ``np.random.default_rng(s)``, ``s = 0..99``): **-38.5 +- 9.4** (mean +- std over the 100
+episodes; standard error of the mean 0.9, and other action streams give means from -38.1 to -39.6).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium.utils import EzPickle
+from mpe2 import simple_spread_v3
+from pettingzoo import ParallelEnv
+
+REWARD_MODES: tuple[str, ...] = ("shared", "private", "nearest")
+
+
+class PrivateSpread(ParallelEnv, EzPickle):
+    """Cooperative Spread with ``"shared"``, ``"private"`` or ``"nearest"`` rewards (see the module doc).
+
+    :param N: number of agents, and of landmarks.
+    :param local_ratio: weight of the collision term; the coverage term gets ``1 - local_ratio``.
+    :param max_cycles: steps per episode before every agent is truncated.
+    :param continuous_actions: ``Box(0, 1, (5,))`` actions instead of ``Discrete(5)``.
+    :param reward_mode: ``"shared"``, ``"private"`` or ``"nearest"``.
+    :param render_mode: ``None``, ``"human"`` or ``"rgb_array"``, passed to mpe2.
+    :param mpe_kwargs: further keywords for :func:`mpe2.simple_spread_v3.parallel_env`.
+    """
+
+    # The team code may then build the global state from the observations it already holds.
+    state_is_concat_obs = True
+
+    def __init__(
+        self,
+        N: int = 4,
+        local_ratio: float = 0.5,
+        max_cycles: int = 30,
+        continuous_actions: bool = False,
+        reward_mode: str = "private",
+        render_mode: str | None = None,
+        **mpe_kwargs: Any,
+    ) -> None:
+        if reward_mode not in REWARD_MODES:
+            raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
+        EzPickle.__init__(
+            self,
+            N=N,
+            local_ratio=local_ratio,
+            max_cycles=max_cycles,
+            continuous_actions=continuous_actions,
+            reward_mode=reward_mode,
+            render_mode=render_mode,
+            **mpe_kwargs,
+        )
+        self.reward_mode = reward_mode
+        self.local_ratio = float(local_ratio)
+        self._env = simple_spread_v3.parallel_env(
+            N=N,
+            local_ratio=local_ratio,
+            max_cycles=max_cycles,
+            continuous_actions=continuous_actions,
+            render_mode=render_mode,
+            **mpe_kwargs,
+        )
+        # The mpe2 SimpleEnv below the AEC wrappers holds the world and the scenario's reward terms.
+        self._raw = self._env.unwrapped
+        world = self._raw.world
+        if reward_mode == "private" and len(world.landmarks) != len(world.agents):
+            raise ValueError("reward_mode='private' needs as many landmarks as agents")
+        self.possible_agents = list(self._env.possible_agents)
+        self.metadata = self._env.metadata
+        self.render_mode = render_mode
+        self.state_space = self._env.state_space
+
+    @property
+    def agents(self) -> list[str]:
+        """Agents still acting in the current episode (empty once it has ended)."""
+        return self._env.agents
+
+    @property
+    def max_cycles(self) -> int:
+        """Steps per episode; setting it changes the wrapped mpe2 env's limit too."""
+        return self._raw.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self._raw.max_cycles = int(value)
+
+    @property
+    def world(self) -> Any:
+        """The mpe2 ``World`` (agent and landmark states), read-only use intended."""
+        return self._raw.world
+
+    def observation_space(self, agent: str) -> gymnasium.spaces.Space:
+        """:param agent: agent name. :return: its observation space (the same object on every call)."""
+        return self._env.observation_space(agent)
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Space:
+        """:param agent: agent name. :return: its action space (the same object on every call)."""
+        return self._env.action_space(agent)
+
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
+        """Start an episode.
+
+        :param seed: seeds mpe2's generator for the spawn positions (``None`` continues its stream).
+        :param options: passed to mpe2 (unused by Spread).
+        :return: observations and (mpe2's, empty) infos per agent.
+        """
+        obs, infos = self._env.reset(seed=seed, options=options)
+        return obs, {agent: dict(info) for agent, info in infos.items()}
+
+    def step(
+        self, actions: dict[str, Any]
+    ) -> tuple[
+        dict[str, np.ndarray],
+        dict[str, float],
+        dict[str, bool],
+        dict[str, bool],
+        dict[str, dict[str, Any]],
+    ]:
+        """Advance the world one step with every live agent's action.
+
+        :param actions: action per live agent.
+        :return: observations, rewards (Python floats, per ``reward_mode``), terminations, truncations and
+            infos (with ``"team_reward"``, ``"occupied_landmarks"``, ``"collisions"``).
+        """
+        obs, shared, terminations, truncations, infos = self._env.step(actions)
+        shared = {agent: float(r) for agent, r in shared.items()}
+        world = self._raw.world
+        agent_pos = np.array([a.state.p_pos for a in world.agents], dtype=np.float64)
+        landmark_pos = np.array([lm.state.p_pos for lm in world.landmarks], dtype=np.float64)
+        # dist[k, j] = d(landmark k, agent j), as mpe2 computes it.
+        dist = np.sqrt(np.sum(np.square(landmark_pos[:, None, :] - agent_pos[None, :, :]), axis=-1))
+        index = self._raw._index_map
+
+        if self.reward_mode == "shared":
+            rewards = shared
+        else:
+            scenario = self._raw.scenario
+            rewards = {}
+            for agent in shared:
+                i = index[agent]
+                # mpe2's local term: -1 per other agent in collision (0 under a muting curriculum).
+                local = float(scenario.reward(world.agents[i], world))
+                if self.reward_mode == "private":
+                    n = len(world.agents)
+                    coverage = -n * (1.0 - self.local_ratio) * float(dist[i].min())
+                    rewards[agent] = coverage + self.local_ratio * local
+                else:  # "nearest"
+                    rewards[agent] = -float(dist[:, i].min()) + local
+
+        team_reward = float(np.mean(list(shared.values()))) if shared else 0.0
+        occupied = int(np.sum(dist.min(axis=1) < self._raw.scenario.CAPTURE_RADIUS))
+        collisions = sum(
+            self._raw.scenario.is_collision(a, b) for j, a in enumerate(world.agents) for b in world.agents[j + 1 :]
+        )
+        extra = {"team_reward": team_reward, "occupied_landmarks": occupied, "collisions": int(collisions)}
+        infos = {agent: {**infos.get(agent, {}), **extra} for agent in shared}
+        return obs, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        """:return: the global state, all observations concatenated in ``possible_agents`` order (float32)."""
+        return self._env.state()
+
+    def render(self) -> np.ndarray | None:
+        """:return: an RGB frame in ``"rgb_array"`` mode, else ``None``."""
+        return self._env.render()
+
+    def close(self) -> None:
+        """Release mpe2's pygame resources."""
+        self._env.close()
+
+
+def parallel_env(**kwargs: Any) -> PrivateSpread:
+    """Build a :class:`PrivateSpread`.
+
+    :param kwargs: keywords of :class:`PrivateSpread` (``N``, ``local_ratio``, ``max_cycles``,
+        ``continuous_actions``, ``reward_mode``, ``render_mode``, and mpe2's others).
+    :return: the environment.
+    """
+    return PrivateSpread(**kwargs)

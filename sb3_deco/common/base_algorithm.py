@@ -1,0 +1,460 @@
+"""Shared machinery of the per-agent Deco learners (Alg. 1 and 2 of the paper, in batched form).
+
+A Deco agent is a real SB3 ``OnPolicyAlgorithm``: it owns its policy, critic, rollout buffer and
+optimisers, and saves and loads like any SB3 model. What it cannot do alone is collect data: all
+agents act in the same joint env step, and their reward estimators are mixed by consensus between
+rollouts. :class:`~sb3_deco.common.team.DecoTeam` drives that loop and calls, per rollout:
+
+1. :meth:`DecoOnPolicyAlgorithm.act` and the buffer's ``add_transition`` at every joint step;
+2. :meth:`DecoOnPolicyAlgorithm.local_update`: lines 7–8 of Alg. 1/2, the local fits ``λ̃^i, μ̃^i``;
+3. :meth:`DecoOnPolicyAlgorithm.consensus_vector` / :meth:`DecoOnPolicyAlgorithm.load_consensus_vector`
+   around :meth:`~sb3_deco.common.consensus.ConsensusManager.mix` (line 14);
+4. :meth:`DecoOnPolicyAlgorithm.finish_rollout`: ``r̂`` from the mixed ``λ``, critic targets and the
+   truncated counterfactual advantage (DESIGN.md §2, steps 4–5);
+5. ``train()``: the actor and critic update (step 6).
+
+Unlike the paper's online listing, step 4 uses the parameters after consensus rather than before;
+with one rollout per iteration the difference is one mixing step of lag, and using the mixed
+``λ`` is what makes every agent's ``r̂`` estimate the team reward.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import FloatSchedule, explained_variance, obs_as_tensor
+from torch import nn
+from torch.nn import functional as F
+
+from sb3_deco.common.buffers import DecoRolloutBuffer
+from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.reward_estimators import RewardEstimator, fit_regression
+from sb3_deco.common.utils import flat_dim
+
+SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
+
+OBJECTIVES = ("discounted", "average")
+CRITIC_INPUTS = ("state", "obs")
+
+
+class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
+    """
+    Base class of one networked agent's learner. Subclasses pick the critic (``critic_kind``) and
+    which reward drives it.
+
+    :param policy: the policy model to use (``"MlpPolicy"`` or a :class:`DecoPolicy` subclass)
+    :param env: the agent's VecEnv view, given by :class:`~sb3_deco.common.team.DecoTeam`
+    :param learning_rate: actor learning rate, constant or a schedule of the progress remaining
+    :param critic_learning_rate: critic learning rate; the actor's when None
+    :param n_steps: steps per environment copy in a rollout
+    :param batch_size: minibatch size of the actor-critic update
+    :param n_epochs: epochs of the actor-critic update per rollout
+    :param gamma: discount factor (``objective="discounted"``); ignored, i.e. 1, for ``"average"``
+    :param gae_lambda: TD(λ)/GAE factor of the critic targets and advantages
+    :param clip_range: PPO clipping parameter; ``None`` gives the paper's plain actor step
+        ``θ ← θ + β Ã ∇ log π``
+    :param normalize_advantage: normalise the advantages in each minibatch
+    :param ent_coef: entropy bonus coefficient
+    :param vf_coef: weight of the critic loss in the joint loss
+    :param max_grad_norm: gradient clipping norm of the actor-critic update
+    :param objective: ``"discounted"`` (γ and episode boundaries) or ``"average"`` (relative values with
+        ``r − μ``, the paper's setting)
+    :param critic_input: ``"state"`` (the global state ``s``, default) or ``"obs"`` (the agent's own observation)
+    :param estimator_learning_rate: SGD step size of the local reward-estimator fit
+    :param estimator_epochs: epochs of that fit per rollout
+    :param estimator_batch_size: its minibatch size
+    :param estimator_kwargs: ``net_arch`` (hidden sizes, ``[]`` for linear), ``activation_fn``,
+        ``optimizer_class`` (default SGD) and ``optimizer_kwargs`` of the reward estimators
+    :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ``
+    :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
+    :param state_space: the global state's space (taken from the team's view when None)
+    :param joint_action_spaces: every agent's action space, in agent order (from the view when None)
+    :param agent_index: this agent's index in ``possible_agents`` (from the view when None)
+    :param stats_window_size: window of the episode statistics
+    :param tensorboard_log: TensorBoard folder (set by the team)
+    :param policy_kwargs: keyword arguments of the policy
+    :param verbose: verbosity
+    :param seed: seed of this agent's networks (the team gives ``seed + i``)
+    :param device: torch device
+    :param _init_setup_model: build the networks at construction
+    """
+
+    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}
+    rollout_buffer: DecoRolloutBuffer
+    policy: DecoPolicy
+
+    #: ``"q"``: a critic with one output per own action; ``"v"``: a state-value critic.
+    critic_kind: ClassVar[str] = "q"
+    #: Whether the agent fits and mixes the global reward estimator ``R(s, a; λ)``.
+    uses_reward_estimator: ClassVar[bool] = True
+    #: Whether the agent exchanges anything with its neighbours.
+    uses_consensus: ClassVar[bool] = True
+    #: Action spaces the algorithm supports (BenchMARL-style capability flag).
+    supported_action_spaces_: ClassVar[tuple[type[spaces.Space], ...]] = (spaces.Discrete,)
+
+    def __init__(
+        self,
+        policy: str | type[DecoPolicy],
+        env: GymEnv | None,
+        learning_rate: float | Schedule = 3e-4,
+        critic_learning_rate: float | Schedule | None = 1e-3,
+        n_steps: int = 128,
+        batch_size: int = 256,
+        n_epochs: int = 4,
+        gamma: float = 0.99,
+        gae_lambda: float = 0.95,
+        clip_range: float | Schedule | None = 0.2,
+        normalize_advantage: bool = True,
+        ent_coef: float = 0.01,
+        vf_coef: float = 0.5,
+        max_grad_norm: float = 0.5,
+        objective: str = "discounted",
+        critic_input: str = "state",
+        estimator_learning_rate: float = 0.05,
+        estimator_epochs: int = 4,
+        estimator_batch_size: int = 256,
+        estimator_kwargs: dict[str, Any] | None = None,
+        mu_learning_rate: float = 0.1,
+        estimator_seed: int = 0,
+        state_space: spaces.Space | None = None,
+        joint_action_spaces: Sequence[spaces.Space] | None = None,
+        agent_index: int | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        super().__init__(
+            policy,
+            env,  # type: ignore[arg-type]
+            learning_rate=learning_rate,
+            n_steps=n_steps,
+            gamma=gamma,
+            gae_lambda=gae_lambda,
+            ent_coef=ent_coef,
+            vf_coef=vf_coef,
+            max_grad_norm=max_grad_norm,
+            use_sde=False,
+            sde_sample_freq=-1,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+        if critic_input not in CRITIC_INPUTS:
+            raise ValueError(f"critic_input must be one of {CRITIC_INPUTS}, got {critic_input!r}")
+        self.critic_learning_rate = critic_learning_rate
+        self.batch_size = batch_size
+        self.n_epochs = n_epochs
+        self.clip_range = clip_range
+        self.normalize_advantage = normalize_advantage
+        self.objective = objective
+        self.critic_input = critic_input
+        self.estimator_learning_rate = estimator_learning_rate
+        self.estimator_epochs = estimator_epochs
+        self.estimator_batch_size = estimator_batch_size
+        self.estimator_kwargs = dict(estimator_kwargs or {})
+        self.mu_learning_rate = mu_learning_rate
+        self.estimator_seed = estimator_seed
+        #: The agent's average-reward estimate ``μ^i`` (mixed by consensus in the Deco variants).
+        self.mu = 0.0
+        self.state_space = state_space if state_space is not None else getattr(env, "state_space", None)
+        if joint_action_spaces is None:
+            joint_action_spaces = getattr(env, "joint_action_spaces", None)
+        self.joint_action_spaces = list(joint_action_spaces) if joint_action_spaces is not None else None
+        self.agent_index = agent_index if agent_index is not None else getattr(env, "agent_index", 0)
+        if env is not None:
+            if self.state_space is None or self.joint_action_spaces is None:
+                raise ValueError(
+                    f"{type(self).__name__} needs the global state and joint action spaces: build it through "
+                    "sb3_deco.DecoTeam(...), or pass state_space and joint_action_spaces"
+                )
+            self._check_spaces()
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ set-up
+    def _check_spaces(self) -> None:
+        if not isinstance(self.action_space, self.supported_action_spaces_):
+            raise ValueError(
+                f"{type(self).__name__} does not support the action space {self.action_space}; "
+                f"supported: {[s.__name__ for s in self.supported_action_spaces_]}"
+            )
+        if self.n_steps * self.n_envs < 2 and self.normalize_advantage:
+            raise ValueError("normalize_advantage=True needs n_steps * n_envs > 1; pass normalize_advantage=False")
+
+    @classmethod
+    def supports_action_space(cls, space: spaces.Space) -> bool:
+        """:return: whether this algorithm can train an agent with this action space"""
+        return isinstance(space, cls.supported_action_spaces_)
+
+    @property
+    def state_dim(self) -> int:
+        assert self.state_space is not None
+        return flat_dim(self.state_space)
+
+    @property
+    def joint_action_dim(self) -> int:
+        assert self.joint_action_spaces is not None
+        return sum(flat_dim(sp) for sp in self.joint_action_spaces)
+
+    @property
+    def _gae_gamma(self) -> float:
+        return 1.0 if self.objective == "average" else float(self.gamma)
+
+    def _critic_input_dim(self) -> int:
+        return flat_dim(self.observation_space) if self.critic_input == "obs" else self.state_dim
+
+    def _critic_output_dim(self) -> int:
+        if self.critic_kind == "q":
+            assert isinstance(self.action_space, spaces.Discrete)
+            return int(self.action_space.n)
+        return 1
+
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.critic_lr_schedule = FloatSchedule(
+            self.learning_rate if self.critic_learning_rate is None else self.critic_learning_rate
+        )
+        self.set_random_seed(self.seed)
+        self.rollout_buffer_class = DecoRolloutBuffer
+        self.rollout_buffer = DecoRolloutBuffer(
+            self.n_steps,
+            self.observation_space,
+            self.action_space,
+            device=self.device,
+            gamma=self._gae_gamma,
+            gae_lambda=self.gae_lambda,
+            n_envs=self.n_envs,
+            state_dim=self.state_dim,
+            joint_action_dim=self.joint_action_dim,
+        )
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space,
+            self.action_space,
+            self.lr_schedule,
+            critic_input_dim=self._critic_input_dim(),
+            critic_output_dim=self._critic_output_dim(),
+            critic_lr_schedule=self.critic_lr_schedule,
+            **self.policy_kwargs,
+        ).to(self.device)
+        self.clip_range_schedule = None if self.clip_range is None else FloatSchedule(self.clip_range)
+        self._setup_estimators()
+
+    def _make_estimator(self, input_dim: int, seed: int) -> tuple[RewardEstimator, th.optim.Optimizer]:
+        kwargs = self.estimator_kwargs
+        # A private RNG scope: every agent's λ starts from the same values (one shared seed),
+        # without disturbing the global stream that seeds the rest of this agent.
+        with th.random.fork_rng(devices=[]):
+            th.manual_seed(seed)
+            model = RewardEstimator(
+                input_dim, kwargs.get("net_arch", (64, 64)), kwargs.get("activation_fn", nn.ReLU)
+            ).to(self.device)
+        optimizer_class = kwargs.get("optimizer_class", th.optim.SGD)
+        optimizer = optimizer_class(
+            model.parameters(), lr=self.estimator_learning_rate, **kwargs.get("optimizer_kwargs", {})
+        )
+        return model, optimizer
+
+    def _setup_estimators(self) -> None:
+        if self.uses_reward_estimator:
+            self.reward_estimator, self.estimator_optimizer = self._make_estimator(
+                self.state_dim + self.joint_action_dim, self.estimator_seed
+            )
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts = ["policy", "policy.optimizer"]
+        if self.uses_reward_estimator:
+            state_dicts += ["reward_estimator", "estimator_optimizer"]
+        return state_dicts, []
+
+    def learn(  # type: ignore[override]
+        self: SelfDeco,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "run",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfDeco:
+        raise ValueError(
+            f"{type(self).__name__} is one agent of a networked team and cannot learn alone: all agents act "
+            "in the same joint env step and mix their reward estimators by consensus. Use "
+            f"sb3_deco.DecoTeam({type(self).__name__}, env_factory, graph).learn(...) instead"
+        )
+
+    # ------------------------------------------------------------ rollout hooks
+    def act(self, obs: np.ndarray) -> tuple[np.ndarray, th.Tensor]:
+        """
+        Sample this agent's actions for a vector step.
+
+        :param obs: ``(n_envs, *obs_shape)`` observations
+        :return: the actions as numpy and their log-probabilities
+        """
+        with th.no_grad():
+            actions, log_probs = self.policy(obs_as_tensor(obs, self.device))
+        return actions.cpu().numpy(), log_probs
+
+    def _tensor(self, array: np.ndarray) -> th.Tensor:
+        return th.as_tensor(array, device=self.device)
+
+    def _estimator_inputs(self) -> th.Tensor:
+        buf = self.rollout_buffer
+        return self._tensor(np.concatenate([buf.flat("states"), buf.flat("joint_actions")], axis=1))
+
+    def predict_team_reward(self, states: np.ndarray, joint_actions: np.ndarray) -> np.ndarray:
+        """
+        :param states: ``(n, state_dim)`` flat global states
+        :param joint_actions: ``(n, joint_action_dim)`` joint actions
+        :return: ``R(s, a; λ^i)``, this agent's estimate of the team reward
+        """
+        with th.no_grad():
+            x = self._tensor(np.concatenate([states, joint_actions], axis=1).astype(np.float32))
+            return self.reward_estimator(x).cpu().numpy()
+
+    def local_update(self) -> None:
+        """
+        Lines 7–8 of Alg. 1 and 2, batched over the rollout: ``μ̃ = μ + α_μ (mean r^i − μ)`` and a few
+        SGD steps of ``R(s, a; λ)`` towards the agent's own rewards, starting from the consensus point.
+        """
+        buf = self.rollout_buffer
+        rewards = buf.flat("private_rewards")
+        self.mu = float(self.mu + self.mu_learning_rate * (float(rewards.mean()) - self.mu))
+        if self.uses_reward_estimator:
+            loss = fit_regression(
+                self.reward_estimator,
+                self.estimator_optimizer,
+                self._estimator_inputs(),
+                self._tensor(rewards),
+                self.estimator_epochs,
+                self.estimator_batch_size,
+            )
+            self.logger.record("deco/estimator_loss", loss)
+
+    def consensus_vector(self) -> th.Tensor | None:
+        """:return: what this agent sends its neighbours: ``[λ, μ]`` (None when nothing is exchanged)"""
+        if not self.uses_consensus:
+            return None
+        return th.cat([self.reward_estimator.parameters_vector(), th.tensor([self.mu], device=self.device)])
+
+    def load_consensus_vector(self, vector: th.Tensor) -> None:
+        """
+        :param vector: the mixed vector, in :meth:`consensus_vector` layout
+        """
+        self.reward_estimator.load_parameters_vector(vector[:-1])
+        self.mu = float(vector[-1])
+
+    def _training_rewards(self) -> np.ndarray:
+        """:return: ``(n_steps, n_envs)`` the reward the critic learns from; ``r̂^i = R(s, a; λ^i)`` here"""
+        with th.no_grad():
+            r_hat = self.reward_estimator(self._estimator_inputs()).cpu().numpy()
+        return r_hat.reshape(self.n_steps, self.n_envs)
+
+    def _critic_x(self, states: np.ndarray, obs: np.ndarray) -> th.Tensor:
+        if self.critic_input == "obs":
+            from sb3_deco.common.utils import flatten_batch
+
+            return self._tensor(flatten_batch(self.observation_space, obs))
+        return self._tensor(states)
+
+    def finish_rollout(self) -> None:
+        """Steps 4–5 of DESIGN.md §2: estimated rewards, critic targets and the actor's advantages."""
+        raise NotImplementedError
+
+    def _gae(self, rewards: np.ndarray, values: np.ndarray, last_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """
+        SB3's GAE / TD(λ) on the given rewards (which already hold the truncation bootstrap).
+
+        :return: ``(advantages, returns)``, both ``(n_steps, n_envs)``
+        """
+        buf = self.rollout_buffer
+        assert buf.last_dones is not None
+        buf.rewards = rewards.astype(np.float32)
+        buf.values = values.astype(np.float32)
+        buf.compute_returns_and_advantage(th.as_tensor(last_values), buf.last_dones)
+        return buf.advantages.copy(), buf.returns.copy()
+
+    def _shift_reward(self, rewards: np.ndarray) -> np.ndarray:
+        return rewards - self.mu if self.objective == "average" else rewards
+
+    # ------------------------------------------------------------------ update
+    def _update_learning_rate(self, optimizers: Any) -> None:  # type: ignore[override]
+        actor_lr = self.lr_schedule(self._current_progress_remaining)
+        critic_lr = self.critic_lr_schedule(self._current_progress_remaining)
+        self.logger.record("train/learning_rate", actor_lr)
+        self.logger.record("train/critic_learning_rate", critic_lr)
+        actor_group, critic_group = self.policy.optimizer.param_groups
+        actor_group["lr"], critic_group["lr"] = actor_lr, critic_lr
+
+    def _critic_prediction(self, critic_out: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        if self.critic_kind == "q":
+            return critic_out.gather(1, actions.long().view(-1, 1)).squeeze(1)
+        return critic_out.squeeze(1)
+
+    def _critic_batch_input(self, batch: Any) -> th.Tensor:
+        if self.critic_input == "obs":
+            from sb3_deco.common.utils import flatten_batch
+
+            return self._tensor(flatten_batch(self.observation_space, batch.observations.cpu().numpy()))
+        return batch.states
+
+    def train(self) -> None:
+        """Step 6: policy-gradient steps on ``Ã^i`` (PPO-clip, or the plain step) and a critic MSE."""
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        clip_range = (
+            None if self.clip_range_schedule is None else self.clip_range_schedule(self._current_progress_remaining)
+        )
+        pg_losses, value_losses, entropy_losses, clip_fractions = [], [], [], []
+        for _ in range(self.n_epochs):
+            for batch in self.rollout_buffer.get(self.batch_size):
+                actions = (
+                    batch.actions.long().flatten() if isinstance(self.action_space, spaces.Discrete) else batch.actions
+                )
+                log_prob, entropy = self.policy.evaluate_actions(batch.observations, actions)
+                advantages = batch.advantages
+                if self.normalize_advantage and len(advantages) > 1:
+                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+                if clip_range is None:
+                    policy_loss = -(advantages * log_prob).mean()
+                else:
+                    ratio = th.exp(log_prob - batch.old_log_prob)
+                    surrogate = th.min(advantages * ratio, advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
+                    policy_loss = -surrogate.mean()
+                    clip_fractions.append(float(th.mean((th.abs(ratio - 1) > clip_range).float())))
+                critic_out = self.policy.critic_values(self._critic_batch_input(batch))
+                value_loss = F.mse_loss(batch.returns, self._critic_prediction(critic_out, actions))
+                entropy_loss = -th.mean(entropy) if entropy is not None else -th.mean(-log_prob)
+                loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                self.policy.optimizer.zero_grad()
+                loss.backward()
+                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+                self.policy.optimizer.step()
+                pg_losses.append(float(policy_loss))
+                value_losses.append(float(value_loss))
+                entropy_losses.append(float(entropy_loss))
+        self._n_updates += self.n_epochs
+        buf = self.rollout_buffer
+        self.logger.record("train/policy_gradient_loss", float(np.mean(pg_losses)))
+        self.logger.record("train/value_loss", float(np.mean(value_losses)))
+        self.logger.record("train/entropy_loss", float(np.mean(entropy_losses)))
+        if clip_fractions:
+            self.logger.record("train/clip_fraction", float(np.mean(clip_fractions)))
+            self.logger.record("train/clip_range", clip_range)
+        self.logger.record("train/explained_variance", explained_variance(buf.values.flatten(), buf.returns.flatten()))
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("deco/mu", self.mu)

@@ -1,0 +1,247 @@
+"""Consensus over a communication graph: the mixing step ``λ^i ← Σ_j c_t(i, j) λ̃^j``.
+
+Line 14 of Alg. 1 and 2 of the paper. ``C_t`` must be doubly stochastic and put weight only on
+the graph's edges (Assumption 4.3 of Zhang et al., ICML 2018). With ``edge_drop_prob > 0`` each
+round drops every edge independently and rebuilds the weights on the surviving edges, so ``C_t``
+is i.i.d. over time and stays doubly stochastic; the network average is then still preserved
+every round and reached in the limit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Sequence
+
+import networkx as nx
+import numpy as np
+import torch as th
+
+from sb3_deco.common.communicators import Communicator, InProcessCommunicator
+
+WEIGHT_RULES = ("metropolis", "laplacian")
+
+
+def _adjacency(graph: nx.Graph, n: int) -> np.ndarray:
+    adj = np.zeros((n, n), dtype=bool)
+    for u, v in graph.edges():
+        if u != v:
+            adj[u, v] = adj[v, u] = True
+    return adj
+
+
+def metropolis_weights(adjacency: np.ndarray) -> np.ndarray:
+    """
+    Metropolis–Hastings weights ``c(i, j) = 1 / (1 + max(d_i, d_j))`` on edges, the rest on the diagonal.
+
+    :param adjacency: symmetric boolean adjacency matrix without self-loops
+    :return: a symmetric doubly stochastic matrix
+    """
+    deg = adjacency.sum(axis=1)
+    weights = np.where(adjacency, 1.0 / (1.0 + np.maximum(deg[:, None], deg[None, :])), 0.0)
+    np.fill_diagonal(weights, 1.0 - weights.sum(axis=1))
+    return weights
+
+
+def laplacian_weights(adjacency: np.ndarray) -> np.ndarray:
+    """
+    Laplacian weights ``I − L / (d_1 + d_2)``, with ``d_1, d_2`` the two largest degrees.
+
+    :param adjacency: symmetric boolean adjacency matrix without self-loops
+    :return: a symmetric doubly stochastic matrix
+    """
+    n = adjacency.shape[0]
+    deg = adjacency.sum(axis=1).astype(float)
+    top = np.sort(deg)[::-1]
+    scale = top[0] + (top[1] if n > 1 else 0.0)
+    if scale == 0.0:
+        return np.eye(n)
+    laplacian = np.diag(deg) - adjacency.astype(float)
+    return np.eye(n) - laplacian / scale
+
+
+def validate_weights(weights: np.ndarray, adjacency: np.ndarray, atol: float = 1e-8) -> None:
+    """
+    Check that ``weights`` is a valid consensus matrix for the graph.
+
+    :param weights: candidate ``(N, N)`` matrix
+    :param adjacency: boolean adjacency of the graph
+    :param atol: tolerance on the row and column sums
+    :raises ValueError: if it is not square, has negative entries, is not doubly stochastic, or puts
+        weight off the graph's edges
+    """
+    n = adjacency.shape[0]
+    if weights.shape != (n, n):
+        raise ValueError(f"consensus weight matrix must have shape ({n}, {n}), got {weights.shape}")
+    if not np.all(np.isfinite(weights)) or np.any(weights < -atol):
+        raise ValueError("consensus weight matrix must be finite and non-negative")
+    if not (np.allclose(weights.sum(axis=0), 1.0, atol=atol) and np.allclose(weights.sum(axis=1), 1.0, atol=atol)):
+        raise ValueError("consensus weight matrix must be doubly stochastic (rows and columns sum to 1)")
+    off_graph = ~adjacency & ~np.eye(n, dtype=bool)
+    if np.any(np.abs(weights[off_graph]) > atol):
+        i, j = np.argwhere(off_graph & (np.abs(weights) > atol))[0]
+        raise ValueError(f"consensus weight matrix puts weight on ({i}, {j}), which is not an edge of the graph")
+
+
+class ConsensusManager:
+    """
+    Mixes the agents' parameter vectors with their graph neighbours.
+
+    :param graph: the communication graph; nodes are the agent names, or ``0..N-1`` in ``agents`` order
+    :param agents: the agent names, in ``env.possible_agents`` order
+    :param weights: ``"metropolis"`` (default), ``"laplacian"``, or a user ``(N, N)`` doubly stochastic
+        matrix that is zero off the graph's edges
+    :param rounds: number of mixing rounds each call to :meth:`mix` runs
+    :param edge_drop_prob: probability that each edge is down in a round (time-varying ``C_t``)
+    :param seed: seed of the edge-drop random stream
+    :param allow_disconnected: accept a disconnected graph (consensus then only holds per component)
+    :param communicator: how vectors move between agents; in-process by default
+    """
+
+    def __init__(
+        self,
+        graph: nx.Graph,
+        agents: Sequence[str],
+        weights: str | np.ndarray = "metropolis",
+        rounds: int = 1,
+        edge_drop_prob: float = 0.0,
+        seed: int | None = None,
+        allow_disconnected: bool = False,
+        communicator: Communicator | None = None,
+    ) -> None:
+        self.agents = list(agents)
+        n = len(self.agents)
+        self.graph = self._relabel(graph, self.agents)
+        if n > 1 and not allow_disconnected and not nx.is_connected(self.graph):
+            raise ValueError(
+                "communication graph is disconnected, so consensus cannot reach the network average; "
+                "pass allow_disconnected=True to accept it"
+            )
+        if int(rounds) < 1:
+            raise ValueError(f"rounds must be >= 1, got {rounds}")
+        if not 0.0 <= edge_drop_prob < 1.0:
+            raise ValueError(f"edge_drop_prob must be in [0, 1), got {edge_drop_prob}")
+        self.rounds = int(rounds)
+        self.edge_drop_prob = float(edge_drop_prob)
+        self.seed = seed
+        self.allow_disconnected = allow_disconnected
+        self.adjacency = _adjacency(self.graph, n)
+        self.weight_rule: str | None
+        if isinstance(weights, str):
+            if weights not in WEIGHT_RULES:
+                raise ValueError(f"unknown consensus weights {weights!r}; choose one of {WEIGHT_RULES} or a matrix")
+            self.weight_rule = weights
+            self.base_weights = self._rule_weights(self.adjacency)
+        else:
+            matrix = np.asarray(weights, dtype=float)
+            validate_weights(matrix, self.adjacency)
+            if edge_drop_prob > 0 and not np.allclose(matrix, matrix.T):
+                raise ValueError("edge_drop_prob needs a symmetric weight matrix to stay doubly stochastic")
+            self.weight_rule = None
+            self.base_weights = matrix
+        self.communicator = communicator or InProcessCommunicator()
+        self._rng = np.random.default_rng(seed)
+        #: Number of mixing rounds run so far.
+        self.num_rounds = 0
+
+    @staticmethod
+    def _relabel(graph: nx.Graph, agents: list[str]) -> nx.Graph:
+        nodes = set(graph.nodes())
+        if nodes == set(agents):
+            mapping: dict[Hashable, int] = {a: i for i, a in enumerate(agents)}
+        elif nodes == set(range(len(agents))):
+            mapping = {i: i for i in range(len(agents))}
+        else:
+            raise ValueError(
+                f"graph nodes {sorted(map(str, nodes))} do not match the agents {agents}; "
+                f"use the agent names or 0..{len(agents) - 1} in possible_agents order"
+            )
+        relabelled = nx.Graph()
+        relabelled.add_nodes_from(range(len(agents)))
+        relabelled.add_edges_from((mapping[u], mapping[v]) for u, v in graph.edges() if u != v)
+        return relabelled
+
+    def _rule_weights(self, adjacency: np.ndarray) -> np.ndarray:
+        if self.weight_rule == "laplacian":
+            return laplacian_weights(adjacency)
+        return metropolis_weights(adjacency)
+
+    def weight_matrix(self) -> np.ndarray:
+        """
+        Draw the matrix ``C_t`` for the next round.
+
+        :return: the fixed matrix, or with ``edge_drop_prob > 0`` one rebuilt on the surviving edges
+        """
+        if self.edge_drop_prob == 0.0:
+            return self.base_weights
+        upper = np.triu(self.adjacency, 1) & (self._rng.random(self.adjacency.shape) >= self.edge_drop_prob)
+        alive = upper | upper.T
+        if self.weight_rule is not None:
+            return self._rule_weights(alive)
+        # A dropped edge's weight returns to both endpoints' diagonals, which keeps a symmetric matrix
+        # doubly stochastic.
+        weights = np.where(alive, self.base_weights, 0.0)
+        np.fill_diagonal(weights, 0.0)
+        np.fill_diagonal(weights, 1.0 - weights.sum(axis=1))
+        return weights
+
+    def mix_once(self, vectors: list[th.Tensor], weights: np.ndarray) -> list[th.Tensor]:
+        """
+        One round of ``x^i ← Σ_j c(i, j) x^j``, with every off-diagonal term sent over an edge.
+
+        :param vectors: one 1-D tensor per agent, in agent order
+        :param weights: the round's matrix ``C_t``
+        :return: the mixed vectors
+        """
+        n = len(vectors)
+        for i in range(n):
+            for j in range(n):
+                if i != j and weights[j, i] > 0.0:
+                    self.communicator.send(i, j, vectors[i])
+        mixed = []
+        for i in range(n):
+            acc = vectors[i] * float(weights[i, i])
+            for j in range(n):
+                if i != j and weights[i, j] > 0.0:
+                    acc = acc + float(weights[i, j]) * self.communicator.recv(i, j)
+            mixed.append(acc)
+        self.num_rounds += 1
+        return mixed
+
+    def mix(self, vectors: dict[str, th.Tensor], rounds: int | None = None) -> dict[str, th.Tensor]:
+        """
+        Run ``rounds`` mixing rounds on one parameter vector per agent.
+
+        :param vectors: agent name -> 1-D tensor; all of the same size
+        :param rounds: override of the manager's ``rounds``
+        :return: agent name -> mixed 1-D tensor
+        """
+        if set(vectors) != set(self.agents):
+            raise ValueError(f"mix() needs one vector for each agent {self.agents}, got {sorted(vectors)}")
+        current = [vectors[a].detach() for a in self.agents]
+        if len({v.shape for v in current}) != 1:
+            raise ValueError("all agents' consensus vectors must have the same shape")
+        for _ in range(self.rounds if rounds is None else int(rounds)):
+            current = self.mix_once(current, self.weight_matrix())
+        return dict(zip(self.agents, current, strict=True))
+
+    @staticmethod
+    def disagreement(vectors: dict[str, th.Tensor]) -> float:
+        """
+        :param vectors: agent name -> 1-D tensor
+        :return: ``max_i ‖x^i − mean_j x^j‖``, the distance from consensus
+        """
+        stacked = th.stack([v.detach().float() for v in vectors.values()])
+        return float((stacked - stacked.mean(dim=0)).norm(dim=1).max())
+
+    def config(self) -> dict:
+        """:return: the settings as plain JSON-serialisable data (for ``team.json``)"""
+        return {
+            "weights": self.weight_rule if self.weight_rule is not None else self.base_weights.tolist(),
+            "rounds": self.rounds,
+            "edge_drop_prob": self.edge_drop_prob,
+            "seed": self.seed,
+            "allow_disconnected": self.allow_disconnected,
+        }
+
+    def edges(self) -> list[tuple[str, str]]:
+        """:return: the graph's edges as agent-name pairs"""
+        return [(self.agents[u], self.agents[v]) for u, v in self.graph.edges()]

@@ -1,0 +1,191 @@
+"""The per-agent actor-critic policy of the Deco algorithms.
+
+Unlike SB3's ``ActorCriticPolicy``, the actor and the critic see different inputs: the actor
+``π_θ^i(a^i | o^i)`` sees the agent's own observation (decentralised execution), while the critic
+sees what the algorithm gives it, by default the global state ``s`` (DESIGN.md §2). The critic's
+output size is set by the algorithm: one value per own action for the Q-variant, one for V.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import Distribution, make_proba_distribution
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, create_mlp
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+
+class DecoPolicy(BasePolicy):
+    """
+    Actor on the agent's observation, critic on a separate input vector.
+
+    :param observation_space: the agent's observation space
+    :param action_space: the agent's action space
+    :param lr_schedule: actor learning-rate schedule (progress remaining -> lr)
+    :param critic_input_dim: size of the critic's input vector (global state, possibly with others' actions)
+    :param critic_output_dim: number of critic outputs (``n_actions`` for a Q head, 1 for V)
+    :param critic_lr_schedule: critic learning-rate schedule; the actor's when None
+    :param net_arch: hidden sizes, a list for both or ``dict(pi=[...], vf=[...])``
+    :param activation_fn: activation function
+    :param ortho_init: orthogonal initialisation, as in SB3's PPO
+    :param log_std_init: initial log standard deviation (Box actions)
+    :param use_sde: unsupported; kept for SB3's constructor call
+    :param features_extractor_class: the actor's features extractor
+    :param features_extractor_kwargs: its keyword arguments
+    :param normalize_images: normalise image observations
+    :param optimizer_class: optimiser (one optimiser, with actor and critic parameter groups)
+    :param optimizer_kwargs: its keyword arguments
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        critic_input_dim: int = 1,
+        critic_output_dim: int = 1,
+        critic_lr_schedule: Schedule | None = None,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.Tanh,
+        ortho_init: bool = True,
+        log_std_init: float = 0.0,
+        use_sde: bool = False,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ):
+        if use_sde:
+            raise ValueError("gSDE is not supported by the Deco policies")
+        if optimizer_kwargs is None:
+            optimizer_kwargs = {}
+            if optimizer_class == th.optim.Adam:
+                optimizer_kwargs["eps"] = 1e-5
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor_class,
+            features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+        )
+        if net_arch is None:
+            net_arch = dict(pi=[64, 64], vf=[64, 64])
+        self.net_arch = net_arch
+        pi_arch, vf_arch = (net_arch["pi"], net_arch["vf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
+        self.activation_fn = activation_fn
+        self.ortho_init = ortho_init
+        self.log_std_init = log_std_init
+        self.critic_input_dim = int(critic_input_dim)
+        self.critic_output_dim = int(critic_output_dim)
+
+        self.features_extractor = self.make_features_extractor()
+        self.features_dim = self.features_extractor.features_dim
+        self.actor_net = nn.Sequential(*create_mlp(self.features_dim, -1, list(pi_arch), activation_fn))
+        latent_pi = pi_arch[-1] if len(pi_arch) > 0 else self.features_dim
+        self.action_dist: Distribution = make_proba_distribution(action_space)
+        if isinstance(action_space, spaces.Box):
+            self.action_net, self.log_std = self.action_dist.proba_distribution_net(  # type: ignore[call-arg]
+                latent_dim=latent_pi, log_std_init=log_std_init
+            )
+        else:
+            self.action_net = self.action_dist.proba_distribution_net(latent_dim=latent_pi)  # type: ignore[call-arg]
+        self.critic = nn.Sequential(
+            *create_mlp(self.critic_input_dim, self.critic_output_dim, list(vf_arch), activation_fn)
+        )
+        if ortho_init:
+            gains = {self.features_extractor: np.sqrt(2), self.actor_net: np.sqrt(2), self.action_net: 0.01}
+            for module, gain in gains.items():
+                module.apply(partial(self.init_weights, gain=gain))
+            self.critic.apply(partial(self.init_weights, gain=np.sqrt(2)))
+            self.critic[-1].apply(partial(self.init_weights, gain=1.0))
+
+        critic_lr_schedule = critic_lr_schedule or lr_schedule
+        self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
+            [
+                {"params": self.actor_parameters(), "lr": lr_schedule(1.0)},
+                {"params": list(self.critic.parameters()), "lr": critic_lr_schedule(1.0)},
+            ],
+            **self.optimizer_kwargs,
+        )
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        """:return: the parameters ``θ`` of the actor (features extractor, actor MLP, action head)"""
+        params = [*self.features_extractor.parameters(), *self.actor_net.parameters(), *self.action_net.parameters()]
+        if isinstance(self.action_space, spaces.Box):
+            params.append(self.log_std)
+        return params
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                lr_schedule=self._dummy_schedule,
+                critic_input_dim=self.critic_input_dim,
+                critic_output_dim=self.critic_output_dim,
+                net_arch=self.net_arch,
+                activation_fn=self.activation_fn,
+                ortho_init=self.ortho_init,
+                log_std_init=self.log_std_init,
+                features_extractor_class=self.features_extractor_class,
+                features_extractor_kwargs=self.features_extractor_kwargs,
+                optimizer_class=self.optimizer_class,
+                optimizer_kwargs=self.optimizer_kwargs,
+            )
+        )
+        return data
+
+    def get_distribution(self, obs: PyTorchObs) -> Distribution:
+        """
+        :param obs: a batch of the agent's observations
+        :return: the action distribution ``π_θ(· | o)``
+        """
+        latent = self.actor_net(self.extract_features(obs, self.features_extractor))
+        mean_actions = self.action_net(latent)
+        if isinstance(self.action_space, spaces.Box):
+            return self.action_dist.proba_distribution(mean_actions, self.log_std)  # type: ignore[call-arg]
+        return self.action_dist.proba_distribution(action_logits=mean_actions)  # type: ignore[call-arg]
+
+    def forward(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor]:
+        """
+        :param obs: a batch of the agent's observations
+        :param deterministic: take the mode instead of sampling
+        :return: actions and their log-probabilities
+        """
+        distribution = self.get_distribution(obs)
+        actions = distribution.get_actions(deterministic=deterministic)
+        return actions, distribution.log_prob(actions)
+
+    def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
+        return self.get_distribution(observation).get_actions(deterministic=deterministic)
+
+    def action_probabilities(self, obs: PyTorchObs) -> th.Tensor:
+        """
+        :param obs: a batch of observations
+        :return: ``(batch, n_actions)`` probabilities ``π(b | o)`` (Discrete actions only)
+        """
+        return self.get_distribution(obs).distribution.probs  # type: ignore[union-attr]
+
+    def evaluate_actions(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        :param obs: a batch of observations
+        :param actions: the actions taken
+        :return: their log-probabilities and the distribution's entropy
+        """
+        distribution = self.get_distribution(obs)
+        return distribution.log_prob(actions), distribution.entropy()
+
+    def critic_values(self, critic_input: th.Tensor) -> th.Tensor:
+        """
+        :param critic_input: ``(batch, critic_input_dim)``
+        :return: ``(batch, critic_output_dim)`` critic outputs
+        """
+        return self.critic(critic_input)

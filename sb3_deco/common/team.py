@@ -1,0 +1,624 @@
+"""``DecoTeam``: N per-agent SB3 learners stepping one joint env and mixing by consensus.
+
+The team's loop is the data flow of the paper's Alg. 1 and 2, batched over a rollout (DESIGN.md §2):
+the joint env step, then per-agent buffers, then local fits, then consensus over the graph, then
+per-agent ``train()``. Each agent's SB3 hooks (``_setup_learn``, ``callback.on_step``,
+``_update_info_buffer``, ``train``, ``dump_logs``) are called in the order ``OnPolicyAlgorithm.learn``
+calls them, so SB3 callbacks, loggers and ``save``/``load`` work on every agent unchanged.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import importlib
+import json
+import os
+import time
+import zipfile
+from collections import deque
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import networkx as nx
+import numpy as np
+import torch as th
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CallbackList,
+    CheckpointCallback,
+    ConvertCallback,
+    ProgressBarCallback,
+)
+from stable_baselines3.common.logger import Logger, configure
+from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.utils import get_latest_run_id
+
+from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.consensus import ConsensusManager
+from sb3_deco.common.evaluation import evaluate_team
+from sb3_deco.common.vec_env import AgentVecEnv, JointVecEnv
+from sb3_deco.version import __version__
+
+SelfDecoTeam = TypeVar("SelfDecoTeam", bound="DecoTeam")
+EnvSpec = Callable[[], ParallelEnv] | ParallelEnv
+
+TEAM_FILE = "team.json"
+TEAM_FORMAT = "sb3_deco.team/1"
+
+
+def _is_parallel_env(env: Any) -> bool:
+    return hasattr(env, "possible_agents") and callable(getattr(env, "step", None))
+
+
+def env_factory(env: EnvSpec, n_envs: int) -> tuple[Callable[[], ParallelEnv] | None, ParallelEnv | None]:
+    """
+    Resolve what the user passed as ``env``.
+
+    :param env: a zero-argument factory, or a ParallelEnv instance
+    :param n_envs: number of copies that will be needed
+    :return: a factory (None when only the instance can be used) and the instance (None for a factory)
+    :raises ValueError: if copies are needed but cannot be made
+    """
+    if _is_parallel_env(env):
+        kwargs = getattr(env, "_ezpickle_kwargs", None)
+        args = getattr(env, "_ezpickle_args", None)
+        if kwargs is not None or args is not None:
+            cls = type(env)
+            return (lambda: cls(*(args or ()), **(kwargs or {}))), env  # type: ignore[return-value]
+        if n_envs > 1:
+            raise ValueError(
+                f"n_envs={n_envs} needs copies of the env, but this {type(env).__name__} instance has no EzPickle "
+                "arguments to rebuild it from; pass a zero-argument factory (e.g. lambda: make_env()) instead"
+            )
+        return None, env
+    if callable(env):
+        return env, None
+    raise ValueError(f"env must be a PettingZoo ParallelEnv or a zero-argument factory, got {type(env).__name__}")
+
+
+def _resolve_class(path: str) -> type[DecoOnPolicyAlgorithm]:
+    module, _, name = path.partition(":")
+    cls = getattr(importlib.import_module(module), name)
+    if not (isinstance(cls, type) and issubclass(cls, DecoOnPolicyAlgorithm)):
+        raise ValueError(f"{path} is not a Deco algorithm class")
+    return cls
+
+
+class DecoTeam:
+    """
+    A networked team: one SB3-style learner per agent, one joint env, one consensus manager.
+
+    :param algo_class: the per-agent algorithm, e.g. :class:`~sb3_deco.QDeco` or :class:`~sb3_deco.VDeco`
+    :param env: a zero-argument factory returning a PettingZoo ``ParallelEnv``, or an instance
+        (copies for ``n_envs > 1`` are rebuilt from its EzPickle arguments)
+    :param graph: the communication graph; nodes are the agent names or ``0..N-1`` in ``possible_agents`` order
+    :param n_envs: number of env copies stepped together
+    :param seed: agent ``i``'s networks get ``seed + i``; env copy ``k`` is first reset with ``seed + k``; the
+        reward estimators of all agents share one initial value drawn from ``seed``
+    :param consensus_kwargs: options of :class:`~sb3_deco.common.consensus.ConsensusManager`
+        (``weights``, ``rounds``, ``edge_drop_prob``, ``allow_disconnected``, ...)
+    :param verbose: 1 prints one team summary per log interval
+    :param tensorboard_log: folder for TensorBoard: one run folder holds one sub-folder per agent and ``team``
+    :param device: torch device of the agents
+    :param monitor_dir: folder of the team monitor CSV (defaults to the TensorBoard run folder, if any)
+    :param algo_kwargs: passed to every agent's ``algo_class`` (``policy`` included, default ``"MlpPolicy"``)
+    """
+
+    def __init__(
+        self,
+        algo_class: type[DecoOnPolicyAlgorithm],
+        env: EnvSpec,
+        graph: nx.Graph,
+        n_envs: int = 1,
+        seed: int | None = None,
+        consensus_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        tensorboard_log: str | None = None,
+        device: th.device | str = "auto",
+        monitor_dir: str | None = None,
+        **algo_kwargs: Any,
+    ):
+        if not (isinstance(algo_class, type) and issubclass(algo_class, DecoOnPolicyAlgorithm)):
+            raise ValueError(f"algo_class must be a Deco algorithm class such as QDeco, got {algo_class!r}")
+        self._init_runtime(
+            algo_class, env, graph, n_envs, seed, consensus_kwargs, verbose, tensorboard_log, monitor_dir
+        )
+        for i, space in enumerate(self.joint_env.action_spaces):
+            if not algo_class.supports_action_space(space):
+                raise ValueError(f"{algo_class.__name__} does not support {self.agents[i]}'s action space {space}")
+        policy = algo_kwargs.pop("policy", "MlpPolicy")
+        estimator_seed = int(np.random.default_rng(seed).integers(2**31 - 1))
+        self.models: dict[str, DecoOnPolicyAlgorithm] = {}
+        for i, agent in enumerate(self.agents):
+            self.models[agent] = algo_class(
+                policy,
+                AgentVecEnv(self.joint_env, i),
+                seed=None if seed is None else seed + i,
+                estimator_seed=estimator_seed,
+                device=device,
+                **algo_kwargs,
+            )
+
+    def _init_runtime(
+        self,
+        algo_class: type[DecoOnPolicyAlgorithm],
+        env: EnvSpec,
+        graph: nx.Graph,
+        n_envs: int,
+        seed: int | None,
+        consensus_kwargs: dict[str, Any] | None,
+        verbose: int,
+        tensorboard_log: str | None,
+        monitor_dir: str | None,
+    ) -> None:
+        if int(n_envs) < 1:
+            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
+        self.algo_class = algo_class
+        self.n_envs = int(n_envs)
+        self.seed = seed
+        self.verbose = verbose
+        self.tensorboard_log = tensorboard_log
+        self.monitor_dir = monitor_dir
+        self._factory, instance = env_factory(env, self.n_envs)
+        if instance is not None and self.n_envs == 1:
+            fns: list[Callable[[], ParallelEnv]] = [lambda: instance]
+        else:
+            assert self._factory is not None
+            fns = [self._factory] * self.n_envs
+        self._instance = instance
+        self.joint_env = JointVecEnv(fns)
+        self.agents = list(self.joint_env.agents)
+        # Validate the graph before any network is built, so bad input fails fast.
+        self.consensus = ConsensusManager(graph, self.agents, seed=seed, **(consensus_kwargs or {}))
+        self._obs: dict[str, np.ndarray] | None = None
+        self._states: np.ndarray | None = None
+        self._episode_starts = np.ones(self.n_envs, dtype=bool)
+        self._reset_episode_stats()
+        self.ep_info_buffer: deque[dict[str, float]] = deque(maxlen=100)
+        self.logger = Logger(None, [])
+        self._monitor_file: Any = None
+        self._monitor_writer: Any = None
+        self._t_start = time.time()
+        self.last_metrics: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ accessors
+    @property
+    def num_timesteps(self) -> int:
+        """Joint env steps taken so far (each agent's ``num_timesteps``)."""
+        return self.models[self.agents[0]].num_timesteps
+
+    def _reset_episode_stats(self) -> None:
+        self._ep_team_return = np.zeros(self.n_envs)
+        self._ep_agent_return = np.zeros((self.n_envs, len(self.agents)))
+        self._ep_length = np.zeros(self.n_envs, dtype=np.int64)
+
+    # ------------------------------------------------------------------ callbacks and logging
+    def _copy_callback(self, callback: Any, index: int) -> Any:
+        if not isinstance(callback, BaseCallback):
+            return callback  # a plain function: SB3 wraps it per model
+        clone = callback if index == 0 else copy.deepcopy(callback)
+        self._prefix_checkpoints(clone, self.agents[index])
+        return clone
+
+    def _prefix_checkpoints(self, callback: BaseCallback, agent: str) -> None:
+        # N copies of a CheckpointCallback would overwrite each other's files.
+        if isinstance(callback, CheckpointCallback) and not callback.name_prefix.endswith(f"_{agent}"):
+            callback.name_prefix = f"{callback.name_prefix}_{agent}"
+        for child in getattr(callback, "callbacks", []):
+            self._prefix_checkpoints(child, agent)
+
+    def _agent_callbacks(self, callback: MaybeCallback, progress_bar: bool) -> list[Any]:
+        per_agent: list[Any] = []
+        for i in range(len(self.agents)):
+            if callback is None:
+                cbs: list[Any] = []
+            elif isinstance(callback, list):
+                cbs = [self._copy_callback(cb, i) for cb in callback]
+            else:
+                cbs = [self._copy_callback(callback, i)]
+            if progress_bar and i == 0:
+                # One bar for the team: agent 0 counts the joint steps.
+                cbs.append(ProgressBarCallback())
+            per_agent.append(CallbackList([self._as_callback(cb) for cb in cbs]))
+        return per_agent
+
+    @staticmethod
+    def _as_callback(callback: Any) -> BaseCallback:
+        return callback if isinstance(callback, BaseCallback) else ConvertCallback(callback)
+
+    def _configure_logging(self, tb_log_name: str, reset_num_timesteps: bool) -> str | None:
+        run_dir = None
+        if self.tensorboard_log is not None:
+            run_id = get_latest_run_id(self.tensorboard_log, tb_log_name) + (1 if reset_num_timesteps else 0)
+            run_dir = os.path.join(self.tensorboard_log, f"{tb_log_name}_{max(run_id, 1)}")
+            for agent, model in self.models.items():
+                model.set_logger(configure(os.path.join(run_dir, agent), ["tensorboard"]))
+            self.logger = configure(os.path.join(run_dir, "team"), ["tensorboard"])
+        else:
+            for model in self.models.values():
+                model.set_logger(Logger(None, []))
+            self.logger = Logger(None, [])
+        monitor_dir = self.monitor_dir or run_dir
+        self._close_monitor()
+        if monitor_dir is not None:
+            os.makedirs(monitor_dir, exist_ok=True)
+            path = os.path.join(monitor_dir, "team.monitor.csv")
+            fresh = reset_num_timesteps or not os.path.exists(path)
+            self._monitor_file = open(path, "w" if fresh else "a", newline="")  # noqa: SIM115
+            if fresh:
+                header = {"t_start": self._t_start, "env_id": self.algo_class.__name__, "agents": self.agents}
+                self._monitor_file.write(f"#{json.dumps(header)}\n")
+            self._monitor_writer = csv.writer(self._monitor_file)
+            if fresh:
+                self._monitor_writer.writerow(["r", "l", "t"])
+        return run_dir
+
+    def _close_monitor(self) -> None:
+        if self._monitor_file is not None:
+            self._monitor_file.close()
+        self._monitor_file = self._monitor_writer = None
+
+    # ------------------------------------------------------------------ learning
+    def learn(
+        self: SelfDecoTeam,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfDecoTeam:
+        """
+        Train every agent for ``total_timesteps`` joint env steps.
+
+        :param total_timesteps: joint env steps (one step of one env copy, all agents acting)
+        :param callback: an SB3 callback, a function, or a list; each agent gets its own copy
+            (agent 0 the original). One that returns False stops the whole team at the same step.
+        :param log_interval: rollouts between two log dumps
+        :param tb_log_name: name of the TensorBoard run (the algorithm's name by default)
+        :param reset_num_timesteps: start the step counters (and episodes) afresh
+        :param progress_bar: show one progress bar for the team (needs tqdm and rich)
+        :return: the team
+        """
+        tb_log_name = tb_log_name or self.algo_class.__name__
+        self._configure_logging(tb_log_name, reset_num_timesteps)
+        if reset_num_timesteps or self._obs is None:
+            if self._obs is None:
+                self.joint_env.seed(self.seed)
+            self._obs, self._states = self.joint_env.reset()
+            self._episode_starts = np.ones(self.n_envs, dtype=bool)
+            self._reset_episode_stats()
+        callbacks = self._agent_callbacks(callback, progress_bar)
+        totals = []
+        for i, model in enumerate(self.models.values()):
+            total, callbacks[i] = model._setup_learn(
+                total_timesteps, callbacks[i], reset_num_timesteps, tb_log_name, False
+            )
+            totals.append(total)
+        total = totals[0]
+        self._start_time = time.time()
+        self._steps_at_start = self.num_timesteps
+        for model, cb in zip(self.models.values(), callbacks, strict=True):
+            cb.on_training_start({"total_timesteps": total, "self": model, "team": self}, {})
+        iteration = 0
+        try:
+            while self.num_timesteps < total:
+                if not self._collect_rollout(callbacks):
+                    break
+                iteration += 1
+                for model in self.models.values():
+                    model._update_current_progress_remaining(model.num_timesteps, total)
+                if log_interval is not None and iteration % log_interval == 0:
+                    self._dump_logs(iteration)
+                for model in self.models.values():
+                    model.train()
+        finally:
+            # Also on Ctrl-C or an error: close progress bars and files; then the exception propagates.
+            for cb in callbacks:
+                cb.on_training_end()
+            if self._monitor_file is not None:
+                self._monitor_file.flush()
+        return self
+
+    def _collect_rollout(self, callbacks: list[BaseCallback]) -> bool:
+        models = list(self.models.values())
+        n_steps = models[0].n_steps
+        for model, cb in zip(models, callbacks, strict=True):
+            model.policy.set_training_mode(False)
+            model.rollout_buffer.reset()
+            cb.on_rollout_start()
+        assert self._obs is not None and self._states is not None
+        for n_step in range(n_steps):
+            sampled = [m.act(self._obs[a]) for a, m in self.models.items()]
+            actions = [self.joint_env.executed_action(i, act) for i, (act, _) in enumerate(sampled)]
+            step = self.joint_env.step(actions)
+            dones = step.dones
+            agent_infos = self._track_episodes(step)
+            keep_going = True
+            for i, (model, cb) in enumerate(zip(models, callbacks, strict=True)):
+                model.num_timesteps += self.n_envs
+                cb.update_locals(
+                    {
+                        "self": model,
+                        "team": self,
+                        "n_steps": n_step,
+                        "actions": sampled[i][0],
+                        "new_obs": step.obs[self.agents[i]],
+                        "rewards": step.rewards[:, i],
+                        "dones": dones,
+                        "infos": agent_infos[i],
+                        "rollout_buffer": model.rollout_buffer,
+                    }
+                )
+                # Every agent sees the step before any stops, so all stop at the same num_timesteps.
+                keep_going = cb.on_step() and keep_going
+            if not keep_going:
+                return False
+            for i, (agent, model) in enumerate(self.models.items()):
+                model._update_info_buffer(agent_infos[i], dones)
+                model.rollout_buffer.add_transition(
+                    self._obs[agent],
+                    sampled[i][0],
+                    step.rewards[:, i],
+                    step.team_rewards,
+                    self._episode_starts,
+                    sampled[i][1],
+                    self._states,
+                    step.joint_actions,
+                    step.truncated,
+                    step.terminal_states,
+                    step.terminal_obs[agent],
+                )
+            self._obs, self._states, self._episode_starts = step.obs, step.states, dones
+        self._end_rollout()
+        for cb in callbacks:
+            cb.update_locals({"team": self})
+            cb.on_rollout_end()
+        return True
+
+    def _track_episodes(self, step: Any) -> list[list[dict[str, Any]]]:
+        """Per-agent SB3-style infos (``episode``, ``TimeLimit.truncated``, ``terminal_observation``); the monitor."""
+        self._ep_team_return += step.team_rewards
+        self._ep_agent_return += step.rewards
+        self._ep_length += 1
+        per_agent: list[list[dict[str, Any]]] = [[] for _ in self.agents]
+        elapsed = round(time.time() - self._t_start, 6)
+        for k in range(self.n_envs):
+            done = bool(step.dones[k])
+            if done:
+                team_ep = {"r": float(self._ep_team_return[k]), "l": int(self._ep_length[k]), "t": elapsed}
+                self.ep_info_buffer.append(team_ep)
+                if self._monitor_writer is not None:
+                    self._monitor_writer.writerow([round(team_ep["r"], 6), team_ep["l"], elapsed])
+            for i, agent in enumerate(self.agents):
+                info = dict(step.infos[k][agent])
+                if done:
+                    info["TimeLimit.truncated"] = bool(step.truncated[k])
+                    info["terminal_observation"] = step.terminal_obs[agent][k]
+                    info["episode"] = {
+                        "r": float(self._ep_agent_return[k, i]),
+                        "l": int(self._ep_length[k]),
+                        "t": elapsed,
+                    }
+                per_agent[i].append(info)
+            if done:
+                self._ep_team_return[k] = 0.0
+                self._ep_agent_return[k] = 0.0
+                self._ep_length[k] = 0
+        return per_agent
+
+    def _end_rollout(self) -> None:
+        """Local fits, consensus, then ``r̂`` and the advantages from the mixed parameters (DESIGN.md §2, 2–5)."""
+        assert self._obs is not None
+        models = list(self.models.values())
+        for agent, model in self.models.items():
+            buf = model.rollout_buffer
+            buf.last_obs, buf.last_states, buf.last_dones = self._obs[agent], self._states, self._episode_starts
+        self._log_estimator_error()
+        for model in models:
+            model.local_update()
+        if self.algo_class.uses_consensus:
+            vectors = {a: m.consensus_vector() for a, m in self.models.items()}
+            self.logger.record("team/disagreement_before_mixing", ConsensusManager.disagreement(vectors))  # type: ignore[arg-type]
+            mixed = self.consensus.mix(vectors)  # type: ignore[arg-type]
+            for agent, model in self.models.items():
+                model.load_consensus_vector(mixed[agent])
+            self.logger.record("team/consensus_disagreement", ConsensusManager.disagreement(mixed))
+        for model in models:
+            model.finish_rollout()
+
+    def _log_estimator_error(self) -> None:
+        # Fresh steps, predicted with the λ of the last consensus: how well each agent knows the team reward.
+        # Only the logger sees r̄; the Deco agents never train on it.
+        if not self.algo_class.uses_reward_estimator:
+            return
+        first = self.models[self.agents[0]].rollout_buffer
+        states, joint, target = first.flat("states"), first.flat("joint_actions"), first.flat("team_rewards")
+        variance = float(np.var(target))
+        r2s, mses = [], []
+        for agent, model in self.models.items():
+            pred = model.predict_team_reward(states, joint)
+            mse = float(np.mean((pred - target) ** 2))
+            r2 = 1.0 - mse / variance if variance > 0 else float("nan")
+            self.logger.record(f"team/estimator_r2/{agent}", r2)
+            mses.append(mse)
+            r2s.append(r2)
+        self.logger.record("team/estimator_mse", float(np.mean(mses)))
+        self.logger.record("team/estimator_r2", float(np.mean(r2s)))
+
+    def _dump_logs(self, iteration: int) -> None:
+        for model in self.models.values():
+            model.dump_logs(iteration)
+        elapsed = max(time.time() - self._start_time, 1e-9)
+        fps = (self.num_timesteps - self._steps_at_start) / elapsed
+        if self.ep_info_buffer:
+            self.logger.record("team/ep_return_mean", float(np.mean([e["r"] for e in self.ep_info_buffer])))
+            self.logger.record("team/ep_len_mean", float(np.mean([e["l"] for e in self.ep_info_buffer])))
+        self.logger.record("time/fps", fps)
+        self.logger.record("time/iterations", iteration)
+        self.last_metrics = dict(self.logger.name_to_value)
+        self.logger.dump(step=self.num_timesteps)
+        if self.verbose >= 1:
+            self._print_summary(iteration, fps)
+
+    def _print_summary(self, iteration: int, fps: float) -> None:
+        m = self.last_metrics
+        parts = [f"iter {iteration:4d}", f"steps {self.num_timesteps:8d}", f"fps {fps:6.0f}"]
+        if "team/ep_return_mean" in m:
+            parts.append(f"team return {m['team/ep_return_mean']:8.2f}")
+        if "team/estimator_r2" in m:
+            parts.append(f"R(s,a) R² {m['team/estimator_r2']:6.3f}")
+        if "team/consensus_disagreement" in m:
+            parts.append(f"disagreement {m['team/consensus_disagreement']:.2e}")
+        print(" | ".join(parts), flush=True)
+
+    # ------------------------------------------------------------------ acting and evaluation
+    def predict(
+        self,
+        observation: dict[str, Any],
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[dict[str, np.ndarray], Any]:
+        """
+        Every agent acts on its own observation (decentralised execution).
+
+        :param observation: agent -> observation, for one env or batched ``(n, *obs_shape)``
+        :param state: unused (no recurrent policies), returned as is
+        :param episode_start: unused
+        :param deterministic: take each policy's mode instead of sampling
+        :return: agent -> action (or batch of actions), and ``state``
+        """
+        unknown = set(observation) - set(self.agents)
+        if unknown:
+            raise ValueError(f"observation has keys {sorted(unknown)} that are not agents of this team {self.agents}")
+        actions = {}
+        for agent in observation:
+            action, _ = self.models[agent].predict(observation[agent], deterministic=deterministic)
+            actions[agent] = action
+        return actions, state
+
+    def _eval_env(self) -> ParallelEnv:
+        if self._factory is not None:
+            return self._factory()
+        assert self._instance is not None
+        return self._instance
+
+    def evaluate(
+        self,
+        n_episodes: int = 100,
+        deterministic: bool = True,
+        seed: int | None = None,
+        return_episode_rewards: bool = False,
+    ) -> tuple[float, float] | np.ndarray:
+        """
+        Team return (sum over steps of the team reward) over whole episodes on a fresh env.
+
+        The env's ``info["team_reward"]`` is scored where it reports one, else the mean private reward.
+
+        :param n_episodes: number of episodes
+        :param deterministic: act with each policy's mode
+        :param seed: episode ``k`` is reset with ``seed + k``: the same seeds every time, for paired comparisons
+        :param return_episode_rewards: return the per-episode team returns instead of mean and std
+        :return: ``(mean, std)`` of the team return, or the array of returns
+        """
+        env = self._eval_env()
+        returns = evaluate_team(env, lambda obs: self.predict(obs, deterministic=deterministic)[0], n_episodes, seed)
+        if return_episode_rewards:
+            return returns
+        return float(np.mean(returns)), float(np.std(returns))
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str) -> None:
+        """
+        Write ``<agent>.zip`` (a plain SB3 model file) for each agent and ``team.json`` in folder ``path``.
+
+        :param path: the folder (created if needed)
+        """
+        os.makedirs(path, exist_ok=True)
+        for agent, model in self.models.items():
+            model.save(os.path.join(path, f"{agent}.zip"))
+        meta = {
+            "format": TEAM_FORMAT,
+            "sb3_deco_version": __version__,
+            "algorithm": self.algo_class.__name__,
+            "algorithm_class": f"{self.algo_class.__module__}:{self.algo_class.__qualname__}",
+            "agents": self.agents,
+            "graph_edges": [list(e) for e in self.consensus.edges()],
+            "consensus": self.consensus.config(),
+            "n_envs": self.n_envs,
+            "seed": self.seed,
+            "num_timesteps": self.num_timesteps,
+            "observation_spaces": [repr(sp) for sp in self.joint_env.observation_spaces],
+            "action_spaces": [repr(sp) for sp in self.joint_env.action_spaces],
+            "state_dim": self.joint_env.state_dim,
+        }
+        with open(os.path.join(path, TEAM_FILE), "w") as f:
+            json.dump(meta, f, indent=2)
+
+    @classmethod
+    def load(
+        cls,
+        path: str,
+        env: EnvSpec,
+        n_envs: int | None = None,
+        device: th.device | str = "auto",
+        verbose: int = 0,
+        tensorboard_log: str | None = None,
+        monitor_dir: str | None = None,
+    ) -> DecoTeam:
+        """
+        Rebuild a saved team on ``env``, checking agents and spaces against it.
+
+        :param path: the folder written by :meth:`save`
+        :param env: a zero-argument factory or a ParallelEnv instance, as for the constructor
+        :param n_envs: number of env copies (the saved number when None)
+        :param device: torch device
+        :param verbose: verbosity of further training
+        :param tensorboard_log: TensorBoard folder of further training
+        :param monitor_dir: folder of the team monitor CSV
+        :return: the team
+        :raises ValueError: on a corrupted or mismatched save
+        """
+        meta_path = os.path.join(path, TEAM_FILE)
+        if not os.path.exists(meta_path):
+            raise FileNotFoundError(f"no {TEAM_FILE} in {path!r}: not a saved DecoTeam")
+        try:
+            with open(meta_path) as f:
+                meta = json.load(f)
+            if meta.get("format") != TEAM_FORMAT:
+                raise ValueError(f"unknown format {meta.get('format')!r}")
+            algo_class = _resolve_class(meta["algorithm_class"])
+            agents, edges, consensus = meta["agents"], meta["graph_edges"], dict(meta["consensus"])
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError, ImportError, AttributeError) as exc:
+            raise ValueError(f"corrupted {meta_path}: {exc}") from exc
+        graph = nx.Graph()
+        graph.add_nodes_from(agents)
+        graph.add_edges_from(tuple(e) for e in edges)
+        seed = consensus.pop("seed", None)
+        team = cls.__new__(cls)
+        n = int(meta.get("n_envs", 1)) if n_envs is None else n_envs
+        team._init_runtime(algo_class, env, graph, n, seed, consensus, verbose, tensorboard_log, monitor_dir)
+        team.seed = meta.get("seed")
+        if team.agents != list(agents):
+            raise ValueError(f"the env's agents {team.agents} do not match the saved team's agents {agents}")
+        team.models = {}
+        for i, agent in enumerate(team.agents):
+            view = AgentVecEnv(team.joint_env, i)
+            file = os.path.join(path, f"{agent}.zip")
+            if not os.path.exists(file):
+                raise FileNotFoundError(f"missing model file {file!r} of the saved team")
+            try:
+                model = algo_class.load(file, env=view, device=device)
+            except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError) as exc:
+                raise ValueError(f"corrupted model file {file!r}: {exc}") from exc
+            except (ValueError, AssertionError) as exc:
+                raise ValueError(f"{agent}'s saved model does not match the env: {exc}") from exc
+            if model.state_dim != team.joint_env.state_dim or [repr(s) for s in model.joint_action_spaces or []] != [
+                repr(s) for s in team.joint_env.action_spaces
+            ]:
+                raise ValueError(f"{agent}'s saved global state or joint action spaces do not match the env")
+            team.models[agent] = model
+        return team

@@ -1,0 +1,62 @@
+"""Small helpers shared by the team and the algorithms."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from gymnasium import spaces
+
+SUPPORTED_ACTION_SPACES = (spaces.Discrete, spaces.Box)
+
+
+def flat_dim(space: spaces.Space) -> int:
+    """
+    :param space: a Discrete, MultiDiscrete or Box space
+    :return: the size of its flat float encoding (one-hot for discrete parts)
+    """
+    if isinstance(space, spaces.Discrete):
+        return int(space.n)
+    if isinstance(space, spaces.MultiDiscrete):
+        return int(np.sum(space.nvec))
+    if isinstance(space, spaces.Box):
+        return int(np.prod(space.shape))
+    raise ValueError(f"unsupported space {space}: use Discrete, MultiDiscrete or Box")
+
+
+def flatten_batch(space: spaces.Space, batch: np.ndarray) -> np.ndarray:
+    """
+    Encode a batch of elements of ``space`` as flat float32 vectors.
+
+    Discrete values become one-hot (so that every agent's consensus model reads the same encoding);
+    Box values are flattened as they are.
+
+    :param space: the space the elements belong to
+    :param batch: ``(n, *shape)`` elements
+    :return: ``(n, flat_dim(space))`` float32
+    """
+    batch = np.asarray(batch)
+    n = batch.shape[0]
+    if isinstance(space, spaces.Discrete):
+        out = np.zeros((n, int(space.n)), dtype=np.float32)
+        out[np.arange(n), batch.reshape(n).astype(np.int64) - int(space.start)] = 1.0
+        return out
+    if isinstance(space, spaces.MultiDiscrete):
+        parts = []
+        for k, size in enumerate(space.nvec.reshape(-1)):
+            part = np.zeros((n, int(size)), dtype=np.float32)
+            part[np.arange(n), batch.reshape(n, -1)[:, k].astype(np.int64)] = 1.0
+            parts.append(part)
+        return np.concatenate(parts, axis=1)
+    if isinstance(space, spaces.Box):
+        return batch.reshape(n, -1).astype(np.float32)
+    raise ValueError(f"unsupported space {space}: use Discrete, MultiDiscrete or Box")
+
+
+def joint_action_vector(action_spaces: Sequence[spaces.Space], actions: Sequence[np.ndarray]) -> np.ndarray:
+    """
+    :param action_spaces: each agent's action space, in agent order
+    :param actions: each agent's ``(n_envs, ...)`` executed actions (clipped for Box)
+    :return: ``(n_envs, Σ_i flat_dim)`` the joint action ``a`` as one vector per env
+    """
+    return np.concatenate([flatten_batch(sp, a) for sp, a in zip(action_spaces, actions, strict=True)], axis=1)

@@ -1,0 +1,255 @@
+"""The joint vector of ParallelEnv copies, and the per-agent VecEnv views SB3 models see.
+
+SuperSuit's vector wrappers lose PettingZoo's truncation flag (PettingZoo #1126) and cannot be
+seeded, so the team steps ``n_envs`` plain ``ParallelEnv`` copies itself. Each agent's SB3 model
+is given an :class:`AgentVecEnv`: it supplies the agent's spaces and ``num_envs`` (so callbacks, the
+logger and ``save``/``load`` work unchanged) but cannot be stepped on its own.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_deco.common.utils import flat_dim, flatten_batch, joint_action_vector
+
+
+@dataclass
+class JointStep:
+    """What one vector step of the joint env returns; arrays are ``(n_envs, ...)`` unless noted."""
+
+    #: agent -> next observations (after auto-reset where an episode ended)
+    obs: dict[str, np.ndarray]
+    #: flat global states of ``obs``
+    states: np.ndarray
+    #: ``(n_envs, n_agents)`` private rewards, in agent order
+    rewards: np.ndarray
+    #: the team reward ``r̄`` (the env's ``info["team_reward"]`` where given, else the mean reward)
+    team_rewards: np.ndarray
+    #: the joint action that was executed (flat, one-hot for Discrete)
+    joint_actions: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    #: per env, agent -> info dict
+    infos: list[dict[str, dict[str, Any]]]
+    #: agent -> final observations of the episodes that ended (rows of other envs are zeros)
+    terminal_obs: dict[str, np.ndarray]
+    #: flat global states of ``terminal_obs``
+    terminal_states: np.ndarray
+
+    @property
+    def dones(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+class JointVecEnv:
+    """
+    ``n_envs`` copies of a PettingZoo ``ParallelEnv``, stepped together with auto-reset.
+
+    The global state is ``env.state()`` where the env has one, except when it declares
+    ``state_is_concat_obs`` (as mpe2 and :mod:`envs.spread` do), or has no ``state_space``: then it is
+    built from the observations already at hand, concatenated in agent order.
+
+    :param env_fns: one zero-argument factory per copy
+    """
+
+    def __init__(self, env_fns: Sequence[Callable[[], ParallelEnv]]):
+        self.envs = [fn() for fn in env_fns]
+        self.num_envs = len(self.envs)
+        first = self.envs[0]
+        self.agents: list[str] = list(first.possible_agents)
+        for env in self.envs[1:]:
+            if list(env.possible_agents) != self.agents:
+                raise ValueError("all env copies must have the same possible_agents")
+        self.observation_spaces = [first.observation_space(a) for a in self.agents]
+        self.action_spaces = [first.action_space(a) for a in self.agents]
+        uses_env_state = (
+            callable(getattr(first, "state", None))
+            and getattr(first, "state_space", None) is not None
+            and not getattr(first, "state_is_concat_obs", False)
+            and not getattr(getattr(first, "unwrapped", first), "state_is_concat_obs", False)
+        )
+        self.uses_env_state = bool(uses_env_state)
+        if self.uses_env_state:
+            self.raw_state_space: spaces.Space = first.state_space
+            self.state_space: spaces.Space = spaces.Box(-np.inf, np.inf, (flat_dim(first.state_space),), np.float32)
+        else:
+            dim = sum(flat_dim(sp) for sp in self.observation_spaces)
+            self.raw_state_space = self.state_space = spaces.Box(-np.inf, np.inf, (dim,), np.float32)
+        self._seeds: list[int | None] = [None] * self.num_envs
+        self.obs: dict[str, np.ndarray] | None = None
+        self.states: np.ndarray | None = None
+
+    @property
+    def state_dim(self) -> int:
+        return flat_dim(self.state_space)
+
+    def seed(self, seed: int | None) -> None:
+        """
+        :param seed: copy ``k`` is reset with ``seed + k`` at the next :meth:`reset`
+        """
+        self._seeds = [None if seed is None else seed + k for k in range(self.num_envs)]
+
+    def _stack_obs(self, per_env: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+        return {a: np.stack([np.asarray(o[a]) for o in per_env]) for a in self.agents}
+
+    def _state_rows(self, obs: dict[str, np.ndarray], envs: Sequence[int] | None = None) -> np.ndarray:
+        if self.uses_env_state:
+            ids = range(self.num_envs) if envs is None else envs
+            raw = np.stack([np.asarray(self.envs[k].state()) for k in ids])
+            return flatten_batch(self.raw_state_space, raw)
+        return np.concatenate(
+            [flatten_batch(sp, obs[a]) for a, sp in zip(self.agents, self.observation_spaces, strict=True)], axis=1
+        )
+
+    def reset(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """:return: agent -> ``(n_envs, *obs_shape)`` observations, and the flat global states"""
+        per_env = []
+        for env, seed in zip(self.envs, self._seeds, strict=True):
+            obs, _ = env.reset(seed=seed)
+            per_env.append(obs)
+        self._seeds = [None] * self.num_envs
+        self.obs = self._stack_obs(per_env)
+        self.states = self._state_rows(self.obs)
+        return self.obs, self.states
+
+    def executed_action(self, index: int, action: np.ndarray) -> np.ndarray:
+        """
+        :param index: agent index
+        :param action: ``(n_envs, ...)`` the policy's actions
+        :return: the actions as executed (Box actions clipped to the bounds)
+        """
+        space = self.action_spaces[index]
+        if isinstance(space, spaces.Box):
+            return np.clip(action, space.low, space.high)
+        return action
+
+    def step(self, actions: Sequence[np.ndarray]) -> JointStep:
+        """
+        :param actions: per agent (in agent order), ``(n_envs, ...)`` executed actions
+        :return: the joint step; ended episodes are reset, and their final observations kept aside
+        """
+        assert self.obs is not None, "reset() must be called before step()"
+        n, n_agents = self.num_envs, len(self.agents)
+        joint = joint_action_vector(self.action_spaces, actions)
+        rewards = np.zeros((n, n_agents), dtype=np.float64)
+        team = np.zeros(n, dtype=np.float64)
+        terminated = np.zeros(n, dtype=bool)
+        truncated = np.zeros(n, dtype=bool)
+        infos: list[dict[str, dict[str, Any]]] = []
+        next_obs: list[dict[str, Any]] = []
+        ended: list[int] = []
+        final_obs: dict[int, dict[str, Any]] = {}
+        final_raw_states: dict[int, Any] = {}
+        for k, env in enumerate(self.envs):
+            act = {a: self._env_action(actions[i][k], i) for i, a in enumerate(self.agents)}
+            obs, rew, term, trunc, info = env.step(act)
+            for i, a in enumerate(self.agents):
+                rewards[k, i] = float(rew[a])
+            if not np.all(np.isfinite(rewards[k])):
+                bad = [a for i, a in enumerate(self.agents) if not np.isfinite(rewards[k, i])]
+                raise ValueError(f"non-finite reward from agent(s) {bad} in env copy {k}: {rewards[k].tolist()}")
+            first_info = info.get(self.agents[0], {}) if info else {}
+            team[k] = float(first_info["team_reward"]) if "team_reward" in first_info else float(rewards[k].mean())
+            done_flags = [bool(term[a]) or bool(trunc[a]) for a in self.agents]
+            if any(done_flags) and not all(done_flags):
+                raise ValueError(
+                    "all agents must end an episode at the same step; agents that leave early are unsupported"
+                )
+            terminated[k] = any(bool(term[a]) for a in self.agents)
+            truncated[k] = all(done_flags) and not terminated[k]
+            infos.append({a: dict(info.get(a, {})) for a in self.agents})
+            if all(done_flags):
+                ended.append(k)
+                final_obs[k] = obs
+                if self.uses_env_state:
+                    final_raw_states[k] = np.asarray(env.state())
+                obs, _ = env.reset()
+            next_obs.append(obs)
+        self.obs = self._stack_obs(next_obs)
+        self.states = self._state_rows(self.obs)
+        terminal_obs = {a: np.zeros_like(self.obs[a]) for a in self.agents}
+        terminal_states = np.zeros_like(self.states)
+        if ended:
+            for k in ended:
+                for a in self.agents:
+                    terminal_obs[a][k] = final_obs[k][a]
+            if self.uses_env_state:
+                raw = np.stack([final_raw_states[k] for k in ended])
+                terminal_states[ended] = flatten_batch(self.raw_state_space, raw)
+            else:
+                terminal_states[ended] = self._state_rows({a: terminal_obs[a][ended] for a in self.agents})
+        return JointStep(
+            self.obs, self.states, rewards, team, joint, terminated, truncated, infos, terminal_obs, terminal_states
+        )
+
+    def _env_action(self, action: np.ndarray, index: int) -> Any:
+        if isinstance(self.action_spaces[index], spaces.Discrete):
+            return int(action)
+        return np.asarray(action, dtype=self.action_spaces[index].dtype)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+class AgentVecEnv(VecEnv):
+    """
+    Agent ``i``'s view of the joint env: its spaces and ``num_envs``, for SB3's machinery.
+
+    The view is stepped by :class:`~sb3_deco.common.team.DecoTeam`, never by the model: ``reset``
+    returns the agent's slice of the current joint observation, and ``seed`` is left to the team.
+
+    :param joint: the team's joint env
+    :param agent_index: the agent's index in ``possible_agents``
+    """
+
+    def __init__(self, joint: JointVecEnv, agent_index: int):
+        self.joint = joint
+        self.agent_index = agent_index
+        self.agent = joint.agents[agent_index]
+        self.state_space = joint.state_space
+        self.joint_action_spaces = list(joint.action_spaces)
+        super().__init__(joint.num_envs, joint.observation_spaces[agent_index], joint.action_spaces[agent_index])
+
+    def reset(self) -> np.ndarray:
+        if self.joint.obs is None:
+            self.joint.reset()
+        assert self.joint.obs is not None
+        return self.joint.obs[self.agent]
+
+    def step_async(self, actions: np.ndarray) -> None:
+        raise RuntimeError(f"{self.agent}'s view is stepped by its DecoTeam, not by the agent's model")
+
+    def step_wait(self) -> Any:
+        raise RuntimeError(f"{self.agent}'s view is stepped by its DecoTeam, not by the agent's model")
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        # SB3 seeds each model's env; the team seeds the joint env once instead.
+        return [None] * self.num_envs
+
+    def close(self) -> None:
+        pass
+
+    def _targets(self, indices: Any) -> list[ParallelEnv]:
+        return [self.joint.envs[i] for i in self._get_indices(indices)]
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        return [getattr(env, attr_name) for env in self._targets(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        for env in self._targets(indices):
+            setattr(env, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
+        return [getattr(env, method_name)(*method_args, **method_kwargs) for env in self._targets(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: Any = None) -> list[bool]:
+        return [False for _ in self._targets(indices)]

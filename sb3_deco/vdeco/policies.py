@@ -1,0 +1,4 @@
+from sb3_deco.common.policies import DecoPolicy
+
+#: V-Deco's policy: an actor on the agent's observation and a state-value head.
+MlpPolicy = DecoPolicy

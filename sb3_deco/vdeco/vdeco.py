@@ -1,0 +1,84 @@
+"""V-Deco: decentralized counterfactual actor-critic on the state-value function (Alg. 2 of the paper)."""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+
+from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.reward_estimators import fit_regression
+from sb3_deco.common.utils import flat_dim, flatten_batch
+
+
+class VDeco(DecoOnPolicyAlgorithm):
+    """
+    V-Deco, one agent's learner (Alg. 2 of Decentralized Counterfactual Multi-Agent Actor-Critic).
+
+    The critic ``V^i(s)`` learns from ``r̂^i = R(s, a; λ^i)``, the consensus estimate of the team reward.
+    A truncated reward model ``R(s, a^i; ζ^i)``, on the agent's own action, is fitted to ``r̂^i`` and
+    drives the actor through Eq. 8: ``Ã^i = R(s, a^i; ζ^i) − μ^i + V(s') − V(s)`` (with γ in the
+    discounted objective, and GAE(λ) over steps). Alg. 2's listing fits ``ζ`` and then uses the TD error
+    instead; we follow Eq. 8, which is what makes the advantage counterfactual.
+
+    Paper: Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms, Sec. 4, Alg. 2 and Eq. 8.
+    Train it through :class:`~sb3_deco.common.team.DecoTeam`; the parameters are those of
+    :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}
+    critic_kind = "v"
+    supported_action_spaces_ = (spaces.Discrete, spaces.Box)
+
+    def _setup_estimators(self) -> None:
+        super()._setup_estimators()
+        self.truncated_estimator, self.truncated_optimizer = self._make_estimator(
+            self.state_dim + flat_dim(self.action_space), self.estimator_seed + 1 + self.agent_index
+        )
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, tensors = super()._get_torch_save_params()
+        return [*state_dicts, "truncated_estimator", "truncated_optimizer"], tensors
+
+    def _values(self, states: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        with th.no_grad():
+            return self.policy.critic_values(self._critic_x(states, obs)).squeeze(1).cpu().numpy()
+
+    def finish_rollout(self) -> None:
+        buf = self.rollout_buffer
+        assert buf.last_obs is not None and buf.last_states is not None
+        shape = (self.n_steps, self.n_envs)
+        obs, states = buf.flat("observations"), buf.flat("states")
+        values = self._values(states, obs).reshape(shape)
+        last_values = self._values(buf.last_states, buf.last_obs)
+        truncated = buf.flat("truncated")
+        boot = np.zeros(truncated.shape[0], dtype=np.float32)
+        if truncated.any():
+            boot[truncated] = self._values(buf.flat("terminal_states")[truncated], buf.flat("terminal_obs")[truncated])
+        boot = self._gae_gamma * boot.reshape(shape)
+
+        r_hat = self._training_rewards()
+        _, returns = self._gae(self._shift_reward(r_hat) + boot, values, last_values)
+
+        # Line 8 of Alg. 2: regress the truncated reward R(s, a^i; ζ) on r̂, then Eq. 8 for the actor.
+        own = flatten_batch(self.action_space, buf.flat("actions").reshape(-1, *self.action_space.shape))
+        x = self._tensor(np.concatenate([states, own], axis=1))
+        loss = fit_regression(
+            self.truncated_estimator,
+            self.truncated_optimizer,
+            x,
+            self._tensor(r_hat.reshape(-1).astype(np.float32)),
+            self.estimator_epochs,
+            self.estimator_batch_size,
+        )
+        with th.no_grad():
+            r_trunc = self.truncated_estimator(x).cpu().numpy().reshape(shape)
+        advantages, _ = self._gae(self._shift_reward(r_trunc) + boot, values, last_values)
+        buf.values = values.astype(np.float32)
+        buf.returns = returns
+        buf.advantages = advantages
+        self.logger.record("deco/truncated_estimator_loss", loss)
+        self.logger.record("deco/r_hat_mean", float(r_hat.mean()))
