@@ -34,7 +34,7 @@ from torch.nn import functional as F
 
 from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.policies import DecoPolicy
-from sb3_deco.common.reward_estimators import RewardEstimator, fit_regression
+from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
 from sb3_deco.common.utils import flat_dim
 
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
@@ -67,10 +67,15 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         ``r − μ``, the paper's setting)
     :param critic_input: ``"state"`` (the global state ``s``, default) or ``"obs"`` (the agent's own observation)
     :param estimator_learning_rate: SGD step size of the local reward-estimator fit
-    :param estimator_epochs: epochs of that fit per rollout
+    :param estimator_epochs: size of that fit per rollout, in passes over one rollout's worth of samples
     :param estimator_batch_size: its minibatch size
+    :param estimator_buffer_size: how many recent ``(s, a, r^i)`` samples the fit draws from. The reward
+        function does not change with the policy, so older samples remain valid regression targets and
+        keep the estimator from over-fitting each rollout. ``0`` fits on the current rollout only.
     :param estimator_kwargs: ``net_arch`` (hidden sizes, ``[]`` for linear), ``activation_fn``,
-        ``optimizer_class`` (default SGD) and ``optimizer_kwargs`` of the reward estimators
+        ``optimizer_class`` (default SGD) and ``optimizer_kwargs`` of the reward estimators, and
+        ``architecture``: ``"mlp"`` (default) or ``"pooled"`` (:class:`AgentPooledEstimator`, for teams of
+        interchangeable agents whose global state concatenates their observations; ``R(s, a; λ)`` only)
     :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ``
     :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
     :param state_space: the global state's space (taken from the team's view when None)
@@ -119,6 +124,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         estimator_learning_rate: float = 0.05,
         estimator_epochs: int = 4,
         estimator_batch_size: int = 256,
+        estimator_buffer_size: int = 100_000,
         estimator_kwargs: dict[str, Any] | None = None,
         mu_learning_rate: float = 0.1,
         estimator_seed: int = 0,
@@ -167,6 +173,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.estimator_learning_rate = estimator_learning_rate
         self.estimator_epochs = estimator_epochs
         self.estimator_batch_size = estimator_batch_size
+        self.estimator_buffer_size = estimator_buffer_size
         self.estimator_kwargs = dict(estimator_kwargs or {})
         self.mu_learning_rate = mu_learning_rate
         self.estimator_seed = estimator_seed
@@ -255,26 +262,49 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.clip_range_schedule = None if self.clip_range is None else FloatSchedule(self.clip_range)
         self._setup_estimators()
 
-    def _make_estimator(self, input_dim: int, seed: int) -> tuple[RewardEstimator, th.optim.Optimizer]:
+    def _make_estimator(
+        self, input_dim: int, seed: int, joint: bool = False
+    ) -> tuple[RewardEstimator, th.optim.Optimizer]:
         kwargs = self.estimator_kwargs
+        arch, activation = kwargs.get("net_arch", (64, 64)), kwargs.get("activation_fn", nn.ReLU)
+        architecture = kwargs.get("architecture", "mlp")
+        if architecture not in ("mlp", "pooled"):
+            raise ValueError(f"estimator architecture must be 'mlp' or 'pooled', got {architecture!r}")
         # A private RNG scope: every agent's λ starts from the same values (one shared seed),
         # without disturbing the global stream that seeds the rest of this agent.
         with th.random.fork_rng(devices=[]):
             th.manual_seed(seed)
-            model = RewardEstimator(
-                input_dim, kwargs.get("net_arch", (64, 64)), kwargs.get("activation_fn", nn.ReLU)
-            ).to(self.device)
+            if architecture == "pooled" and joint:
+                model: RewardEstimator = self._pooled_estimator(arch, activation)
+            else:
+                model = RewardEstimator(input_dim, arch, activation)
+        model = model.to(self.device)
         optimizer_class = kwargs.get("optimizer_class", th.optim.SGD)
         optimizer = optimizer_class(
             model.parameters(), lr=self.estimator_learning_rate, **kwargs.get("optimizer_kwargs", {})
         )
         return model, optimizer
 
+    def _pooled_estimator(self, net_arch: Sequence[int], activation: type[nn.Module]) -> AgentPooledEstimator:
+        assert self.joint_action_spaces is not None
+        n = len(self.joint_action_spaces)
+        action_blocks = {flat_dim(sp) for sp in self.joint_action_spaces}
+        if len(action_blocks) != 1 or self.state_dim % n != 0:
+            raise ValueError(
+                "the 'pooled' estimator needs interchangeable agents: equal action spaces and a global state made "
+                f"of {n} equal blocks (got state size {self.state_dim} and action sizes {sorted(action_blocks)})"
+            )
+        return AgentPooledEstimator(n, self.state_dim // n, action_blocks.pop(), net_arch, activation)
+
     def _setup_estimators(self) -> None:
         if self.uses_reward_estimator:
             self.reward_estimator, self.estimator_optimizer = self._make_estimator(
-                self.state_dim + self.joint_action_dim, self.estimator_seed
+                self.state_dim + self.joint_action_dim, self.estimator_seed, joint=True
             )
+
+    def _excluded_save_params(self) -> list[str]:
+        # The reward replay is training data, not model state (and would weigh megabytes per agent).
+        return [*super()._excluded_save_params(), "_reward_replay", "_fit_data"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]
@@ -326,24 +356,40 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             x = self._tensor(np.concatenate([states, joint_actions], axis=1).astype(np.float32))
             return self.reward_estimator(x).cpu().numpy()
 
-    def local_update(self) -> None:
+    def local_update(self, block: int = 0, n_blocks: int = 1) -> None:
         """
-        Lines 7–8 of Alg. 1 and 2, batched over the rollout: ``μ̃ = μ + α_μ (mean r^i − μ)`` and a few
-        SGD steps of ``R(s, a; λ)`` towards the agent's own rewards, starting from the consensus point.
+        Lines 7–8 of Alg. 1 and 2, batched over the rollout: ``μ̃ = μ + α_μ (mean r^i − μ)`` and SGD steps
+        of ``R(s, a; λ)`` towards the agent's own rewards, starting from the consensus point.
+
+        With ``n_blocks > 1`` the team interleaves the fit with mixing rounds: block ``b`` runs a share of the
+        rollout's gradient steps, then one round of consensus. That is decentralised gradient descent, whose
+        fixed point stays close to the fit of the team reward only while local steps between two mixing
+        rounds are few.
+
+        :param block: index of this block in the rollout
+        :param n_blocks: number of blocks (the consensus rounds per rollout)
         """
         buf = self.rollout_buffer
         rewards = buf.flat("private_rewards")
-        self.mu = float(self.mu + self.mu_learning_rate * (float(rewards.mean()) - self.mu))
+        if block == 0:
+            self.mu = float(self.mu + self.mu_learning_rate * (float(rewards.mean()) - self.mu))
+            if self.uses_reward_estimator:
+                self._fit_data = self._replay_samples(self._estimator_inputs(), self._tensor(rewards))
         if self.uses_reward_estimator:
+            share = max(1, round(self.estimator_epochs * len(rewards) / n_blocks))
             loss = fit_regression(
-                self.reward_estimator,
-                self.estimator_optimizer,
-                self._estimator_inputs(),
-                self._tensor(rewards),
-                self.estimator_epochs,
-                self.estimator_batch_size,
+                self.reward_estimator, self.estimator_optimizer, *self._fit_data, share, self.estimator_batch_size
             )
             self.logger.record("deco/estimator_loss", loss)
+
+    def _replay_samples(self, inputs: th.Tensor, targets: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Append the rollout to the reward replay (a FIFO of ``estimator_buffer_size`` samples) and return it."""
+        replay = getattr(self, "_reward_replay", None)
+        if replay is not None and self.estimator_buffer_size > 0:
+            inputs = th.cat([replay[0], inputs])[-self.estimator_buffer_size :]
+            targets = th.cat([replay[1], targets])[-self.estimator_buffer_size :]
+        self._reward_replay = (inputs, targets) if self.estimator_buffer_size > 0 else None
+        return inputs, targets
 
     def consensus_vector(self) -> th.Tensor | None:
         """:return: what this agent sends its neighbours: ``[λ, μ]`` (None when nothing is exchanged)"""
@@ -435,7 +481,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                     ratio = th.exp(log_prob - batch.old_log_prob)
                     surrogate = th.min(advantages * ratio, advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
                     policy_loss = -surrogate.mean()
-                    clip_fractions.append(float(th.mean((th.abs(ratio - 1) > clip_range).float())))
+                    clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
                 critic_out = self.policy.critic_values(self._critic_batch_input(batch))
                 value_loss = F.mse_loss(batch.returns, self._critic_prediction(critic_out, actions))
                 entropy_loss = -th.mean(entropy) if entropy is not None else -th.mean(-log_prob)
@@ -444,14 +490,15 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                 loss.backward()
                 th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
                 self.policy.optimizer.step()
-                pg_losses.append(float(policy_loss))
-                value_losses.append(float(value_loss))
-                entropy_losses.append(float(entropy_loss))
+                pg_losses.append(policy_loss.item())
+                value_losses.append(value_loss.item())
+                entropy_losses.append(entropy_loss.item())
         self._n_updates += self.n_epochs
         buf = self.rollout_buffer
-        self.logger.record("train/policy_gradient_loss", float(np.mean(pg_losses)))
-        self.logger.record("train/value_loss", float(np.mean(value_losses)))
-        self.logger.record("train/entropy_loss", float(np.mean(entropy_losses)))
+        if pg_losses:
+            self.logger.record("train/policy_gradient_loss", float(np.mean(pg_losses)))
+            self.logger.record("train/value_loss", float(np.mean(value_losses)))
+            self.logger.record("train/entropy_loss", float(np.mean(entropy_losses)))
         if clip_fractions:
             self.logger.record("train/clip_fraction", float(np.mean(clip_fractions)))
             self.logger.record("train/clip_range", clip_range)

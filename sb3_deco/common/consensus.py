@@ -89,7 +89,12 @@ class ConsensusManager:
     :param agents: the agent names, in ``env.possible_agents`` order
     :param weights: ``"metropolis"`` (default), ``"laplacian"``, or a user ``(N, N)`` doubly stochastic
         matrix that is zero off the graph's edges
-    :param rounds: number of mixing rounds each call to :meth:`mix` runs
+    :param rounds: mixing rounds per rollout (and per call to :meth:`mix`); ``0`` switches mixing off in a
+        :class:`~sb3_deco.common.team.DecoTeam`, an ablation in which each estimator fits only its own reward
+    :param fit_blocks: in a team, the local estimator fit is split into this many blocks, each followed by one
+        of the first ``fit_blocks`` rounds (decentralised gradient descent); the remaining rounds only mix, which
+        brings every agent to the network average of the fitted parameters. ``1`` (default) is the paper's
+        order: fit, then mix
     :param edge_drop_prob: probability that each edge is down in a round (time-varying ``C_t``)
     :param seed: seed of the edge-drop random stream
     :param allow_disconnected: accept a disconnected graph (consensus then only holds per component)
@@ -102,6 +107,7 @@ class ConsensusManager:
         agents: Sequence[str],
         weights: str | np.ndarray = "metropolis",
         rounds: int = 1,
+        fit_blocks: int = 1,
         edge_drop_prob: float = 0.0,
         seed: int | None = None,
         allow_disconnected: bool = False,
@@ -115,11 +121,14 @@ class ConsensusManager:
                 "communication graph is disconnected, so consensus cannot reach the network average; "
                 "pass allow_disconnected=True to accept it"
             )
-        if int(rounds) < 1:
-            raise ValueError(f"rounds must be >= 1, got {rounds}")
+        if int(rounds) < 0:
+            raise ValueError(f"rounds must be >= 0, got {rounds}")
         if not 0.0 <= edge_drop_prob < 1.0:
             raise ValueError(f"edge_drop_prob must be in [0, 1), got {edge_drop_prob}")
+        if not 1 <= int(fit_blocks) <= max(int(rounds), 1):
+            raise ValueError(f"fit_blocks must be between 1 and rounds ({rounds}), got {fit_blocks}")
         self.rounds = int(rounds)
+        self.fit_blocks = int(fit_blocks)
         self.edge_drop_prob = float(edge_drop_prob)
         self.seed = seed
         self.allow_disconnected = allow_disconnected
@@ -229,7 +238,7 @@ class ConsensusManager:
         :param vectors: agent name -> 1-D tensor
         :return: ``max_i ‖x^i − mean_j x^j‖``, the distance from consensus
         """
-        stacked = th.stack([v.detach().float() for v in vectors.values()])
+        stacked = th.stack([v.detach().double() for v in vectors.values()])
         return float((stacked - stacked.mean(dim=0)).norm(dim=1).max())
 
     def config(self) -> dict:
@@ -237,6 +246,7 @@ class ConsensusManager:
         return {
             "weights": self.weight_rule if self.weight_rule is not None else self.base_weights.tolist(),
             "rounds": self.rounds,
+            "fit_blocks": self.fit_blocks,
             "edge_drop_prob": self.edge_drop_prob,
             "seed": self.seed,
             "allow_disconnected": self.allow_disconnected,

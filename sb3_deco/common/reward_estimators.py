@@ -54,38 +54,80 @@ class RewardEstimator(nn.Module):
             nn.utils.vector_to_parameters(vector.to(next(self.parameters()).device), self.parameters())
 
 
+class AgentPooledEstimator(RewardEstimator):
+    """
+    ``R(s, a)`` for a team of interchangeable agents whose global state is the concatenation of their
+    observations: a shared encoder ``φ(o^j, a^j)`` per agent block, max- and mean-pooled over the agents,
+    then a head ``ρ``.
+
+    The pooling makes the estimate invariant to the order of the agents, which suits team rewards such as
+    Spread's (each landmark is scored by its closest agent: a max over agents of a per-agent quantity). It
+    reads the same input vector ``[s, a]`` as :class:`RewardEstimator`, so consensus treats it alike.
+
+    :param n_agents: number of agent blocks
+    :param state_block: size of one agent's block of the state
+    :param action_block: size of one agent's block of the joint action
+    :param net_arch: hidden sizes of the encoder and of the head
+    :param activation_fn: activation function
+    """
+
+    def __init__(
+        self,
+        n_agents: int,
+        state_block: int,
+        action_block: int,
+        net_arch: Sequence[int] = (64, 64),
+        activation_fn: type[nn.Module] = nn.ReLU,
+    ):
+        nn.Module.__init__(self)
+        self.n_agents, self.state_block, self.action_block = n_agents, state_block, action_block
+        self.input_dim = n_agents * (state_block + action_block)
+        layers: list[nn.Module] = []
+        last = state_block + action_block
+        for width in net_arch:
+            layers += [nn.Linear(last, width), activation_fn()]
+            last = width
+        self.encoder = nn.Sequential(*layers)
+        self.head = nn.Sequential(nn.Linear(2 * last, last), activation_fn(), nn.Linear(last, 1))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        n = x.shape[0]
+        split = self.n_agents * self.state_block
+        states = x[:, :split].reshape(n, self.n_agents, self.state_block)
+        actions = x[:, split:].reshape(n, self.n_agents, self.action_block)
+        h = self.encoder(th.cat([states, actions], dim=-1))
+        return self.head(th.cat([h.max(dim=1).values, h.mean(dim=1)], dim=-1)).squeeze(-1)
+
+
 def fit_regression(
     model: nn.Module,
     optimizer: th.optim.Optimizer,
     inputs: th.Tensor,
     targets: th.Tensor,
-    epochs: int,
+    n_samples: int,
     batch_size: int,
-    generator: th.Generator | None = None,
 ) -> float:
     """
-    A few epochs of minibatch MSE regression (lines 7–8 of Alg. 1 and 2, batched over a rollout).
+    Minibatch MSE regression (lines 7–8 of Alg. 1 and 2, batched over a rollout).
 
     :param model: the estimator to fit; it starts from its current (consensus) parameters
     :param optimizer: its optimiser (plain SGD by default, so that no moments need mixing)
     :param inputs: ``(n, input_dim)``
     :param targets: ``(n,)``
-    :param epochs: passes over the data
+    :param n_samples: how many samples to draw in all, in shuffled passes over the data (``epochs * n``
+        for whole epochs)
     :param batch_size: minibatch size
-    :param generator: random stream for the minibatch order
-    :return: the mean squared error of the last epoch
+    :return: the mean squared error over the samples drawn
     """
     n = inputs.shape[0]
-    last = 0.0
-    for _ in range(epochs):
-        perm = th.randperm(n, generator=generator, device="cpu").to(inputs.device)
-        total = 0.0
-        for start in range(0, n, batch_size):
-            idx = perm[start : start + batch_size]
-            loss = nn.functional.mse_loss(model(inputs[idx]), targets[idx])
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            total += loss.item() * len(idx)
-        last = total / n
-    return last
+    passes = -(-n_samples // n)
+    order = th.cat([th.randperm(n) for _ in range(passes)])[:n_samples].to(inputs.device)
+    total = 0.0
+    for start in range(0, n_samples, batch_size):
+        idx = order[start : start + batch_size]
+        loss = nn.functional.mse_loss(model(inputs[idx]), targets[idx])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        total += loss.item() * len(idx)
+    return total / max(n_samples, 1)

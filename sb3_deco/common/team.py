@@ -195,34 +195,31 @@ class DecoTeam:
         self._ep_length = np.zeros(self.n_envs, dtype=np.int64)
 
     # ------------------------------------------------------------------ callbacks and logging
-    def _copy_callback(self, callback: Any, index: int) -> Any:
-        if not isinstance(callback, BaseCallback):
-            return callback  # a plain function: SB3 wraps it per model
-        clone = callback if index == 0 else copy.deepcopy(callback)
-        self._prefix_checkpoints(clone, self.agents[index])
-        return clone
-
     def _prefix_checkpoints(self, callback: BaseCallback, agent: str) -> None:
         # N copies of a CheckpointCallback would overwrite each other's files.
-        if isinstance(callback, CheckpointCallback) and not callback.name_prefix.endswith(f"_{agent}"):
+        if isinstance(callback, CheckpointCallback):
             callback.name_prefix = f"{callback.name_prefix}_{agent}"
         for child in getattr(callback, "callbacks", []):
             self._prefix_checkpoints(child, agent)
 
-    def _agent_callbacks(self, callback: MaybeCallback, progress_bar: bool) -> list[Any]:
-        per_agent: list[Any] = []
-        for i in range(len(self.agents)):
-            if callback is None:
-                cbs: list[Any] = []
-            elif isinstance(callback, list):
-                cbs = [self._copy_callback(cb, i) for cb in callback]
-            else:
-                cbs = [self._copy_callback(callback, i)]
-            if progress_bar and i == 0:
+    def _agent_callbacks(self, callback: MaybeCallback, progress_bar: bool) -> list[CallbackList]:
+        items = [] if callback is None else (list(callback) if isinstance(callback, list) else [callback])
+        # Agent 0 gets the user's objects, the others deep copies (taken before any is modified);
+        # plain functions are shared, SB3 wraps them per model.
+        per_agent = [
+            [cb if i == 0 or not isinstance(cb, BaseCallback) else copy.deepcopy(cb) for cb in items]
+            for i in range(len(self.agents))
+        ]
+        lists = []
+        for agent, cbs in zip(self.agents, per_agent, strict=True):
+            for cb in cbs:
+                if isinstance(cb, BaseCallback):
+                    self._prefix_checkpoints(cb, agent)
+            if progress_bar and agent == self.agents[0]:
                 # One bar for the team: agent 0 counts the joint steps.
                 cbs.append(ProgressBarCallback())
-            per_agent.append(CallbackList([self._as_callback(cb) for cb in cbs]))
-        return per_agent
+            lists.append(CallbackList([self._as_callback(cb) for cb in cbs]))
+        return lists
 
     @staticmethod
     def _as_callback(callback: Any) -> BaseCallback:
@@ -417,14 +414,23 @@ class DecoTeam:
             buf = model.rollout_buffer
             buf.last_obs, buf.last_states, buf.last_dones = self._obs[agent], self._states, self._episode_starts
         self._log_estimator_error()
-        for model in models:
-            model.local_update()
-        if self.algo_class.uses_consensus:
+        # The local fits run in `fit_blocks` blocks, each followed by a mixing round; then the remaining rounds
+        # only mix (rounds=0: no mixing at all, an ablation).
+        rounds = self.consensus.rounds if self.algo_class.uses_consensus else 0
+        blocks = self.consensus.fit_blocks if rounds > 0 else 1
+        for r in range(max(rounds, 1)):
+            if r < blocks:
+                for model in models:
+                    model.local_update(r, blocks)
+            if rounds == 0:
+                continue
             vectors = {a: m.consensus_vector() for a, m in self.models.items()}
-            self.logger.record("team/disagreement_before_mixing", ConsensusManager.disagreement(vectors))  # type: ignore[arg-type]
-            mixed = self.consensus.mix(vectors)  # type: ignore[arg-type]
+            mixed = self.consensus.mix(vectors, rounds=1)  # type: ignore[arg-type]
             for agent, model in self.models.items():
                 model.load_consensus_vector(mixed[agent])
+            if r == blocks - 1:
+                self.logger.record("team/disagreement_before_mixing", ConsensusManager.disagreement(vectors))  # type: ignore[arg-type]
+        if rounds > 0:
             self.logger.record("team/consensus_disagreement", ConsensusManager.disagreement(mixed))
         for model in models:
             model.finish_rollout()
@@ -530,6 +536,35 @@ class DecoTeam:
             return returns
         return float(np.mean(returns)), float(np.std(returns))
 
+    def estimator_r2(
+        self, n_steps: int = 3000, seed: int | None = None, deterministic: bool = False
+    ) -> dict[str, float]:
+        """
+        How well each agent's ``R(s, a; λ^i)`` predicts the team reward ``r̄`` on fresh steps of the current policies.
+
+        :param n_steps: joint env steps to collect (on a fresh env)
+        :param seed: reset seed of the fresh env
+        :param deterministic: act with the policies' modes (training samples, so False by default)
+        :return: agent -> coefficient of determination ``R² = 1 − MSE / Var(r̄)``
+        """
+        if not self.algo_class.uses_reward_estimator:
+            raise ValueError(f"{self.algo_class.__name__} has no reward estimator")
+        joint = JointVecEnv([self._factory or (lambda: self._instance)])  # type: ignore[list-item]
+        joint.seed(seed)
+        obs, states = joint.reset()
+        rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        for _ in range(n_steps):
+            actions, _ = self.predict(obs, deterministic=deterministic)
+            step = joint.step([joint.executed_action(i, actions[a]) for i, a in enumerate(self.agents)])
+            rows.append((states, step.joint_actions, step.team_rewards))
+            obs, states = step.obs, step.states
+        all_states, all_joint, target = (np.concatenate(parts) for parts in zip(*rows, strict=True))
+        variance = float(np.var(target))
+        return {
+            agent: 1.0 - float(np.mean((model.predict_team_reward(all_states, all_joint) - target) ** 2)) / variance
+            for agent, model in self.models.items()
+        }
+
     # ------------------------------------------------------------------ persistence
     def save(self, path: str) -> None:
         """
@@ -610,6 +645,8 @@ class DecoTeam:
             file = os.path.join(path, f"{agent}.zip")
             if not os.path.exists(file):
                 raise FileNotFoundError(f"missing model file {file!r} of the saved team")
+            if not zipfile.is_zipfile(file):
+                raise ValueError(f"corrupted model file {file!r}: not a zip archive")
             try:
                 model = algo_class.load(file, env=view, device=device)
             except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError) as exc:

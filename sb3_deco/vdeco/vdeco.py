@@ -71,7 +71,7 @@ class VDeco(DecoOnPolicyAlgorithm):
             self.truncated_optimizer,
             x,
             self._tensor(r_hat.reshape(-1).astype(np.float32)),
-            self.estimator_epochs,
+            self.estimator_epochs * len(x),
             self.estimator_batch_size,
         )
         with th.no_grad():

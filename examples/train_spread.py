@@ -1,0 +1,232 @@
+"""Train a networked team on MPE Cooperative Spread with private rewards; save, reload, evaluate and plot it.
+
+This is the README's ``make demo``::
+
+    python examples/train_spread.py                  # Q-Deco with the tuned defaults
+    python examples/train_spread.py --algo vdeco     # V-Deco, same budget
+    python examples/train_spread.py --preset paper   # the paper's 2x64 ReLU, actor lr 1e-4, critic lr 2e-4
+    python examples/train_spread.py --no-consensus   # ablation: every estimator fits only its own reward
+
+Each agent sees only its own reward (``reward_mode="private"``) and talks only to its two neighbours on a ring.
+The script evaluates the reloaded team and the uniform random policy on the same 100 reset seeds (a paired
+comparison), reports how well every agent's reward estimator ``R(s, a; λ^i)`` predicts the team reward on
+fresh steps, and writes ``summary_<algo>.json`` and ``learning_curve_<algo>.png`` to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from dataclasses import dataclass, field
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import networkx as nx  # noqa: E402
+import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
+from torch import nn  # noqa: E402
+
+from envs import spread  # noqa: E402
+from sb3_deco import DecoTeam, QDeco, VDeco  # noqa: E402
+from sb3_deco.common.evaluation import evaluate_team, random_policy  # noqa: E402
+
+ALGOS = {"qdeco": QDeco, "vdeco": VDeco}
+
+#: Hyperparameters per preset. "tuned" was chosen by short runs on this 2-core machine (see the README).
+PRESETS: dict[str, dict] = {
+    "tuned": dict(
+        n_steps=128,
+        batch_size=256,
+        n_epochs=4,
+        learning_rate=1e-3,
+        critic_learning_rate=1e-3,
+        gamma=0.95,
+        gae_lambda=0.95,
+        ent_coef=0.01,
+        estimator_learning_rate=0.05,
+        estimator_epochs=8,
+        consensus_kwargs={"rounds": 4},
+    ),
+    "paper": dict(
+        n_steps=128,
+        batch_size=256,
+        n_epochs=4,
+        learning_rate=1e-4,
+        critic_learning_rate=2e-4,
+        gamma=0.95,
+        gae_lambda=0.95,
+        ent_coef=0.01,
+        estimator_learning_rate=0.05,
+        estimator_epochs=8,
+        policy_kwargs=dict(net_arch=[64, 64], activation_fn=nn.ReLU),
+        consensus_kwargs={"rounds": 4},
+    ),
+}
+
+
+@dataclass
+class Args:
+    algo: str = "qdeco"
+    """qdeco or vdeco"""
+    preset: str = "tuned"
+    """tuned or paper"""
+    timesteps: int = 400_000
+    """joint env steps (one step of one env copy, all agents acting)"""
+    n_envs: int = 8
+    seed: int = 0
+    n_agents: int = 4
+    max_cycles: int = 30
+    eval_episodes: int = 100
+    eval_seed: int = 10_000
+    """episode k of the evaluation is reset with eval_seed + k, for both policies"""
+    deterministic: bool = False
+    """evaluate the trained team with its policies' modes instead of sampling"""
+    no_consensus: bool = False
+    progress_bar: bool = False
+    tensorboard_log: str | None = None
+    threads: int = 1
+    """torch threads; one is fastest for these small networks"""
+    out: str = "results/spread"
+    extra: dict = field(default_factory=dict)
+
+
+def parse_args() -> Args:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in dataclasses.fields(Args):
+        if f.name == "extra":
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in ("bool", bool):
+            parser.add_argument(flag, action="store_true", default=f.default)
+        elif f.name in ("algo", "preset"):
+            choices = list(ALGOS) if f.name == "algo" else list(PRESETS)
+            parser.add_argument(flag, choices=choices, default=f.default)
+        else:
+            kind = int if f.type in ("int", int) else str
+            parser.add_argument(flag, type=kind, default=f.default)
+    return Args(**vars(parser.parse_args()))
+
+
+def paired(trained: np.ndarray, baseline: np.ndarray) -> dict[str, float]:
+    diff = trained - baseline
+    return {"mean_diff": float(diff.mean()), "se_diff": float(diff.std(ddof=1) / np.sqrt(len(diff)))}
+
+
+def learning_curve(monitor: str, random_mean: float, final: float, title: str, path: str) -> None:
+    rows = np.loadtxt(monitor, delimiter=",", skiprows=2, ndmin=2)
+    returns, lengths = rows[:, 0], rows[:, 1]
+    # Episodes of all env copies, in the order they ended; x is the joint env steps they account for.
+    steps = np.cumsum(lengths)
+    window = max(1, min(200, len(returns) // 10))
+    smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(steps, returns, color="tab:blue", alpha=0.15, lw=0.5, label="episode team return")
+    ax.plot(steps[window - 1 :], smooth, color="tab:blue", lw=2, label=f"running mean ({window} episodes)")
+    ax.axhline(random_mean, color="tab:red", ls="--", label=f"uniform random policy ({random_mean:.1f})")
+    ax.axhline(final, color="tab:green", ls=":", label=f"reloaded team, evaluation ({final:.1f})")
+    ax.set_xlabel("joint env steps")
+    ax.set_ylabel("team return (sum over steps of mean reward)")
+    ax.set_title(title)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(args: Args) -> dict:
+    th.set_num_threads(args.threads)
+    algo = ALGOS[args.algo]
+    os.makedirs(args.out, exist_ok=True)
+    tag = args.algo + ("_paper" if args.preset == "paper" else "") + ("_noconsensus" if args.no_consensus else "")
+    hyper = json.loads(json.dumps(PRESETS[args.preset]))  # a copy
+    hyper["policy_kwargs"] = PRESETS[args.preset].get("policy_kwargs")
+    if hyper["policy_kwargs"] is None:
+        del hyper["policy_kwargs"]
+    consensus_kwargs = hyper.pop("consensus_kwargs")
+    if args.no_consensus:
+        consensus_kwargs["rounds"] = 0
+
+    def make_env():
+        return spread.parallel_env(N=args.n_agents, max_cycles=args.max_cycles, reward_mode="private")
+
+    monitor_dir = os.path.join(args.out, f"monitor_{tag}")
+    team = DecoTeam(
+        algo,
+        make_env,
+        graph=nx.cycle_graph(args.n_agents),
+        n_envs=args.n_envs,
+        seed=args.seed,
+        consensus_kwargs=consensus_kwargs,
+        verbose=1,
+        tensorboard_log=args.tensorboard_log,
+        monitor_dir=monitor_dir,
+        **hyper,
+    )
+    print(
+        f"Training {algo.__name__} ({args.preset}) on Spread N={args.n_agents}, private rewards, ring graph, "
+        f"{args.timesteps} joint steps x {args.n_envs} envs"
+    )
+    start = time.time()
+    team.learn(total_timesteps=args.timesteps, log_interval=10, progress_bar=args.progress_bar)
+    train_time = time.time() - start
+
+    model_dir = os.path.join(args.out, "models", tag)
+    team.save(model_dir)
+    team = DecoTeam.load(model_dir, env=make_env)
+    print(f"Saved and reloaded {model_dir}")
+
+    env = make_env()
+    trained = team.evaluate(
+        args.eval_episodes, deterministic=args.deterministic, seed=args.eval_seed, return_episode_rewards=True
+    )
+    rand = evaluate_team(env, random_policy(env, seed=args.seed), args.eval_episodes, seed=args.eval_seed)
+    r2 = team.estimator_r2(n_steps=3000, seed=args.eval_seed)
+    cmp = paired(trained, rand)
+    summary = {
+        "algorithm": algo.__name__,
+        "preset": args.preset,
+        "consensus": not args.no_consensus,
+        "timesteps": args.timesteps,
+        "n_envs": args.n_envs,
+        "seed": args.seed,
+        "train_seconds": train_time,
+        "eval_episodes": args.eval_episodes,
+        "deterministic_eval": args.deterministic,
+        "trained_mean": float(trained.mean()),
+        "trained_std": float(trained.std()),
+        "random_mean": float(rand.mean()),
+        "random_std": float(rand.std()),
+        **cmp,
+        "margin_over_3se": bool(cmp["mean_diff"] >= 2.0 and cmp["mean_diff"] > 3 * cmp["se_diff"]),
+        "estimator_r2": r2,
+        "hyperparameters": {**PRESETS[args.preset], "policy_kwargs": str(PRESETS[args.preset].get("policy_kwargs"))},
+    }
+    with open(os.path.join(args.out, f"summary_{tag}.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    png = os.path.join(args.out, f"learning_curve_{tag}.png")
+    learning_curve(
+        os.path.join(monitor_dir, "team.monitor.csv"),
+        summary["random_mean"],
+        summary["trained_mean"],
+        f"{algo.__name__} on Spread (N={args.n_agents}, private rewards)",
+        png,
+    )
+
+    print()
+    print(f"{'policy':<28} {'team return':>18}   ({args.eval_episodes} episodes, paired reset seeds)")
+    print(f"{'uniform random':<28} {rand.mean():>9.2f} ± {rand.std():<6.2f}")
+    print(f"{algo.__name__ + ' (reloaded)':<28} {trained.mean():>9.2f} ± {trained.std():<6.2f}")
+    print(f"{'paired difference':<28} {cmp['mean_diff']:>+9.2f} ± {cmp['se_diff']:<6.2f} (standard error)")
+    print("estimator R² vs team reward: " + ", ".join(f"{a} {v:.3f}" for a, v in r2.items()))
+    print(f"training time {train_time:.0f} s; wrote {png} and summary_{tag}.json")
+    return summary
+
+
+if __name__ == "__main__":
+    main(parse_args())

@@ -1,0 +1,91 @@
+"""Small ParallelEnvs for fast tests of the team machinery."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+from gymnasium.utils import EzPickle
+from pettingzoo import ParallelEnv
+
+
+class TinyTeamEnv(ParallelEnv, EzPickle):
+    """
+    ``n_agents`` agents on a line, episodes of ``length`` steps that end by truncation or by termination.
+
+    Agent i's private reward is ``−|x_i − target_i|`` plus a penalty when it picks action 0, so the
+    rewards differ between agents; ``linear_reward`` makes it linear in the state and actions instead (a
+    linear estimator can then fit the team reward exactly); ``bad_reward`` injects NaN at step 2.
+    """
+
+    metadata = {"name": "tiny_team_v0", "render_modes": []}
+
+    def __init__(
+        self,
+        n_agents: int = 3,
+        length: int = 5,
+        terminate: bool = False,
+        continuous: bool = False,
+        bad_reward: bool = False,
+        linear_reward: bool = False,
+        render_mode: str | None = None,
+    ):
+        EzPickle.__init__(self, n_agents, length, terminate, continuous, bad_reward, linear_reward, render_mode)
+        self.linear_reward = linear_reward
+        self.n_agents, self.length, self.terminate = n_agents, length, terminate
+        self.continuous, self.bad_reward, self.render_mode = continuous, bad_reward, render_mode
+        self.possible_agents = [f"agent_{i}" for i in range(n_agents)]
+        self.agents: list[str] = []
+        self._rng = np.random.default_rng()
+
+    @functools.cache  # noqa: B019
+    def observation_space(self, agent: str) -> spaces.Space:
+        return spaces.Box(-10.0, 10.0, (2,), np.float32)
+
+    @functools.cache  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Space:
+        if self.continuous:
+            return spaces.Box(-1.0, 1.0, (1,), np.float32)
+        return spaces.Discrete(2)
+
+    def _obs(self) -> dict:
+        return {
+            a: np.array([self.x[i], self.t / self.length], dtype=np.float32) for i, a in enumerate(self.possible_agents)
+        }
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self.agents = list(self.possible_agents)
+        self.x = self._rng.uniform(-1, 1, self.n_agents)
+        self.t = 0
+        return self._obs(), {a: {} for a in self.agents}
+
+    def step(self, actions: dict):
+        moves = np.array([float(np.asarray(actions[a]).reshape(-1)[0]) for a in self.possible_agents])
+        if not self.continuous:
+            moves = 2 * moves - 1
+        self.x = np.clip(self.x + 0.1 * moves, -10, 10)
+        self.t += 1
+        targets = np.linspace(-0.5, 0.5, self.n_agents)
+        if self.linear_reward:
+            # Linear in the next position and the own action, with a different slope per agent.
+            rewards = {a: float((i - 1) * self.x[i] + 0.3 * i * moves[i]) for i, a in enumerate(self.agents)}
+        else:
+            rewards = {a: float(-abs(self.x[i] - targets[i]) - 0.1 * (moves[i] < 0)) for i, a in enumerate(self.agents)}
+        if self.bad_reward and self.t == 2:
+            rewards[self.agents[-1]] = float("nan")
+        done = self.t >= self.length
+        terms = {a: done and self.terminate for a in self.agents}
+        truncs = {a: done and not self.terminate for a in self.agents}
+        obs = self._obs()
+        if done:
+            self.agents = []
+        return obs, rewards, terms, truncs, {a: {} for a in self.possible_agents}
+
+
+@pytest.fixture
+def tiny_env():
+    return lambda **kw: lambda: TinyTeamEnv(**kw)

@@ -1,0 +1,264 @@
+"""DecoTeam and the Deco learners on a tiny env: the algorithm's maths, SB3 integration and bad input."""
+
+import json
+import os
+
+import networkx as nx
+import numpy as np
+import pytest
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+
+from sb3_deco import DecoTeam, QDeco, VDeco
+from sb3_deco.qdeco.qdeco import counterfactual_advantage
+from tests.conftest import TinyTeamEnv
+
+ALGOS = [QDeco, VDeco]
+SMALL = dict(n_steps=8, batch_size=16, n_epochs=2, estimator_batch_size=16, estimator_epochs=2)
+
+
+def make_team(algo, n_envs=2, seed=0, env_kwargs=None, **kwargs):
+    env_kwargs = env_kwargs or {}
+    params = {**SMALL, **kwargs}
+    return DecoTeam(algo, lambda: TinyTeamEnv(**env_kwargs), nx.path_graph(3), n_envs=n_envs, seed=seed, **params)
+
+
+def all_parameters(team) -> th.Tensor:
+    tensors = []
+    for model in team.models.values():
+        tensors += [p.detach().flatten() for p in model.policy.parameters()]
+        tensors += [p.detach().flatten() for p in model.reward_estimator.parameters()]
+    return th.cat(tensors)
+
+
+def test_counterfactual_advantage_has_zero_mean_under_policy():
+    gen = th.Generator().manual_seed(0)
+    q = th.randn(64, 5, generator=gen)
+    probs = th.softmax(th.randn(64, 5, generator=gen), dim=1)
+    per_action = th.stack([counterfactual_advantage(q, probs, th.full((64,), b)) for b in range(5)], dim=1)
+    np.testing.assert_allclose((probs * per_action).sum(1).numpy(), 0.0, atol=1e-6)
+    # and it is not trivially zero
+    assert per_action.abs().max() > 0.1
+
+
+def test_q_deco_rollout_advantages_match_critic_and_have_zero_policy_mean():
+    team = make_team(QDeco, n_epochs=0).learn(16)
+    model = team.models["agent_1"]
+    buf = model.rollout_buffer
+    obs = th.as_tensor(buf.flat("observations"))
+    q = model.policy.critic_values(th.as_tensor(buf.flat("states"))).detach()
+    probs = model.policy.action_probabilities(obs).detach()
+    actions = th.as_tensor(buf.flat("actions").reshape(-1))
+    np.testing.assert_allclose(
+        buf.advantages.reshape(-1), counterfactual_advantage(q, probs, actions).numpy(), rtol=1e-5, atol=1e-6
+    )
+    per_action = th.stack([counterfactual_advantage(q, probs, th.full_like(actions, b)) for b in range(2)], 1)
+    np.testing.assert_allclose((probs * per_action).sum(1).numpy(), 0.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+@pytest.mark.parametrize("terminate", [False, True])
+def test_bootstrap_at_truncation_not_termination(algo, terminate):
+    gamma = 0.9
+    # One episode of 4 steps fills one rollout exactly; TD(0) targets make the last step's target readable.
+    team = DecoTeam(
+        algo,
+        lambda: TinyTeamEnv(n_agents=2, length=4, terminate=terminate),
+        nx.complete_graph(2),
+        n_envs=1,
+        seed=3,
+        n_steps=4,
+        n_epochs=0,
+        gamma=gamma,
+        gae_lambda=0.0,
+        normalize_advantage=False,
+    ).learn(4)
+    model = team.models["agent_0"]
+    buf = model.rollout_buffer
+    assert buf.truncated[-1, 0] == (not terminate)
+    states, joint = buf.flat("states"), buf.flat("joint_actions")
+    r_hat = model.predict_team_reward(states, joint)
+    terminal_state = buf.terminal_states[-1]
+    terminal_obs = th.as_tensor(buf.terminal_obs[-1])
+    with th.no_grad():
+        critic = model.policy.critic_values(th.as_tensor(terminal_state))
+        if algo is QDeco:
+            terminal_value = float((model.policy.action_probabilities(terminal_obs) * critic).sum())
+        else:
+            terminal_value = float(critic)
+    expected = r_hat[-1] + (0.0 if terminate else gamma * terminal_value)
+    assert buf.returns[-1, 0] == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    # The terminal state is the final observation of the episode, not the reset one.
+    np.testing.assert_allclose(buf.last_states[0, 1::2], 0.0)  # a fresh episode starts at t = 0
+    np.testing.assert_allclose(terminal_state[1::2], 1.0)  # the final step has t / length = 1
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_save_load_round_trip_gives_identical_actions(algo, tmp_path):
+    team = make_team(algo).learn(32)
+    team.save(str(tmp_path / "team"))
+    meta = json.loads((tmp_path / "team" / "team.json").read_text())
+    assert meta["algorithm"] == algo.__name__ and meta["agents"] == team.agents
+    assert sorted(map(tuple, meta["graph_edges"])) == [("agent_0", "agent_1"), ("agent_1", "agent_2")]
+    loaded = DecoTeam.load(str(tmp_path / "team"), env=lambda: TinyTeamEnv())
+    rng = np.random.default_rng(0)
+    batch = {a: rng.uniform(-1, 1, (50, 2)).astype(np.float32) for a in team.agents}
+    a1, _ = team.predict(batch, deterministic=True)
+    a2, _ = loaded.predict(batch, deterministic=True)
+    for agent in team.agents:
+        np.testing.assert_array_equal(a1[agent], a2[agent])
+        saved = team.models[agent].reward_estimator.parameters_vector()
+        assert th.equal(saved, loaded.models[agent].reward_estimator.parameters_vector())
+    # A single agent's file is a plain SB3-style model.
+    alone = algo.load(str(tmp_path / "team" / "agent_2.zip"))
+    action, _ = alone.predict(batch["agent_2"], deterministic=True)
+    np.testing.assert_array_equal(action, a1["agent_2"])
+    # The loaded team keeps training.
+    loaded.learn(16)
+    assert loaded.num_timesteps == 16
+
+
+def test_load_rejects_mismatch_and_corruption(tmp_path):
+    path = tmp_path / "team"
+    make_team(QDeco).learn(16).save(str(path))
+    with pytest.raises(ValueError, match="agents"):
+        DecoTeam.load(str(path), env=lambda: TinyTeamEnv(n_agents=4))
+    with pytest.raises(ValueError, match="does not match"):
+        DecoTeam.load(str(path), env=lambda: TinyTeamEnv(continuous=True))
+    (path / "agent_1.zip").write_bytes(b"not a zip file")
+    with pytest.raises(ValueError, match="corrupted model file"):
+        DecoTeam.load(str(path), env=lambda: TinyTeamEnv())
+    (path / "team.json").write_text("{ broken")
+    with pytest.raises(ValueError, match="corrupted"):
+        DecoTeam.load(str(path), env=lambda: TinyTeamEnv())
+
+
+def test_callback_false_stops_every_agent_at_the_same_step():
+    class StopAt(BaseCallback):
+        def _on_step(self) -> bool:
+            return self.num_timesteps < 20
+
+    team = make_team(QDeco)
+    team.learn(200, callback=StopAt())
+    counts = {m.num_timesteps for m in team.models.values()}
+    assert counts == {20}
+
+
+def test_function_callbacks_and_checkpoints_per_agent(tmp_path):
+    calls = []
+
+    def fn(locals_, globals_):
+        calls.append(locals_["self"].agent_index)
+        return True
+
+    team = make_team(QDeco)
+    team.learn(32, callback=[fn, CheckpointCallback(save_freq=8, save_path=str(tmp_path), name_prefix="ck")])
+    assert set(calls) == {0, 1, 2} and len(calls) == 3 * 16
+    files = sorted(os.listdir(tmp_path))
+    for agent in team.agents:
+        assert f"ck_{agent}_16_steps.zip" in files
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_same_seed_same_run(algo):
+    a = make_team(algo, seed=7).learn(48)
+    b = make_team(algo, seed=7).learn(48)
+    c = make_team(algo, seed=8).learn(48)
+    assert th.equal(all_parameters(a), all_parameters(b))
+    assert not th.equal(all_parameters(a), all_parameters(c))
+
+
+def test_agents_start_different_but_estimators_start_identical():
+    team = make_team(QDeco)
+    models = list(team.models.values())
+    p0 = th.nn.utils.parameters_to_vector(models[0].policy.parameters())
+    p1 = th.nn.utils.parameters_to_vector(models[1].policy.parameters())
+    assert not th.equal(p0, p1)
+    l0, l1 = (m.reward_estimator.parameters_vector() for m in models[:2])
+    assert th.equal(l0, l1)
+
+
+def test_consensus_runs_after_local_fits_and_logs(tmp_path):
+    team = make_team(VDeco, tensorboard_log=str(tmp_path), consensus_kwargs={"rounds": 50}, monitor_dir=None)
+    team.learn(64, progress_bar=True)
+    # Mixing shrinks the disagreement that the local fits (on different private rewards) create.
+    before, after = (
+        team.last_metrics["team/disagreement_before_mixing"],
+        team.last_metrics["team/consensus_disagreement"],
+    )
+    assert 0 < after < 0.7 * before
+    assert "team/estimator_r2" in team.last_metrics
+    run = tmp_path / "VDeco_1"
+    assert sorted(os.listdir(run)) == ["agent_0", "agent_1", "agent_2", "team", "team.monitor.csv"]
+    for sub in ["agent_0", "team"]:
+        assert any(f.startswith("events.out.tfevents") for f in os.listdir(run / sub))
+    rows = (run / "team.monitor.csv").read_text().splitlines()
+    assert rows[0].startswith("#") and rows[1] == "r,l,t"
+    assert len(rows) - 2 == 2 * (32 // 5)  # 2 env copies, 32 steps each, episodes of 5
+    returns = [float(r.split(",")[0]) for r in rows[2:]]
+    assert all(np.isfinite(returns)) and all(int(r.split(",")[1]) == 5 for r in rows[2:])
+
+
+def test_verbose_prints_one_team_line_per_log_interval(capsys):
+    make_team(QDeco, verbose=1).learn(48, log_interval=1)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("iter")]
+    assert len(lines) == 3 and "team return" in lines[-1]
+
+
+def test_predict_single_and_batched_and_evaluate_paired():
+    team = make_team(QDeco).learn(16)
+    env = TinyTeamEnv()
+    obs, _ = env.reset(seed=0)
+    actions, state = team.predict(obs, deterministic=True)
+    assert state is None and set(actions) == set(team.agents)
+    assert all(np.asarray(a).shape == () for a in actions.values())
+    env.step(actions)
+    r1 = team.evaluate(5, seed=11, return_episode_rewards=True)
+    r2 = team.evaluate(5, seed=11, return_episode_rewards=True)
+    np.testing.assert_array_equal(r1, r2)
+    mean, std = team.evaluate(5, seed=11)
+    assert mean == pytest.approx(float(np.mean(r1))) and std >= 0
+
+
+def test_env_instance_with_ezpickle_gives_copies():
+    team = DecoTeam(QDeco, TinyTeamEnv(n_agents=2), nx.complete_graph(2), n_envs=3, **SMALL)
+    assert len(team.joint_env.envs) == 3 and len({id(e) for e in team.joint_env.envs}) == 3
+
+
+def test_bad_input_raises_value_errors():
+    team = make_team(QDeco)
+    with pytest.raises(ValueError, match="DecoTeam"):
+        team.models["agent_0"].learn(10)
+    with pytest.raises(ValueError, match="do not match the agents"):
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(4), **SMALL)
+    with pytest.raises(ValueError, match="disconnected"):
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.empty_graph(3), **SMALL)
+    with pytest.raises(ValueError, match="doubly stochastic"):
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), consensus_kwargs={"weights": np.ones((3, 3))}, **SMALL)
+    with pytest.raises(ValueError, match="does not support"):
+        DecoTeam(QDeco, lambda: TinyTeamEnv(continuous=True), nx.path_graph(3), **SMALL)
+    with pytest.raises(ValueError, match="objective"):
+        make_team(QDeco, objective="episodic")
+    with pytest.raises(ValueError, match="critic_input"):
+        make_team(QDeco, critic_input="joint")
+    with pytest.raises(ValueError, match="normalize_advantage"):
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), n_steps=1, n_envs=1)
+
+    class NoPickle(TinyTeamEnv):
+        def __init__(self):
+            super().__init__()
+            del self._ezpickle_args, self._ezpickle_kwargs
+
+    with pytest.raises(ValueError, match="factory"):
+        DecoTeam(QDeco, NoPickle(), nx.path_graph(3), n_envs=2, **SMALL)
+    bad = make_team(QDeco, env_kwargs={"bad_reward": True})
+    with pytest.raises(ValueError, match="non-finite reward from agent"):
+        bad.learn(16)
+
+
+def test_v_deco_supports_box_actions():
+    team = make_team(VDeco, env_kwargs={"continuous": True}).learn(32)
+    assert isinstance(team.models["agent_0"].action_space, spaces.Box)
+    assert team.models["agent_0"].rollout_buffer.joint_actions.shape[-1] == 3
+    assert np.abs(team.models["agent_0"].rollout_buffer.joint_actions).max() <= 1.0
