@@ -188,28 +188,36 @@ class PrivateSpread(ParallelEnv, EzPickle):
         dist = np.sqrt(np.sum(np.square(landmark_pos[:, None, :] - agent_pos[None, :, :]), axis=-1))
         index = self._raw._index_map
 
+        # Agent pairs in contact, as mpe2's is_collision decides (sum of sizes), computed once for all agents.
+        sizes = np.array([a.size for a in world.agents], dtype=np.float64)
+        gaps = np.sqrt(np.sum(np.square(agent_pos[:, None, :] - agent_pos[None, :, :]), axis=-1))
+        touching = gaps < sizes[:, None] + sizes[None, :]
+        np.fill_diagonal(touching, False)
+
         if self.reward_mode == "shared":
             rewards = shared
         else:
             scenario = self._raw.scenario
+            # mpe2's local term: -1 per other agent in collision (0 under a muting curriculum stage).
+            penalty_on = (not scenario.curriculum) or scenario.CURRICULUM_STAGES[scenario.curriculum_stage][
+                "collision_penalty"
+            ]
+            collide = np.array([a.collide for a in world.agents], dtype=bool)
+            local = -touching.sum(axis=1).astype(np.float64) * (collide & penalty_on)
+            n = len(world.agents)
             rewards = {}
             for agent in shared:
                 i = index[agent]
-                # mpe2's local term: -1 per other agent in collision (0 under a muting curriculum).
-                local = float(scenario.reward(world.agents[i], world))
                 if self.reward_mode == "private":
-                    n = len(world.agents)
                     coverage = -n * (1.0 - self.local_ratio) * float(dist[i].min())
-                    rewards[agent] = coverage + self.local_ratio * local
+                    rewards[agent] = coverage + self.local_ratio * float(local[i])
                 else:  # "nearest"
-                    rewards[agent] = -float(dist[:, i].min()) + local
+                    rewards[agent] = -float(dist[:, i].min()) + float(local[i])
 
         team_reward = float(np.mean(list(shared.values()))) if shared else 0.0
         occupied = int(np.sum(dist.min(axis=1) < self._raw.scenario.CAPTURE_RADIUS))
-        collisions = sum(
-            self._raw.scenario.is_collision(a, b) for j, a in enumerate(world.agents) for b in world.agents[j + 1 :]
-        )
-        extra = {"team_reward": team_reward, "occupied_landmarks": occupied, "collisions": int(collisions)}
+        collisions = int(np.triu(touching).sum())
+        extra = {"team_reward": team_reward, "occupied_landmarks": occupied, "collisions": collisions}
         infos = {agent: {**infos.get(agent, {}), **extra} for agent in shared}
         return obs, rewards, terminations, truncations, infos
 

@@ -16,6 +16,7 @@ fresh steps, and writes ``summary_<algo>.json`` and ``learning_curve_<algo>.png`
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
@@ -43,14 +44,16 @@ PRESETS: dict[str, dict] = {
         n_steps=128,
         batch_size=256,
         n_epochs=4,
-        learning_rate=1e-3,
+        learning_rate=3e-4,
         critic_learning_rate=1e-3,
-        gamma=0.95,
+        gamma=0.99,
         gae_lambda=0.95,
         ent_coef=0.01,
-        estimator_learning_rate=0.05,
+        estimator_learning_rate=0.1,
         estimator_epochs=8,
-        consensus_kwargs={"rounds": 4},
+        estimator_kwargs={"architecture": "pooled"},
+        # One SGD step of the estimator per round for 32 rounds, then 8 rounds that only mix.
+        consensus_kwargs={"rounds": 40, "fit_blocks": 32},
     ),
     "paper": dict(
         n_steps=128,
@@ -58,13 +61,14 @@ PRESETS: dict[str, dict] = {
         n_epochs=4,
         learning_rate=1e-4,
         critic_learning_rate=2e-4,
-        gamma=0.95,
+        gamma=0.99,
         gae_lambda=0.95,
         ent_coef=0.01,
-        estimator_learning_rate=0.05,
+        estimator_learning_rate=0.1,
         estimator_epochs=8,
+        estimator_kwargs={"architecture": "pooled"},
         policy_kwargs=dict(net_arch=[64, 64], activation_fn=nn.ReLU),
-        consensus_kwargs={"rounds": 4},
+        consensus_kwargs={"rounds": 40, "fit_blocks": 32},
     ),
 }
 
@@ -144,10 +148,7 @@ def main(args: Args) -> dict:
     algo = ALGOS[args.algo]
     os.makedirs(args.out, exist_ok=True)
     tag = args.algo + ("_paper" if args.preset == "paper" else "") + ("_noconsensus" if args.no_consensus else "")
-    hyper = json.loads(json.dumps(PRESETS[args.preset]))  # a copy
-    hyper["policy_kwargs"] = PRESETS[args.preset].get("policy_kwargs")
-    if hyper["policy_kwargs"] is None:
-        del hyper["policy_kwargs"]
+    hyper = copy.deepcopy(PRESETS[args.preset])
     consensus_kwargs = hyper.pop("consensus_kwargs")
     if args.no_consensus:
         consensus_kwargs["rounds"] = 0
@@ -205,7 +206,7 @@ def main(args: Args) -> dict:
         **cmp,
         "margin_over_3se": bool(cmp["mean_diff"] >= 2.0 and cmp["mean_diff"] > 3 * cmp["se_diff"]),
         "estimator_r2": r2,
-        "hyperparameters": {**PRESETS[args.preset], "policy_kwargs": str(PRESETS[args.preset].get("policy_kwargs"))},
+        "hyperparameters": json.loads(json.dumps(PRESETS[args.preset], default=str)),
     }
     with open(os.path.join(args.out, f"summary_{tag}.json"), "w") as f:
         json.dump(summary, f, indent=2)

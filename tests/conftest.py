@@ -17,7 +17,8 @@ class TinyTeamEnv(ParallelEnv, EzPickle):
 
     Agent i's private reward is ``−|x_i − target_i|`` plus a penalty when it picks action 0, so the
     rewards differ between agents; ``linear_reward`` makes it linear in the state and actions instead (a
-    linear estimator can then fit the team reward exactly); ``bad_reward`` injects NaN at step 2.
+    linear estimator can then fit the team reward exactly); ``heterogeneous`` gives agent_0 a third action;
+    ``bad_reward`` injects NaN at step 2.
     """
 
     metadata = {"name": "tiny_team_v0", "render_modes": []}
@@ -30,10 +31,13 @@ class TinyTeamEnv(ParallelEnv, EzPickle):
         continuous: bool = False,
         bad_reward: bool = False,
         linear_reward: bool = False,
+        heterogeneous: bool = False,
         render_mode: str | None = None,
     ):
-        EzPickle.__init__(self, n_agents, length, terminate, continuous, bad_reward, linear_reward, render_mode)
-        self.linear_reward = linear_reward
+        EzPickle.__init__(
+            self, n_agents, length, terminate, continuous, bad_reward, linear_reward, heterogeneous, render_mode
+        )
+        self.linear_reward, self.heterogeneous = linear_reward, heterogeneous
         self.n_agents, self.length, self.terminate = n_agents, length, terminate
         self.continuous, self.bad_reward, self.render_mode = continuous, bad_reward, render_mode
         self.possible_agents = [f"agent_{i}" for i in range(n_agents)]
@@ -48,7 +52,8 @@ class TinyTeamEnv(ParallelEnv, EzPickle):
     def action_space(self, agent: str) -> spaces.Space:
         if self.continuous:
             return spaces.Box(-1.0, 1.0, (1,), np.float32)
-        return spaces.Discrete(2)
+        # heterogeneous: agent_0 has a third action (a faster move)
+        return spaces.Discrete(3 if self.heterogeneous and agent == "agent_0" else 2)
 
     def _obs(self) -> dict:
         return {

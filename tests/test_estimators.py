@@ -69,3 +69,16 @@ def test_consensus_makes_every_estimator_predict_the_team_reward(rounds, fit_blo
     assert min(r2_with.values()) > 0.95, r2_with
     # Alone, each estimator only learns its own reward, a poor predictor of the team's.
     assert max(r2_without.values()) < 0.5, r2_without
+
+
+def test_pooled_estimator_needs_interchangeable_agents():
+    with pytest.raises(ValueError, match="interchangeable agents"):
+        DecoTeam(
+            QDeco,
+            lambda: TinyTeamEnv(n_agents=3, heterogeneous=True),
+            nx.path_graph(3),
+            n_steps=8,
+            estimator_kwargs={"architecture": "pooled"},
+        )
+    with pytest.raises(ValueError, match="estimator architecture"):
+        _estimator_team(1, architecture="transformer")
