@@ -171,7 +171,7 @@ def main(args: Args) -> dict:
     )
     print(
         f"Training {algo.__name__} ({args.preset}) on Spread N={args.n_agents}, private rewards, ring graph, "
-        f"{args.timesteps} joint steps x {args.n_envs} envs"
+        f"{args.timesteps} joint steps over {args.n_envs} env copies"
     )
     start = time.time()
     team.learn(total_timesteps=args.timesteps, log_interval=10, progress_bar=args.progress_bar)

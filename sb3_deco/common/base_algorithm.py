@@ -35,7 +35,7 @@ from torch.nn import functional as F
 from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.policies import DecoPolicy
 from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
-from sb3_deco.common.utils import flat_dim
+from sb3_deco.common.utils import flat_dim, flatten_batch
 
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
 
@@ -412,8 +412,6 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     def _critic_x(self, states: np.ndarray, obs: np.ndarray) -> th.Tensor:
         if self.critic_input == "obs":
-            from sb3_deco.common.utils import flatten_batch
-
             return self._tensor(flatten_batch(self.observation_space, obs))
         return self._tensor(states)
 
@@ -453,8 +451,6 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     def _critic_batch_input(self, batch: Any) -> th.Tensor:
         if self.critic_input == "obs":
-            from sb3_deco.common.utils import flatten_batch
-
             return self._tensor(flatten_batch(self.observation_space, batch.observations.cpu().numpy()))
         return batch.states
 

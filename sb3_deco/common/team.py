@@ -532,6 +532,9 @@ class DecoTeam:
         """
         env = self._eval_env()
         returns = evaluate_team(env, lambda obs: self.predict(obs, deterministic=deterministic)[0], n_episodes, seed)
+        if self._factory is None:
+            # The training env itself was used: the next learn() must start a fresh episode.
+            self._obs = None
         if return_episode_rewards:
             return returns
         return float(np.mean(returns)), float(np.std(returns))

@@ -64,7 +64,11 @@ class VDeco(DecoOnPolicyAlgorithm):
         _, returns = self._gae(self._shift_reward(r_hat) + boot, values, last_values)
 
         # Line 8 of Alg. 2: regress the truncated reward R(s, a^i; ζ) on r̂, then Eq. 8 for the actor.
-        own = flatten_batch(self.action_space, buf.flat("actions").reshape(-1, *self.action_space.shape))
+        own_actions = buf.flat("actions").reshape(-1, *self.action_space.shape)
+        if isinstance(self.action_space, spaces.Box):
+            # As executed, like the joint action that R(s, a; λ) reads.
+            own_actions = np.clip(own_actions, self.action_space.low, self.action_space.high)
+        own = flatten_batch(self.action_space, own_actions)
         x = self._tensor(np.concatenate([states, own], axis=1))
         loss = fit_regression(
             self.truncated_estimator,

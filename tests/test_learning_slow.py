@@ -1,0 +1,37 @@
+"""Long learning checks (``pytest -m slow``): a trained team beats the uniform random policy on Spread."""
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from envs import spread
+from sb3_deco import DecoTeam, QDeco, VDeco
+from sb3_deco.common.evaluation import evaluate_team, random_policy
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", [QDeco, VDeco])
+def test_team_beats_random_on_private_spread(algo):
+    def make_env():
+        return spread.parallel_env(N=4, max_cycles=30, reward_mode="private")
+
+    team = DecoTeam(
+        algo,
+        make_env,
+        nx.cycle_graph(4),
+        n_envs=8,
+        seed=0,
+        n_steps=128,
+        learning_rate=3e-4,
+        estimator_learning_rate=0.1,
+        estimator_epochs=8,
+        estimator_kwargs={"architecture": "pooled"},
+        consensus_kwargs={"rounds": 40, "fit_blocks": 32},
+    )
+    team.learn(250_000)
+    trained = team.evaluate(100, seed=10_000, return_episode_rewards=True, deterministic=False)
+    env = make_env()
+    rand = evaluate_team(env, random_policy(env, seed=0), 100, seed=10_000)
+    diff = trained - rand
+    se = diff.std(ddof=1) / np.sqrt(len(diff))
+    assert diff.mean() >= 2.0 and diff.mean() > 3 * se, (diff.mean(), se)
