@@ -126,13 +126,16 @@ def learning_curve(monitor: str, random_mean: float, final: float, title: str, p
     returns, lengths = rows[:, 0], rows[:, 1]
     # Episodes of all env copies, in the order they ended; x is the joint env steps they account for.
     steps = np.cumsum(lengths)
-    window = max(1, min(200, len(returns) // 10))
-    smooth = np.convolve(returns, np.ones(window) / window, mode="valid")
+    window = max(1, min(400, len(returns) // 10))
+    kernel = np.ones(window) / window
+    mean = np.convolve(returns, kernel, mode="valid")
+    std = np.sqrt(np.maximum(np.convolve(returns**2, kernel, mode="valid") - mean**2, 0.0))
+    x = steps[window - 1 :]
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(steps, returns, color="tab:blue", alpha=0.15, lw=0.5, label="episode team return")
-    ax.plot(steps[window - 1 :], smooth, color="tab:blue", lw=2, label=f"running mean ({window} episodes)")
+    ax.plot(x, mean, color="tab:blue", lw=2, label=f"training episodes, running mean ({window})")
+    ax.fill_between(x, mean - std, mean + std, color="tab:blue", alpha=0.15, label="± 1 std of episodes")
     ax.axhline(random_mean, color="tab:red", ls="--", label=f"uniform random policy ({random_mean:.1f})")
-    ax.axhline(final, color="tab:green", ls=":", label=f"reloaded team, evaluation ({final:.1f})")
+    ax.axhline(final, color="tab:green", ls=":", lw=2, label=f"reloaded team, evaluation ({final:.1f})")
     ax.set_xlabel("joint env steps")
     ax.set_ylabel("team return (sum over steps of mean reward)")
     ax.set_title(title)

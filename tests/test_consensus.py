@@ -98,5 +98,8 @@ def test_bad_graphs_and_matrices_raise():
         ConsensusManager(
             ring, AGENTS[:4], weights=np.array([[2.0, -1, 0, 0], [-1, 2, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
         )
+    with pytest.raises(ValueError, match="fit_blocks"):
+        ConsensusManager(ring, AGENTS[:4], rounds=2, fit_blocks=3)
+    assert ConsensusManager(ring, AGENTS[:4], rounds=0, fit_blocks=8).fit_blocks == 1
     with pytest.raises(ValueError, match="unknown consensus weights"):
         ConsensusManager(ring, AGENTS[:4], weights="uniform")

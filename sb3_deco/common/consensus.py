@@ -125,10 +125,11 @@ class ConsensusManager:
             raise ValueError(f"rounds must be >= 0, got {rounds}")
         if not 0.0 <= edge_drop_prob < 1.0:
             raise ValueError(f"edge_drop_prob must be in [0, 1), got {edge_drop_prob}")
-        if not 1 <= int(fit_blocks) <= max(int(rounds), 1):
+        if int(rounds) > 0 and not 1 <= int(fit_blocks) <= int(rounds):
             raise ValueError(f"fit_blocks must be between 1 and rounds ({rounds}), got {fit_blocks}")
         self.rounds = int(rounds)
-        self.fit_blocks = int(fit_blocks)
+        # Without mixing there is nothing to interleave the local fit with.
+        self.fit_blocks = int(fit_blocks) if self.rounds > 0 else 1
         self.edge_drop_prob = float(edge_drop_prob)
         self.seed = seed
         self.allow_disconnected = allow_disconnected

@@ -288,13 +288,12 @@ class DecoTeam:
             self._episode_starts = np.ones(self.n_envs, dtype=bool)
             self._reset_episode_stats()
         callbacks = self._agent_callbacks(callback, progress_bar)
-        totals = []
+        total = total_timesteps
         for i, model in enumerate(self.models.values()):
+            # Every agent has the same step count, so each returns the same total.
             total, callbacks[i] = model._setup_learn(
                 total_timesteps, callbacks[i], reset_num_timesteps, tb_log_name, False
             )
-            totals.append(total)
-        total = totals[0]
         self._start_time = time.time()
         self._steps_at_start = self.num_timesteps
         for model, cb in zip(self.models.values(), callbacks, strict=True):

@@ -52,7 +52,7 @@ class QDeco(DecoOnPolicyAlgorithm):
     def _expected_q(self, states: np.ndarray, obs: np.ndarray) -> np.ndarray:
         """``Σ_b π(b | o) Q̃(s, b)``: the bootstrap where the next action was not sampled."""
         with th.no_grad():
-            probs = self.policy.action_probabilities(self.policy.obs_to_tensor(obs)[0])
+            probs = self.policy.action_probabilities(self._tensor(obs))
             return (probs * self._q_all(states, obs)).sum(dim=1).cpu().numpy()
 
     def finish_rollout(self) -> None:
@@ -63,7 +63,7 @@ class QDeco(DecoOnPolicyAlgorithm):
         actions = th.as_tensor(buf.flat("actions").reshape(-1), device=self.device)
         with th.no_grad():
             q_all = self._q_all(states, obs)
-            probs = self.policy.action_probabilities(self.policy.obs_to_tensor(obs)[0])
+            probs = self.policy.action_probabilities(self._tensor(obs))
             advantages = counterfactual_advantage(q_all, probs, actions).cpu().numpy().reshape(shape)
             q_taken = q_all.gather(1, actions.long().view(-1, 1)).squeeze(1).cpu().numpy().reshape(shape)
         rewards = self._shift_reward(self._training_rewards())
