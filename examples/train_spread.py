@@ -38,7 +38,7 @@ from sb3_deco.common.evaluation import evaluate_team, random_policy  # noqa: E40
 
 ALGOS = {"qdeco": QDeco, "vdeco": VDeco}
 
-#: Hyperparameters per preset. "tuned" was chosen by short runs on this 2-core machine (see the README).
+#: Hyperparameters per preset. "tuned" was chosen by short runs on a 2-core machine (see NOTES.md).
 PRESETS: dict[str, dict] = {
     "tuned": dict(
         n_steps=128,
@@ -55,21 +55,13 @@ PRESETS: dict[str, dict] = {
         # One SGD step of the estimator per round for 32 rounds, then 8 rounds that only mix.
         consensus_kwargs={"rounds": 40, "fit_blocks": 32},
     ),
-    "paper": dict(
-        n_steps=128,
-        batch_size=256,
-        n_epochs=4,
-        learning_rate=1e-4,
-        critic_learning_rate=2e-4,
-        gamma=0.99,
-        gae_lambda=0.95,
-        ent_coef=0.01,
-        estimator_learning_rate=0.1,
-        estimator_epochs=8,
-        estimator_kwargs={"architecture": "pooled"},
-        policy_kwargs=dict(net_arch=[64, 64], activation_fn=nn.ReLU),
-        consensus_kwargs={"rounds": 40, "fit_blocks": 32},
-    ),
+}
+# The paper's Sec. 5.2 networks and learning rates, everything else as tuned.
+PRESETS["paper"] = {
+    **PRESETS["tuned"],
+    "learning_rate": 1e-4,
+    "critic_learning_rate": 2e-4,
+    "policy_kwargs": dict(net_arch=[64, 64], activation_fn=nn.ReLU),
 }
 
 

@@ -90,9 +90,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param _init_setup_model: build the networks at construction
     """
 
-    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}
+    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}  # type: ignore[assignment]
     rollout_buffer: DecoRolloutBuffer
-    policy: DecoPolicy
+    policy: DecoPolicy  # type: ignore[assignment]
 
     #: ``"q"``: a critic with one output per own action; ``"v"``: a state-value critic.
     critic_kind: ClassVar[str] = "q"
@@ -140,7 +140,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         _init_setup_model: bool = True,
     ):
         super().__init__(
-            policy,
+            policy,  # type: ignore[arg-type]
             env,  # type: ignore[arg-type]
             learning_rate=learning_rate,
             n_steps=n_steps,

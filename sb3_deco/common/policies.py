@@ -93,7 +93,7 @@ class DecoPolicy(BasePolicy):
         latent_pi = pi_arch[-1] if len(pi_arch) > 0 else self.features_dim
         self.action_dist: Distribution = make_proba_distribution(action_space)
         if isinstance(action_space, spaces.Box):
-            self.action_net, self.log_std = self.action_dist.proba_distribution_net(  # type: ignore[call-arg]
+            self.action_net, self.log_std = self.action_dist.proba_distribution_net(  # type: ignore[call-arg, misc]
                 latent_dim=latent_pi, log_std_init=log_std_init
             )
         else:

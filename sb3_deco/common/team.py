@@ -18,7 +18,7 @@ import time
 import zipfile
 from collections import deque
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, TypeAlias, TypeVar
 
 import networkx as nx
 import numpy as np
@@ -42,7 +42,7 @@ from sb3_deco.common.vec_env import AgentVecEnv, JointVecEnv
 from sb3_deco.version import __version__
 
 SelfDecoTeam = TypeVar("SelfDecoTeam", bound="DecoTeam")
-EnvSpec = Callable[[], ParallelEnv] | ParallelEnv
+EnvSpec: TypeAlias = Callable[[], ParallelEnv] | ParallelEnv
 
 TEAM_FILE = "team.json"
 TEAM_FORMAT = "sb3_deco.team/1"
@@ -66,7 +66,7 @@ def env_factory(env: EnvSpec, n_envs: int) -> tuple[Callable[[], ParallelEnv] | 
         args = getattr(env, "_ezpickle_args", None)
         if kwargs is not None or args is not None:
             cls = type(env)
-            return (lambda: cls(*(args or ()), **(kwargs or {}))), env  # type: ignore[return-value]
+            return (lambda: cls(*(args or ()), **(kwargs or {}))), env  # type: ignore[return-value, misc]
         if n_envs > 1:
             raise ValueError(
                 f"n_envs={n_envs} needs copies of the env, but this {type(env).__name__} instance has no EzPickle "
@@ -287,7 +287,7 @@ class DecoTeam:
             self._obs, self._states = self.joint_env.reset()
             self._episode_starts = np.ones(self.n_envs, dtype=bool)
             self._reset_episode_stats()
-        callbacks = self._agent_callbacks(callback, progress_bar)
+        callbacks: list[BaseCallback] = list(self._agent_callbacks(callback, progress_bar))
         total = total_timesteps
         for i, model in enumerate(self.models.values()):
             # Every agent has the same step count, so each returns the same total.

@@ -64,7 +64,7 @@ class VDeco(DecoOnPolicyAlgorithm):
         _, returns = self._gae(self._shift_reward(r_hat) + boot, values, last_values)
 
         # Line 8 of Alg. 2: regress the truncated reward R(s, a^i; ζ) on r̂, then Eq. 8 for the actor.
-        own_actions = buf.flat("actions").reshape(-1, *self.action_space.shape)
+        own_actions = buf.flat("actions").reshape(-1, *(self.action_space.shape or ()))
         if isinstance(self.action_space, spaces.Box):
             # As executed, like the joint action that R(s, a; λ) reads.
             own_actions = np.clip(own_actions, self.action_space.low, self.action_space.high)
