@@ -4,10 +4,23 @@ Implements Q-Deco and V-Deco of "Decentralized Counterfactual Multi-Agent Actor-
 (Alg. 1 and 2) as per-agent Stable-Baselines3 learners, trained together by :class:`DecoTeam`.
 """
 
+from sb3_deco.baselines import QCentral, QDecentral, QIndependent, VCentral, VDecentral, VIndependent
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.team import DecoTeam
 from sb3_deco.qdeco import QDeco
 from sb3_deco.vdeco import VDeco
 from sb3_deco.version import __version__
 
-__all__ = ["ConsensusManager", "DecoTeam", "QDeco", "VDeco", "__version__"]
+__all__ = [
+    "ConsensusManager",
+    "DecoTeam",
+    "QCentral",
+    "QDeco",
+    "QDecentral",
+    "QIndependent",
+    "VCentral",
+    "VDeco",
+    "VDecentral",
+    "VIndependent",
+    "__version__",
+]

@@ -10,11 +10,21 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 
-from sb3_deco import DecoTeam, QDeco, VDeco
+from sb3_deco import (
+    DecoTeam,
+    QCentral,
+    QDecentral,
+    QDeco,
+    QIndependent,
+    VCentral,
+    VDecentral,
+    VDeco,
+    VIndependent,
+)
 from sb3_deco.qdeco.qdeco import counterfactual_advantage
 from tests.conftest import TinyTeamEnv
 
-ALGOS = [QDeco, VDeco]
+ALGOS = [QDeco, VDeco, QCentral, VCentral, QDecentral, VDecentral, QIndependent, VIndependent]
 SMALL = dict(n_steps=8, batch_size=16, n_epochs=2, estimator_batch_size=16, estimator_epochs=2)
 
 
@@ -28,7 +38,8 @@ def all_parameters(team) -> th.Tensor:
     tensors = []
     for model in team.models.values():
         tensors += [p.detach().flatten() for p in model.policy.parameters()]
-        tensors += [p.detach().flatten() for p in model.reward_estimator.parameters()]
+        if model.uses_reward_estimator:
+            tensors += [p.detach().flatten() for p in model.reward_estimator.parameters()]
     return th.cat(tensors)
 
 
@@ -77,17 +88,20 @@ def test_bootstrap_at_truncation_not_termination(algo, terminate):
     model = team.models["agent_0"]
     buf = model.rollout_buffer
     assert buf.truncated[-1, 0] == (not terminate)
-    states, joint = buf.flat("states"), buf.flat("joint_actions")
-    r_hat = model.predict_team_reward(states, joint)
+    # The critic's reward: r̂ = R(s, a; λ) for Deco, r̄ for Central, r^i for Decentral and Independent.
+    reward = model._training_rewards()[-1, 0]
+    if model.reward_source == "private":
+        assert reward == buf.private_rewards[-1, 0]
     terminal_state = buf.terminal_states[-1]
     terminal_obs = th.as_tensor(buf.terminal_obs[-1])
     with th.no_grad():
-        critic = model.policy.critic_values(th.as_tensor(terminal_state))
-        if algo is QDeco:
+        x = model._critic_x(terminal_state, buf.terminal_obs[-1], buf.terminal_joint_actions[-1])
+        critic = model.policy.critic_values(x)
+        if model.critic_kind == "q":
             terminal_value = float((model.policy.action_probabilities(terminal_obs) * critic).sum())
         else:
             terminal_value = float(critic)
-    expected = r_hat[-1] + (0.0 if terminate else gamma * terminal_value)
+    expected = reward + (0.0 if terminate else gamma * terminal_value)
     assert buf.returns[-1, 0] == pytest.approx(expected, rel=1e-5, abs=1e-6)
     # The terminal state is the final observation of the episode, not the reset one.
     np.testing.assert_allclose(buf.last_states[0, 1::2], 0.0)  # a fresh episode starts at t = 0
@@ -108,8 +122,9 @@ def test_save_load_round_trip_gives_identical_actions(algo, tmp_path):
     a2, _ = loaded.predict(batch, deterministic=True)
     for agent in team.agents:
         np.testing.assert_array_equal(a1[agent], a2[agent])
-        saved = team.models[agent].reward_estimator.parameters_vector()
-        assert th.equal(saved, loaded.models[agent].reward_estimator.parameters_vector())
+        if algo.uses_reward_estimator:
+            saved = team.models[agent].reward_estimator.parameters_vector()
+            assert th.equal(saved, loaded.models[agent].reward_estimator.parameters_vector())
     # A single agent's file is a plain SB3-style model.
     alone = algo.load(str(tmp_path / "team" / "agent_2.zip"))
     action, _ = alone.predict(batch["agent_2"], deterministic=True)

@@ -96,10 +96,17 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     #: ``"q"``: a critic with one output per own action; ``"v"``: a state-value critic.
     critic_kind: ClassVar[str] = "q"
-    #: Whether the agent fits and mixes the global reward estimator ``R(s, a; λ)``.
+    #: Whether the agent fits the global reward estimator ``R(s, a; λ)``.
     uses_reward_estimator: ClassVar[bool] = True
-    #: Whether the agent exchanges anything with its neighbours.
-    uses_consensus: ClassVar[bool] = True
+    #: What the agent's consensus vector holds, in order: ``"estimator"`` (λ), ``"mu"``, ``"critic"``.
+    consensus_on: ClassVar[tuple[str, ...]] = ("estimator", "mu")
+    #: The critic's reward: ``"estimate"`` (``r̂ = R(s, a; λ^i)``), ``"team"`` (the true ``r̄``, Central
+    #: baselines only) or ``"private"`` (the agent's own ``r^i``).
+    reward_source: ClassVar[str] = "estimate"
+    #: A Q critic on the joint action ``Q(s, (b, a^{-i}))`` (COMA-style), instead of the truncated ``Q̃(s, b)``.
+    joint_critic: ClassVar[bool] = False
+    #: All agents of a team use agent 0's critic (the Central baselines).
+    shares_critic: ClassVar[bool] = False
     #: Action spaces the algorithm supports (BenchMARL-style capability flag).
     supported_action_spaces_: ClassVar[tuple[type[spaces.Space], ...]] = (spaces.Discrete,)
 
@@ -163,6 +170,11 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
         if critic_input not in CRITIC_INPUTS:
             raise ValueError(f"critic_input must be one of {CRITIC_INPUTS}, got {critic_input!r}")
+        if critic_input == "obs" and (self.joint_critic or "critic" in self.consensus_on or self.shares_critic):
+            raise ValueError(
+                f"critic_input='obs' cannot work for {type(self).__name__}: its critic is on the joint action, "
+                "mixed by consensus or shared, so every agent's critic input must mean the same: the global state"
+            )
         self.critic_learning_rate = critic_learning_rate
         self.batch_size = batch_size
         self.n_epochs = n_epochs
@@ -179,6 +191,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.estimator_seed = estimator_seed
         #: The agent's average-reward estimate ``μ^i`` (mixed by consensus in the Deco variants).
         self.mu = 0.0
+        #: False for agents whose critic is agent 0's (shared critic): only its owner trains it.
+        self.trains_critic = True
         self.state_space = state_space if state_space is not None else getattr(env, "state_space", None)
         if joint_action_spaces is None:
             joint_action_spaces = getattr(env, "joint_action_spaces", None)
@@ -205,6 +219,11 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             raise ValueError("normalize_advantage=True needs n_steps * n_envs > 1; pass normalize_advantage=False")
 
     @classmethod
+    def uses_consensus(cls) -> bool:
+        """:return: whether the agent exchanges anything with its neighbours"""
+        return len(cls.consensus_on) > 0
+
+    @classmethod
     def supports_action_space(cls, space: spaces.Space) -> bool:
         """:return: whether this algorithm can train an agent with this action space"""
         return isinstance(space, cls.supported_action_spaces_)
@@ -224,7 +243,16 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         return 1.0 if self.objective == "average" else float(self.gamma)
 
     def _critic_input_dim(self) -> int:
+        if self.joint_critic:
+            return self.state_dim + self.joint_action_dim - flat_dim(self.action_space)
         return flat_dim(self.observation_space) if self.critic_input == "obs" else self.state_dim
+
+    def _others(self, joint_actions: np.ndarray | th.Tensor) -> np.ndarray | th.Tensor:
+        """The joint action without this agent's own block: ``a^{-i}``."""
+        assert self.joint_action_spaces is not None
+        start = sum(flat_dim(sp) for sp in self.joint_action_spaces[: self.agent_index])
+        stop = start + flat_dim(self.action_space)
+        return joint_actions[:, [k for k in range(joint_actions.shape[1]) if not start <= k < stop]]
 
     def _critic_output_dim(self) -> int:
         if self.critic_kind == "q":
@@ -372,7 +400,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         buf = self.rollout_buffer
         rewards = buf.flat("private_rewards")
         if block == 0:
-            self.mu = float(self.mu + self.mu_learning_rate * (float(rewards.mean()) - self.mu))
+            # Only the Central baselines see the team reward; everyone else tracks its own.
+            source = buf.flat("team_rewards") if self.reward_source == "team" else rewards
+            self.mu = float(self.mu + self.mu_learning_rate * (float(source.mean()) - self.mu))
             if self.uses_reward_estimator:
                 self._fit_data = self._replay_samples(self._estimator_inputs(), self._tensor(rewards))
         if self.uses_reward_estimator:
@@ -391,26 +421,54 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self._reward_replay = (inputs, targets) if self.estimator_buffer_size > 0 else None
         return inputs, targets
 
+    def _consensus_parts(self) -> list[th.Tensor]:
+        parts = []
+        for part in self.consensus_on:
+            if part == "estimator":
+                parts.append(self.reward_estimator.parameters_vector())
+            elif part == "mu":
+                parts.append(th.tensor([self.mu], device=self.device))
+            else:
+                parts.append(nn.utils.parameters_to_vector(self.policy.critic.parameters()).detach().clone())
+        return parts
+
     def consensus_vector(self) -> th.Tensor | None:
-        """:return: what this agent sends its neighbours: ``[λ, μ]`` (None when nothing is exchanged)"""
-        if not self.uses_consensus:
+        """:return: what this agent sends its neighbours (``consensus_on``, e.g. ``[λ, μ]``); None for nothing"""
+        if not self.uses_consensus():
             return None
-        return th.cat([self.reward_estimator.parameters_vector(), th.tensor([self.mu], device=self.device)])
+        return th.cat(self._consensus_parts())
 
     def load_consensus_vector(self, vector: th.Tensor) -> None:
         """
         :param vector: the mixed vector, in :meth:`consensus_vector` layout
         """
-        self.reward_estimator.load_parameters_vector(vector[:-1])
-        self.mu = float(vector[-1])
+        offset = 0
+        for part, current in zip(self.consensus_on, self._consensus_parts(), strict=True):
+            chunk = vector[offset : offset + current.numel()]
+            offset += current.numel()
+            if part == "estimator":
+                self.reward_estimator.load_parameters_vector(chunk)
+            elif part == "mu":
+                self.mu = float(chunk[0])
+            else:
+                with th.no_grad():
+                    nn.utils.vector_to_parameters(chunk.to(self.device), self.policy.critic.parameters())
 
     def _training_rewards(self) -> np.ndarray:
-        """:return: ``(n_steps, n_envs)`` the reward the critic learns from; ``r̂^i = R(s, a; λ^i)`` here"""
+        """:return: ``(n_steps, n_envs)`` the reward the critic learns from (``r̂^i = R(s, a; λ^i)`` for Deco)"""
+        buf = self.rollout_buffer
+        if self.reward_source == "team":
+            return buf.team_rewards.copy()
+        if self.reward_source == "private":
+            return buf.private_rewards.copy()
         with th.no_grad():
             r_hat = self.reward_estimator(self._estimator_inputs()).cpu().numpy()
         return r_hat.reshape(self.n_steps, self.n_envs)
 
-    def _critic_x(self, states: np.ndarray, obs: np.ndarray) -> th.Tensor:
+    def _critic_x(self, states: np.ndarray, obs: np.ndarray, joint_actions: np.ndarray | None = None) -> th.Tensor:
+        if self.joint_critic:
+            assert joint_actions is not None
+            return self._tensor(np.concatenate([states, self._others(joint_actions)], axis=1))
         if self.critic_input == "obs":
             return self._tensor(flatten_batch(self.observation_space, obs))
         return self._tensor(states)
@@ -450,9 +508,14 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         return critic_out.squeeze(1)
 
     def _critic_batch_input(self, batch: Any) -> th.Tensor:
+        if self.joint_critic:
+            return th.cat([batch.states, self._others(batch.joint_actions)], dim=1)  # type: ignore[list-item]
         if self.critic_input == "obs":
             return self._tensor(flatten_batch(self.observation_space, batch.observations.cpu().numpy()))
         return batch.states
+
+    def _optimized_parameters(self) -> list[th.Tensor]:
+        return [p for group in self.policy.optimizer.param_groups for p in group["params"]]
 
     def train(self) -> None:
         """Step 6: policy-gradient steps on ``Ã^i`` (PPO-clip, or the plain step) and a critic MSE."""
@@ -478,23 +541,27 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                     surrogate = th.min(advantages * ratio, advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
                     policy_loss = -surrogate.mean()
                     clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
-                critic_out = self.policy.critic_values(self._critic_batch_input(batch))
-                value_loss = F.mse_loss(batch.returns, self._critic_prediction(critic_out, actions))
                 entropy_loss = -th.mean(entropy) if entropy is not None else -th.mean(-log_prob)
-                loss = policy_loss + self.ent_coef * entropy_loss + self.vf_coef * value_loss
+                loss = policy_loss + self.ent_coef * entropy_loss
+                if self.trains_critic:
+                    critic_out = self.policy.critic_values(self._critic_batch_input(batch))
+                    value_loss = F.mse_loss(batch.returns, self._critic_prediction(critic_out, actions))
+                    loss = loss + self.vf_coef * value_loss
+                    value_losses.append(value_loss.item())
                 self.policy.optimizer.zero_grad()
                 loss.backward()
-                th.nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+                # Only the parameters this optimiser steps (a shared critic may hold another agent's gradients).
+                th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
                 self.policy.optimizer.step()
                 pg_losses.append(policy_loss.item())
-                value_losses.append(value_loss.item())
                 entropy_losses.append(entropy_loss.item())
         self._n_updates += self.n_epochs
         buf = self.rollout_buffer
         if pg_losses:
             self.logger.record("train/policy_gradient_loss", float(np.mean(pg_losses)))
-            self.logger.record("train/value_loss", float(np.mean(value_losses)))
             self.logger.record("train/entropy_loss", float(np.mean(entropy_losses)))
+        if value_losses:
+            self.logger.record("train/value_loss", float(np.mean(value_losses)))
         if clip_fractions:
             self.logger.record("train/clip_fraction", float(np.mean(clip_fractions)))
             self.logger.record("train/clip_range", clip_range)

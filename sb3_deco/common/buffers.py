@@ -67,10 +67,13 @@ class DecoRolloutBuffer(RolloutBuffer):
         self.truncated = np.zeros(shape, dtype=bool)
         self.terminal_states = np.zeros((*shape, self.state_dim), dtype=np.float32)
         self.terminal_obs = np.zeros((*shape, *self.obs_shape), dtype=self.observation_space.dtype)
+        # Joint-action critics only: the joint action sampled at the terminal observation, for the bootstrap.
+        self.terminal_joint_actions = np.zeros((*shape, self.joint_action_dim), dtype=np.float32)
         # Set by the team at the end of a rollout: what follows the last stored step.
         self.last_obs: np.ndarray | None = None
         self.last_states: np.ndarray | None = None
         self.last_dones: np.ndarray | None = None
+        self.last_joint_actions: np.ndarray | None = None
         super().reset()
 
     def add_transition(
@@ -86,6 +89,7 @@ class DecoRolloutBuffer(RolloutBuffer):
         truncated: np.ndarray,
         terminal_state: np.ndarray | None = None,
         terminal_obs: np.ndarray | None = None,
+        terminal_joint_action: np.ndarray | None = None,
     ) -> None:
         """
         Store one vector step. Values and training rewards are filled in after consensus, by the algorithm.
@@ -101,6 +105,8 @@ class DecoRolloutBuffer(RolloutBuffer):
         :param truncated: ``(n_envs,)`` the episode ended by time limit at this step (bootstrap)
         :param terminal_state: ``(n_envs, state_dim)`` ``s_{t+1}`` where truncated
         :param terminal_obs: ``(n_envs, *obs_shape)`` ``o^i_{t+1}`` where truncated
+        :param terminal_joint_action: ``(n_envs, joint_action_dim)`` a joint action sampled at ``o_{t+1}`` where
+            truncated (joint-action critics bootstrap on it)
         """
         pos = self.pos
         self.states[pos] = state
@@ -112,6 +118,8 @@ class DecoRolloutBuffer(RolloutBuffer):
             self.terminal_states[pos] = terminal_state
         if terminal_obs is not None:
             self.terminal_obs[pos] = np.asarray(terminal_obs).reshape((self.n_envs, *self.obs_shape))
+        if terminal_joint_action is not None:
+            self.terminal_joint_actions[pos] = terminal_joint_action
         zeros = th.zeros(self.n_envs)
         super().add(obs, action, private_reward, episode_start, zeros, log_prob)
 

@@ -38,6 +38,7 @@ from stable_baselines3.common.utils import get_latest_run_id
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.evaluation import evaluate_team
+from sb3_deco.common.utils import joint_action_vector
 from sb3_deco.common.vec_env import AgentVecEnv, JointVecEnv
 from sb3_deco.version import __version__
 
@@ -140,6 +141,7 @@ class DecoTeam:
                 device=device,
                 **algo_kwargs,
             )
+        self._tie_critics()
 
     def _init_runtime(
         self,
@@ -182,6 +184,15 @@ class DecoTeam:
         self._monitor_writer: Any = None
         self._t_start = time.time()
         self.last_metrics: dict[str, float] = {}
+
+    def _tie_critics(self) -> None:
+        # The Central baselines use one critic: agent 0's, which only agent 0 trains.
+        if not self.algo_class.shares_critic:
+            return
+        owner = self.models[self.agents[0]]
+        for agent in self.agents[1:]:
+            self.models[agent].policy.critic = owner.policy.critic
+            self.models[agent].trains_critic = False
 
     # ------------------------------------------------------------------ accessors
     @property
@@ -352,6 +363,9 @@ class DecoTeam:
                 keep_going = cb.on_step() and keep_going
             if not keep_going:
                 return False
+            terminal_joint = None
+            if self.algo_class.joint_critic and step.truncated.any():
+                terminal_joint = self._sample_joint_action(step.terminal_obs)
             for i, (agent, model) in enumerate(self.models.items()):
                 model._update_info_buffer(agent_infos[i], dones)
                 model.rollout_buffer.add_transition(
@@ -366,6 +380,7 @@ class DecoTeam:
                     step.truncated,
                     step.terminal_states,
                     step.terminal_obs[agent],
+                    terminal_joint,
                 )
             self._obs, self._states, self._episode_starts = step.obs, step.states, dones
         self._end_rollout()
@@ -373,6 +388,11 @@ class DecoTeam:
             cb.update_locals({"team": self})
             cb.on_rollout_end()
         return True
+
+    def _sample_joint_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """:return: ``(n_envs, joint_action_dim)`` a joint action drawn from the current policies at ``obs``"""
+        actions = [self.joint_env.executed_action(i, self.models[a].act(obs[a])[0]) for i, a in enumerate(self.agents)]
+        return joint_action_vector(self.joint_env.action_spaces, actions)
 
     def _track_episodes(self, step: Any) -> list[list[dict[str, Any]]]:
         """Per-agent SB3-style infos (``episode``, ``TimeLimit.truncated``, ``terminal_observation``); the monitor."""
@@ -412,10 +432,15 @@ class DecoTeam:
         for agent, model in self.models.items():
             buf = model.rollout_buffer
             buf.last_obs, buf.last_states, buf.last_dones = self._obs[agent], self._states, self._episode_starts
+        if self.algo_class.joint_critic:
+            # The next joint action is not sampled yet: draw one, for the critics' bootstrap.
+            last_joint = self._sample_joint_action(self._obs)
+            for model in models:
+                model.rollout_buffer.last_joint_actions = last_joint
         self._log_estimator_error()
         # The local fits run in `fit_blocks` blocks, each followed by a mixing round; then the remaining rounds
         # only mix (rounds=0: no mixing at all, an ablation).
-        rounds = self.consensus.rounds if self.algo_class.uses_consensus else 0
+        rounds = self.consensus.rounds if self.algo_class.uses_consensus() else 0
         blocks = self.consensus.fit_blocks if rounds > 0 else 1
         for r in range(max(rounds, 1)):
             if r < blocks:
@@ -660,4 +685,5 @@ class DecoTeam:
             ]:
                 raise ValueError(f"{agent}'s saved global state or joint action spaces do not match the env")
             team.models[agent] = model
+        team._tie_critics()
         return team

@@ -45,24 +45,24 @@ class QDeco(DecoOnPolicyAlgorithm):
     policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}
     critic_kind = "q"
 
-    def _q_all(self, states: np.ndarray, obs: np.ndarray) -> th.Tensor:
+    def _q_all(self, states: np.ndarray, obs: np.ndarray, joint: np.ndarray | None = None) -> th.Tensor:
         with th.no_grad():
-            return self.policy.critic_values(self._critic_x(states, obs))
+            return self.policy.critic_values(self._critic_x(states, obs, joint))
 
-    def _expected_q(self, states: np.ndarray, obs: np.ndarray) -> np.ndarray:
-        """``Σ_b π(b | o) Q̃(s, b)``: the bootstrap where the next action was not sampled."""
+    def _expected_q(self, states: np.ndarray, obs: np.ndarray, joint: np.ndarray | None = None) -> np.ndarray:
+        """``Σ_b π(b | o) Q(s, b)``: the bootstrap where the next action was not sampled."""
         with th.no_grad():
             probs = self.policy.action_probabilities(self._tensor(obs))
-            return (probs * self._q_all(states, obs)).sum(dim=1).cpu().numpy()
+            return (probs * self._q_all(states, obs, joint)).sum(dim=1).cpu().numpy()
 
     def finish_rollout(self) -> None:
         buf = self.rollout_buffer
         assert buf.last_obs is not None and buf.last_states is not None
         shape = (self.n_steps, self.n_envs)
-        obs, states = buf.flat("observations"), buf.flat("states")
+        obs, states, joint = buf.flat("observations"), buf.flat("states"), buf.flat("joint_actions")
         actions = th.as_tensor(buf.flat("actions").reshape(-1), device=self.device)
         with th.no_grad():
-            q_all = self._q_all(states, obs)
+            q_all = self._q_all(states, obs, joint)
             probs = self.policy.action_probabilities(self._tensor(obs))
             advantages = counterfactual_advantage(q_all, probs, actions).cpu().numpy().reshape(shape)
             q_taken = q_all.gather(1, actions.long().view(-1, 1)).squeeze(1).cpu().numpy().reshape(shape)
@@ -71,12 +71,14 @@ class QDeco(DecoOnPolicyAlgorithm):
         if truncated.any():
             boot = np.zeros(truncated.shape[0], dtype=np.float32)
             boot[truncated] = self._expected_q(
-                buf.flat("terminal_states")[truncated], buf.flat("terminal_obs")[truncated]
+                buf.flat("terminal_states")[truncated],
+                buf.flat("terminal_obs")[truncated],
+                buf.flat("terminal_joint_actions")[truncated],
             )
             rewards = rewards + self._gae_gamma * boot.reshape(shape)
         # SARSA inside the rollout (values are Q of the taken actions); the expected value at its end.
-        last_values = self._expected_q(buf.last_states, buf.last_obs)
+        last_values = self._expected_q(buf.last_states, buf.last_obs, buf.last_joint_actions)
         _, returns = self._gae(rewards, q_taken, last_values)
         buf.returns = returns
         buf.advantages = advantages.astype(np.float32)
-        self.logger.record("deco/r_hat_mean", float(rewards.mean()))
+        self.logger.record("deco/critic_reward_mean", float(rewards.mean()))

@@ -33,15 +33,22 @@ class VDeco(DecoOnPolicyAlgorithm):
     critic_kind = "v"
     supported_action_spaces_ = (spaces.Discrete, spaces.Box)
 
+    #: Whether the actor's reward is the truncated ``R(s, a^i; ζ)`` (V-Deco) or another signal (baselines).
+    uses_truncated_estimator: ClassVar[bool] = True
+
     def _setup_estimators(self) -> None:
         super()._setup_estimators()
+        if not self.uses_truncated_estimator:
+            return
         self.truncated_estimator, self.truncated_optimizer = self._make_estimator(
             self.state_dim + flat_dim(self.action_space), self.estimator_seed + 1 + self.agent_index
         )
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, tensors = super()._get_torch_save_params()
-        return [*state_dicts, "truncated_estimator", "truncated_optimizer"], tensors
+        if self.uses_truncated_estimator:
+            state_dicts = [*state_dicts, "truncated_estimator", "truncated_optimizer"]
+        return state_dicts, tensors
 
     def _values(self, states: np.ndarray, obs: np.ndarray) -> np.ndarray:
         with th.no_grad():
@@ -62,14 +69,28 @@ class VDeco(DecoOnPolicyAlgorithm):
 
         r_hat = self._training_rewards()
         _, returns = self._gae(self._shift_reward(r_hat) + boot, values, last_values)
+        actor_rewards = self._actor_rewards(r_hat).reshape(shape)
+        advantages, _ = self._gae(self._shift_reward(actor_rewards) + boot, values, last_values)
+        buf.values = values.astype(np.float32)
+        buf.returns = returns
+        buf.advantages = advantages
+        self.logger.record("deco/critic_reward_mean", float(r_hat.mean()))
 
-        # Line 8 of Alg. 2: regress the truncated reward R(s, a^i; ζ) on r̂, then Eq. 8 for the actor.
+    def _actor_rewards(self, r_hat: np.ndarray) -> np.ndarray:
+        """
+        The reward in the actor's TD advantage: for V-Deco the truncated ``R(s, a^i; ζ^i)`` of Eq. 8, fitted here
+        to ``r̂`` (line 8 of Alg. 2).
+
+        :param r_hat: ``(n_steps, n_envs)`` the critic's reward
+        :return: the actor's reward, same shape
+        """
+        buf = self.rollout_buffer
         own_actions = buf.flat("actions").reshape(-1, *(self.action_space.shape or ()))
         if isinstance(self.action_space, spaces.Box):
             # As executed, like the joint action that R(s, a; λ) reads.
             own_actions = np.clip(own_actions, self.action_space.low, self.action_space.high)
         own = flatten_batch(self.action_space, own_actions)
-        x = self._tensor(np.concatenate([states, own], axis=1))
+        x = self._tensor(np.concatenate([buf.flat("states"), own], axis=1))
         loss = fit_regression(
             self.truncated_estimator,
             self.truncated_optimizer,
@@ -78,11 +99,6 @@ class VDeco(DecoOnPolicyAlgorithm):
             self.estimator_epochs * len(x),
             self.estimator_batch_size,
         )
-        with th.no_grad():
-            r_trunc = self.truncated_estimator(x).cpu().numpy().reshape(shape)
-        advantages, _ = self._gae(self._shift_reward(r_trunc) + boot, values, last_values)
-        buf.values = values.astype(np.float32)
-        buf.returns = returns
-        buf.advantages = advantages
         self.logger.record("deco/truncated_estimator_loss", loss)
-        self.logger.record("deco/r_hat_mean", float(r_hat.mean()))
+        with th.no_grad():
+            return self.truncated_estimator(x).cpu().numpy()

@@ -1,0 +1,12 @@
+"""The paper's comparison algorithms and an ablation, on the machinery of Q-Deco and V-Deco.
+
+- ``QCentral`` / ``VCentral``: every agent gets the true team reward; one shared critic.
+- ``QDecentral`` / ``VDecentral``: Zhang et al. (ICML 2018), consensus on the critic parameters.
+- ``QIndependent`` / ``VIndependent``: each agent learns from its own reward alone, with no communication.
+"""
+
+from sb3_deco.baselines.central import QCentral, VCentral
+from sb3_deco.baselines.decentral import QDecentral, VDecentral
+from sb3_deco.baselines.independent import QIndependent, VIndependent
+
+__all__ = ["QCentral", "QDecentral", "QIndependent", "VCentral", "VDecentral", "VIndependent"]
