@@ -6,6 +6,7 @@ This is the README's ``make demo``::
     python examples/train_spread.py --algo vdeco     # V-Deco, same budget
     python examples/train_spread.py --preset paper   # the paper's 2x64 ReLU, actor lr 1e-4, critic lr 2e-4
     python examples/train_spread.py --no-consensus   # ablation: every estimator fits only its own reward
+    python examples/train_spread.py --algo qcentral  # a comparison: qcentral, qdecentral, qindependent, v...
 
 Each agent sees only its own reward (``reward_mode="private"``) and talks only to its two neighbours on a ring.
 The script evaluates the reloaded team and the uniform random policy on the same 100 reset seeds (a paired
@@ -32,11 +33,15 @@ import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from torch import nn  # noqa: E402
 
+import sb3_deco  # noqa: E402
 from envs import spread  # noqa: E402
-from sb3_deco import DecoTeam, QDeco, VDeco  # noqa: E402
+from sb3_deco import DecoTeam  # noqa: E402
 from sb3_deco.common.evaluation import evaluate_team, random_policy  # noqa: E402
 
-ALGOS = {"qdeco": QDeco, "vdeco": VDeco}
+ALGOS = {
+    name.lower(): getattr(sb3_deco, name)
+    for name in ("QDeco", "VDeco", "QCentral", "VCentral", "QDecentral", "VDecentral", "QIndependent", "VIndependent")
+}
 
 #: Hyperparameters per preset. "tuned" was chosen by short runs on a 2-core machine (see NOTES.md).
 PRESETS: dict[str, dict] = {
@@ -68,7 +73,7 @@ PRESETS["paper"] = {
 @dataclass
 class Args:
     algo: str = "qdeco"
-    """qdeco or vdeco"""
+    """qdeco, vdeco, or a comparison: qcentral, vcentral, qdecentral, vdecentral, qindependent, vindependent"""
     preset: str = "tuned"
     """tuned or paper"""
     timesteps: int = 400_000
@@ -182,7 +187,7 @@ def main(args: Args) -> dict:
         args.eval_episodes, deterministic=args.deterministic, seed=args.eval_seed, return_episode_rewards=True
     )
     rand = evaluate_team(env, random_policy(env, seed=args.seed), args.eval_episodes, seed=args.eval_seed)
-    r2 = team.estimator_r2(n_steps=3000, seed=args.eval_seed)
+    r2 = team.estimator_r2(n_steps=3000, seed=args.eval_seed) if algo.uses_reward_estimator else {}
     cmp = paired(trained, rand)
     summary = {
         "algorithm": algo.__name__,
@@ -219,7 +224,8 @@ def main(args: Args) -> dict:
     print(f"{'uniform random':<28} {rand.mean():>9.2f} ± {rand.std():<6.2f}")
     print(f"{algo.__name__ + ' (reloaded)':<28} {trained.mean():>9.2f} ± {trained.std():<6.2f}")
     print(f"{'paired difference':<28} {cmp['mean_diff']:>+9.2f} ± {cmp['se_diff']:<6.2f} (standard error)")
-    print("estimator R² vs team reward: " + ", ".join(f"{a} {v:.3f}" for a, v in r2.items()))
+    if r2:
+        print("estimator R² vs team reward: " + ", ".join(f"{a} {v:.3f}" for a, v in r2.items()))
     print(f"training time {train_time:.0f} s; wrote {png} and summary_{tag}.json")
     return summary
 
