@@ -251,8 +251,13 @@ def test_bad_input_raises_value_errors():
         DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.empty_graph(3), **SMALL)
     with pytest.raises(ValueError, match="doubly stochastic"):
         DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), consensus_kwargs={"weights": np.ones((3, 3))}, **SMALL)
+
+    class MultiBinaryActions(TinyTeamEnv):
+        def action_space(self, agent):
+            return spaces.MultiBinary(2)
+
     with pytest.raises(ValueError, match="does not support"):
-        DecoTeam(QDeco, lambda: TinyTeamEnv(continuous=True), nx.path_graph(3), **SMALL)
+        DecoTeam(QDeco, lambda: MultiBinaryActions(), nx.path_graph(3), **SMALL)
     with pytest.raises(ValueError, match="objective"):
         make_team(QDeco, objective="episodic")
     with pytest.raises(ValueError, match="critic_input"):
@@ -272,8 +277,34 @@ def test_bad_input_raises_value_errors():
         bad.learn(16)
 
 
-def test_v_deco_supports_box_actions():
-    team = make_team(VDeco, env_kwargs={"continuous": True}).learn(32)
-    assert isinstance(team.models["agent_0"].action_space, spaces.Box)
-    assert team.models["agent_0"].rollout_buffer.joint_actions.shape[-1] == 3
-    assert np.abs(team.models["agent_0"].rollout_buffer.joint_actions).max() <= 1.0
+@pytest.mark.parametrize("algo", [QDeco, VDeco, QCentral, QDecentral])
+def test_box_actions_train_and_round_trip(algo, tmp_path):
+    team = make_team(algo, env_kwargs={"continuous": True}).learn(32)
+    model = team.models["agent_0"]
+    assert isinstance(model.action_space, spaces.Box)
+    assert model.rollout_buffer.joint_actions.shape[-1] == 3
+    assert np.abs(model.rollout_buffer.joint_actions).max() <= 1.0  # executed, i.e. clipped
+    team.save(str(tmp_path / "box"))
+    loaded = DecoTeam.load(str(tmp_path / "box"), env=lambda: TinyTeamEnv(continuous=True))
+    obs = {a: np.full((4, 2), 0.3, dtype=np.float32) for a in team.agents}
+    for agent in team.agents:
+        np.testing.assert_array_equal(
+            team.predict(obs, deterministic=True)[0][agent], loaded.predict(obs, deterministic=True)[0][agent]
+        )
+
+
+def test_q_deco_box_baseline_is_the_mean_q_under_the_policy():
+    team = make_team(QDeco, env_kwargs={"continuous": True}, n_baseline_samples=4000, n_epochs=0).learn(16)
+    model = team.models["agent_1"]
+    buf = model.rollout_buffer
+    states, obs, joint = buf.flat("states")[:5], buf.flat("observations")[:5], buf.flat("joint_actions")[:5]
+    _, baseline = model._q_and_baseline(states, obs, joint, None)
+    with th.no_grad():
+        dist = model.policy.get_distribution(th.as_tensor(obs))
+        x = th.as_tensor(states)
+        draws = th.stack([model.q_values(x, dist.sample()) for _ in range(4000)])
+    # Ã = Q(s, a) − baseline has mean ≈ 0 under π (Monte-Carlo error only).
+    np.testing.assert_allclose(
+        (draws - baseline).mean(0).numpy(), 0.0, atol=3 * float(draws.std(0).max()) / 4000**0.5 + 1e-6
+    )
+    assert float(draws.std(0).max()) > 0, "Q must depend on the own action"

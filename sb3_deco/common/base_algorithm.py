@@ -77,6 +77,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         ``architecture``: ``"mlp"`` (default) or ``"pooled"`` (:class:`AgentPooledEstimator`, for teams of
         interchangeable agents whose global state concatenates their observations; ``R(s, a; λ)`` only)
     :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ``
+    :param n_baseline_samples: Q critics with Box actions: actions sampled from ``π^i`` for the Monte-Carlo
+        counterfactual baseline ``mean_m Q(s, b_m)`` (and for expected-value bootstraps)
     :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
     :param state_space: the global state's space (taken from the team's view when None)
     :param joint_action_spaces: every agent's action space, in agent order (from the view when None)
@@ -134,6 +136,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         estimator_buffer_size: int = 100_000,
         estimator_kwargs: dict[str, Any] | None = None,
         mu_learning_rate: float = 0.1,
+        n_baseline_samples: int = 16,
         estimator_seed: int = 0,
         state_space: spaces.Space | None = None,
         joint_action_spaces: Sequence[spaces.Space] | None = None,
@@ -188,6 +191,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.estimator_buffer_size = estimator_buffer_size
         self.estimator_kwargs = dict(estimator_kwargs or {})
         self.mu_learning_rate = mu_learning_rate
+        self.n_baseline_samples = n_baseline_samples
         self.estimator_seed = estimator_seed
         #: The agent's average-reward estimate ``μ^i`` (mixed by consensus in the Deco variants).
         self.mu = 0.0
@@ -242,10 +246,17 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     def _gae_gamma(self) -> float:
         return 1.0 if self.objective == "average" else float(self.gamma)
 
+    @property
+    def _q_takes_action(self) -> bool:
+        # A Q critic on a Box action reads the action; on a Discrete one it has one output per action.
+        return self.critic_kind == "q" and isinstance(self.action_space, spaces.Box)
+
     def _critic_input_dim(self) -> int:
         if self.joint_critic:
-            return self.state_dim + self.joint_action_dim - flat_dim(self.action_space)
-        return flat_dim(self.observation_space) if self.critic_input == "obs" else self.state_dim
+            base = self.state_dim + self.joint_action_dim - flat_dim(self.action_space)
+        else:
+            base = flat_dim(self.observation_space) if self.critic_input == "obs" else self.state_dim
+        return base + (flat_dim(self.action_space) if self._q_takes_action else 0)
 
     def _others(self, joint_actions: np.ndarray | th.Tensor) -> np.ndarray | th.Tensor:
         """The joint action without this agent's own block: ``a^{-i}``."""
@@ -255,8 +266,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         return joint_actions[:, [k for k in range(joint_actions.shape[1]) if not start <= k < stop]]
 
     def _critic_output_dim(self) -> int:
-        if self.critic_kind == "q":
-            assert isinstance(self.action_space, spaces.Discrete)
+        if self.critic_kind == "q" and isinstance(self.action_space, spaces.Discrete):
             return int(self.action_space.n)
         return 1
 
@@ -502,10 +512,26 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         actor_group, critic_group = self.policy.optimizer.param_groups
         actor_group["lr"], critic_group["lr"] = actor_lr, critic_lr
 
-    def _critic_prediction(self, critic_out: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        if self.critic_kind == "q":
-            return critic_out.gather(1, actions.long().view(-1, 1)).squeeze(1)
-        return critic_out.squeeze(1)
+    def clip_actions(self, actions: th.Tensor) -> th.Tensor:
+        """:return: Box actions clipped to the bounds, as the env executes them (others unchanged)"""
+        if not isinstance(self.action_space, spaces.Box):
+            return actions
+        low = th.as_tensor(self.action_space.low, device=actions.device)
+        high = th.as_tensor(self.action_space.high, device=actions.device)
+        return th.max(th.min(actions, high), low)
+
+    def q_values(self, x: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        :param x: ``(batch, ...)`` the critic's input without the action
+        :param actions: ``(batch, ...)`` own actions
+        :return: ``(batch,)`` ``Q(x, a^i)`` (V critics ignore the actions)
+        """
+        if self.critic_kind == "v":
+            return self.policy.critic_values(x).squeeze(1)
+        if self._q_takes_action:
+            flat = self.clip_actions(actions).reshape(len(x), -1).float()
+            return self.policy.critic_values(th.cat([x, flat], dim=1)).squeeze(1)
+        return self.policy.critic_values(x).gather(1, actions.long().view(-1, 1)).squeeze(1)
 
     def _critic_batch_input(self, batch: Any) -> th.Tensor:
         if self.joint_critic:
@@ -544,8 +570,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                 entropy_loss = -th.mean(entropy) if entropy is not None else -th.mean(-log_prob)
                 loss = policy_loss + self.ent_coef * entropy_loss
                 if self.trains_critic:
-                    critic_out = self.policy.critic_values(self._critic_batch_input(batch))
-                    value_loss = F.mse_loss(batch.returns, self._critic_prediction(critic_out, actions))
+                    value_loss = F.mse_loss(batch.returns, self.q_values(self._critic_batch_input(batch), actions))
                     loss = loss + self.vf_coef * value_loss
                     value_losses.append(value_loss.item())
                 self.policy.optimizer.zero_grad()

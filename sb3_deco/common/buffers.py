@@ -17,6 +17,9 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 
+#: The fields that ``get()`` flattens in place (env-major), as SB3's ``RolloutBuffer`` does.
+TRAINING_FIELDS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
+
 
 class DecoRolloutBufferSamples(NamedTuple):
     observations: th.Tensor
@@ -128,6 +131,8 @@ class DecoRolloutBuffer(RolloutBuffer):
         :param name: a ``(n_steps, n_envs, ...)`` field
         :return: it reshaped to ``(n_steps * n_envs, ...)`` in step-major order (not a copy where possible)
         """
+        if self.generator_ready and name in TRAINING_FIELDS:
+            raise RuntimeError(f"{name!r} was flattened for training by get(); read it before train()")
         arr = self.__dict__[name]
         return arr.reshape(self.buffer_size * self.n_envs, *arr.shape[2:])
 
@@ -137,7 +142,7 @@ class DecoRolloutBuffer(RolloutBuffer):
         # The global stream, as in SB3, seeded by set_random_seed; the team runs agents in a fixed order.
         indices = np.random.permutation(n)  # noqa: NPY002
         if not self.generator_ready:
-            for name in ("observations", "actions", "values", "log_probs", "advantages", "returns"):
+            for name in TRAINING_FIELDS:
                 self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
             self._flat_states = self.swap_and_flatten(self.states)
             self._flat_joint_actions = self.swap_and_flatten(self.joint_actions)

@@ -130,7 +130,7 @@ class DecoTeam:
             if not algo_class.supports_action_space(space):
                 raise ValueError(f"{algo_class.__name__} does not support {self.agents[i]}'s action space {space}")
         policy = algo_kwargs.pop("policy", "MlpPolicy")
-        estimator_seed = int(np.random.default_rng(seed).integers(2**31 - 1))
+        estimator_seed = algo_kwargs.pop("estimator_seed", int(np.random.default_rng(seed).integers(2**31 - 1)))
         self.models: dict[str, DecoOnPolicyAlgorithm] = {}
         for i, agent in enumerate(self.agents):
             self.models[agent] = algo_class(

@@ -6,6 +6,7 @@ from typing import ClassVar
 
 import numpy as np
 import torch as th
+from gymnasium import spaces
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.policies import DecoPolicy
@@ -44,41 +45,56 @@ class QDeco(DecoOnPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}
     critic_kind = "q"
+    supported_action_spaces_ = (spaces.Discrete, spaces.Box)
 
-    def _q_all(self, states: np.ndarray, obs: np.ndarray, joint: np.ndarray | None = None) -> th.Tensor:
+    def _q_and_baseline(
+        self, states: np.ndarray, obs: np.ndarray, joint: np.ndarray | None, actions: th.Tensor | None
+    ) -> tuple[th.Tensor | None, th.Tensor]:
+        """
+        ``Q(s, a^i)`` of the given actions (when given) and the counterfactual baseline ``Σ_b π(b | o) Q(s, b)``:
+        exact for Discrete actions, a Monte-Carlo mean over ``n_baseline_samples`` draws from ``π`` for Box.
+        """
         with th.no_grad():
-            return self.policy.critic_values(self._critic_x(states, obs, joint))
-
-    def _expected_q(self, states: np.ndarray, obs: np.ndarray, joint: np.ndarray | None = None) -> np.ndarray:
-        """``Σ_b π(b | o) Q(s, b)``: the bootstrap where the next action was not sampled."""
-        with th.no_grad():
-            probs = self.policy.action_probabilities(self._tensor(obs))
-            return (probs * self._q_all(states, obs, joint)).sum(dim=1).cpu().numpy()
+            x = self._critic_x(states, obs, joint)
+            distribution = self.policy.get_distribution(self._tensor(obs))
+            if not self._q_takes_action:
+                q_all = self.policy.critic_values(x)
+                baseline = (distribution.distribution.probs * q_all).sum(dim=1)  # type: ignore[union-attr]
+                taken = None if actions is None else q_all.gather(1, actions.long().view(-1, 1)).squeeze(1)
+                return taken, baseline
+            draws = [self.q_values(x, distribution.sample()) for _ in range(self.n_baseline_samples)]
+            baseline = th.stack(draws).mean(dim=0)
+            return (None if actions is None else self.q_values(x, actions)), baseline
 
     def finish_rollout(self) -> None:
         buf = self.rollout_buffer
         assert buf.last_obs is not None and buf.last_states is not None
         shape = (self.n_steps, self.n_envs)
         obs, states, joint = buf.flat("observations"), buf.flat("states"), buf.flat("joint_actions")
-        actions = th.as_tensor(buf.flat("actions").reshape(-1), device=self.device)
-        with th.no_grad():
-            q_all = self._q_all(states, obs, joint)
-            probs = self.policy.action_probabilities(self._tensor(obs))
-            advantages = counterfactual_advantage(q_all, probs, actions).cpu().numpy().reshape(shape)
-            q_taken = q_all.gather(1, actions.long().view(-1, 1)).squeeze(1).cpu().numpy().reshape(shape)
+        actions = self._tensor(buf.flat("actions").reshape(-1, *(self.action_space.shape or ())))
+        q_taken_t, baseline = self._q_and_baseline(states, obs, joint, actions)
+        assert q_taken_t is not None
+        # Eq. 5: the truncated counterfactual advantage.
+        advantages = (q_taken_t - baseline).cpu().numpy().reshape(shape)
+        q_taken = q_taken_t.cpu().numpy().reshape(shape)
         rewards = self._shift_reward(self._training_rewards())
         truncated = buf.flat("truncated")
         if truncated.any():
             boot = np.zeros(truncated.shape[0], dtype=np.float32)
-            boot[truncated] = self._expected_q(
-                buf.flat("terminal_states")[truncated],
-                buf.flat("terminal_obs")[truncated],
-                buf.flat("terminal_joint_actions")[truncated],
+            boot[truncated] = (
+                self._q_and_baseline(
+                    buf.flat("terminal_states")[truncated],
+                    buf.flat("terminal_obs")[truncated],
+                    buf.flat("terminal_joint_actions")[truncated],
+                    None,
+                )[1]
+                .cpu()
+                .numpy()
             )
             rewards = rewards + self._gae_gamma * boot.reshape(shape)
         # SARSA inside the rollout (values are Q of the taken actions); the expected value at its end.
-        last_values = self._expected_q(buf.last_states, buf.last_obs, buf.last_joint_actions)
-        _, returns = self._gae(rewards, q_taken, last_values)
+        last_values = self._q_and_baseline(buf.last_states, buf.last_obs, buf.last_joint_actions, None)[1]
+        _, returns = self._gae(rewards, q_taken, last_values.cpu().numpy())
         buf.returns = returns
         buf.advantages = advantages.astype(np.float32)
         self.logger.record("deco/critic_reward_mean", float(rewards.mean()))
