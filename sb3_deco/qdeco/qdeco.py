@@ -12,6 +12,15 @@ from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.policies import DecoPolicy
 
 
+def counterfactual_baseline(q_values: th.Tensor, probs: th.Tensor) -> th.Tensor:
+    """
+    :param q_values: ``(batch, n_actions)`` ``Q̃(s, b)`` for every own action ``b``
+    :param probs: ``(batch, n_actions)`` ``π(b | o)``
+    :return: ``(batch,)`` the baseline of Eq. 5, ``Σ_b π(b | o) Q̃(s, b)``
+    """
+    return (probs * q_values).sum(dim=1)
+
+
 def counterfactual_advantage(q_values: th.Tensor, probs: th.Tensor, actions: th.Tensor) -> th.Tensor:
     """
     The truncated counterfactual advantage of Eq. 5: ``Ã(s, a^i) = Q̃(s, a^i) − Σ_b π(b | o) Q̃(s, b)``.
@@ -23,8 +32,7 @@ def counterfactual_advantage(q_values: th.Tensor, probs: th.Tensor, actions: th.
     :param actions: ``(batch,)`` the actions taken
     :return: ``(batch,)`` the advantages of the actions taken
     """
-    baseline = (probs * q_values).sum(dim=1)
-    return q_values.gather(1, actions.long().view(-1, 1)).squeeze(1) - baseline
+    return q_values.gather(1, actions.long().view(-1, 1)).squeeze(1) - counterfactual_baseline(q_values, probs)
 
 
 class QDeco(DecoOnPolicyAlgorithm):
@@ -36,7 +44,8 @@ class QDeco(DecoOnPolicyAlgorithm):
     counterfactual advantage ``Ã^i = Q̃^i(s, a^i) − Σ_b π^i(b | o) Q̃^i(s, b)`` (Eq. 5). Since ``Q̃^i``
     takes only agent i's action, the baseline is the truncated state value: the credit assignment comes
     from the truncation, which averages out the other agents' actions (Definition 1), not from a
-    COMA-style joint critic.
+    COMA-style joint critic. With Box actions the critic reads the action, and the baseline is a Monte-Carlo
+    mean over ``n_baseline_samples`` actions drawn from ``π^i``.
 
     Paper: Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms, Sec. 4, Alg. 1.
     Train it through :class:`~sb3_deco.common.team.DecoTeam`; the parameters are those of
@@ -59,7 +68,7 @@ class QDeco(DecoOnPolicyAlgorithm):
             distribution = self.policy.get_distribution(self._tensor(obs))
             if not self._q_takes_action:
                 q_all = self.policy.critic_values(x)
-                baseline = (distribution.distribution.probs * q_all).sum(dim=1)  # type: ignore[union-attr]
+                baseline = counterfactual_baseline(q_all, distribution.distribution.probs)  # type: ignore[union-attr]
                 taken = None if actions is None else q_all.gather(1, actions.long().view(-1, 1)).squeeze(1)
                 return taken, baseline
             draws = [self.q_values(x, distribution.sample()) for _ in range(self.n_baseline_samples)]
