@@ -1,8 +1,13 @@
-"""Long learning checks (``pytest -m slow``): a trained team beats the uniform random policy on Spread."""
+"""Long learning checks (``pytest -m slow``): a trained team beats the uniform random policy on Spread.
+
+The settings and budget are ``make demo``'s (examples/train_spread.py, tuned preset, 400k joint steps); each
+case takes about 10 minutes on 2 cores.
+"""
 
 import networkx as nx
 import numpy as np
 import pytest
+import torch as th
 
 from envs import spread
 from sb3_deco import DecoTeam, QDeco, VDeco
@@ -12,6 +17,15 @@ from sb3_deco.common.evaluation import evaluate_team, random_policy
 @pytest.mark.slow
 @pytest.mark.parametrize("algo", [QDeco, VDeco])
 def test_team_beats_random_on_private_spread(algo):
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # as the demo: faster for these small networks
+    try:
+        _check_beats_random(algo)
+    finally:
+        th.set_num_threads(threads)
+
+
+def _check_beats_random(algo) -> None:
     def make_env():
         return spread.parallel_env(N=4, max_cycles=30, reward_mode="private")
 
@@ -28,7 +42,7 @@ def test_team_beats_random_on_private_spread(algo):
         estimator_kwargs={"architecture": "pooled"},
         consensus_kwargs={"rounds": 40, "fit_blocks": 32},
     )
-    team.learn(250_000)
+    team.learn(400_000)
     trained = team.evaluate(100, seed=10_000, return_episode_rewards=True, deterministic=False)
     env = make_env()
     rand = evaluate_team(env, random_policy(env, seed=0), 100, seed=10_000)
