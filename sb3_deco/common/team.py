@@ -585,6 +585,8 @@ class DecoTeam:
             step = joint.step([joint.executed_action(i, actions[a]) for i, a in enumerate(self.agents)])
             rows.append((states, step.joint_actions, step.team_rewards))
             obs, states = step.obs, step.states
+        if self._factory is None:
+            self._obs = None  # the training env itself was stepped: the next learn() starts a fresh episode
         all_states, all_joint, target = (np.concatenate(parts) for parts in zip(*rows, strict=True))
         variance = float(np.var(target))
         return {
