@@ -16,8 +16,16 @@ def make(algo, **kwargs):
     return DecoTeam(algo, lambda: TinyTeamEnv(), nx.path_graph(3), n_envs=2, seed=0, **{**SMALL, **kwargs})
 
 
-@pytest.mark.parametrize("algo", [QCentral, VCentral])
-def test_central_variants_share_one_critic_trained_on_the_team_reward(algo, tmp_path):
+def test_q_central_critics_are_per_agent_and_learn_the_team_reward():
+    team = make(QCentral).learn(48)
+    # Each agent's joint critic reads (s, a^{-i}): a different layout per agent, so they are not shared.
+    assert len({id(m.policy.critic) for m in team.models.values()}) == 3
+    model = team.models["agent_1"]
+    np.testing.assert_array_equal(model._training_rewards(), model.rollout_buffer.team_rewards)
+
+
+def test_v_central_shares_one_critic_trained_on_the_team_reward(tmp_path):
+    algo = VCentral
     team = make(algo).learn(48)
     critics = {id(m.policy.critic) for m in team.models.values()}
     assert len(critics) == 1

@@ -1,6 +1,6 @@
 """The paper's comparison algorithms and an ablation, on the machinery of Q-Deco and V-Deco.
 
-- ``QCentral`` / ``VCentral``: every agent gets the true team reward; one shared critic.
+- ``QCentral`` / ``VCentral``: every agent gets the true team reward (V-Central: one shared critic).
 - ``QDecentral`` / ``VDecentral``: Zhang et al. (ICML 2018), consensus on the critic parameters.
 - ``QIndependent`` / ``VIndependent``: each agent learns from its own reward alone, with no communication.
 """

@@ -10,8 +10,11 @@ from sb3_deco.vdeco.vdeco import VDeco
 
 class QCentral(QDeco):
     """
-    Q-Central: a COMA-style critic ``Q(s, a)`` on the joint action, trained on the true team reward ``r̄``
-    and shared by all agents; agent i's advantage is ``Q(s, a) − Σ_b π^i(b | o^i) Q(s, (b, a^{-i}))``.
+    Q-Central: a COMA-style critic ``Q(s, a)`` on the joint action, trained on the true team reward ``r̄``;
+    agent i's advantage is ``Q(s, a) − Σ_b π^i(b | o^i) Q(s, (b, a^{-i}))``.
+
+    Each agent keeps its own joint critic: it reads ``(s, a^{-i})`` and outputs one value per own action, a
+    layout that differs from agent to agent (COMA shares one network by adding an agent-id input instead).
 
     A centralised-training reference: it needs every agent's reward. Train it through
     :class:`~sb3_deco.common.team.DecoTeam`; parameters as :class:`~sb3_deco.QDeco`.
@@ -21,7 +24,6 @@ class QCentral(QDeco):
     consensus_on = ()
     reward_source = "team"
     joint_critic = True
-    shares_critic = True
 
 
 class VCentral(VDeco):
