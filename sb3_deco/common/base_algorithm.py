@@ -423,13 +423,29 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             self.logger.record("deco/estimator_loss", loss)
 
     def _replay_samples(self, inputs: th.Tensor, targets: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        """Append the rollout to the reward replay (a FIFO of ``estimator_buffer_size`` samples) and return it."""
+        """
+        Write the rollout into the reward replay, a ring of ``estimator_buffer_size`` samples (the oldest are
+        overwritten; the fit samples uniformly, so order does not matter), and return its filled part.
+        """
+        capacity = self.estimator_buffer_size
+        if capacity <= 0:
+            return inputs, targets
         replay = getattr(self, "_reward_replay", None)
-        if replay is not None and self.estimator_buffer_size > 0:
-            inputs = th.cat([replay[0], inputs])[-self.estimator_buffer_size :]
-            targets = th.cat([replay[1], targets])[-self.estimator_buffer_size :]
-        self._reward_replay = (inputs, targets) if self.estimator_buffer_size > 0 else None
-        return inputs, targets
+        if replay is None:
+            replay = {
+                "inputs": th.zeros((capacity, inputs.shape[1]), dtype=inputs.dtype, device=inputs.device),
+                "targets": th.zeros(capacity, dtype=targets.dtype, device=targets.device),
+                "pos": 0,
+                "size": 0,
+            }
+            self._reward_replay = replay
+        n = min(len(inputs), capacity)
+        rows = (replay["pos"] + th.arange(n, device=inputs.device)) % capacity
+        replay["inputs"][rows] = inputs[-n:]
+        replay["targets"][rows] = targets[-n:]
+        replay["pos"] = (replay["pos"] + n) % capacity
+        replay["size"] = min(replay["size"] + n, capacity)
+        return replay["inputs"][: replay["size"]], replay["targets"][: replay["size"]]
 
     def _consensus_parts(self) -> list[th.Tensor]:
         parts = []
