@@ -56,6 +56,7 @@ __all__ = [
     "RandomNetworkedMDP",
     "RelativeValues",
     "agent_average_rewards",
+    "boltzmann_policy_ceiling",
     "average_reward",
     "average_reward_joint",
     "joint_policy_table",
@@ -580,6 +581,61 @@ def optimal_solution(env: RandomNetworkedMDP, max_iterations: int = 1000, tol: f
             )
         actions = np.where(improve, best, actions)
     raise RuntimeError(f"policy iteration did not converge in {max_iterations} iterations")
+
+
+def boltzmann_policy_ceiling(
+    env: RandomNetworkedMDP, steps: int = 1500, lr: float = 0.05, restarts: int = 4, seed: int = 0
+) -> tuple[float, np.ndarray]:
+    """The best ``J`` of the linear Boltzmann policy class ``π^i(b|s) ∝ exp(θ^i · f^i(s, b))``.
+
+    Exact gradient ascent on ``J(θ)`` (autograd through the stationary distribution), with Adam, from
+    ``θ = 0`` and from ``restarts`` random starts; returns the best. ``J`` is not concave in ``θ``, so this is a
+    lower bound on the class's supremum, and an upper reference for what a learner on these features can reach.
+
+    :param env: the MDP (its ``policy_features``)
+    :param steps: Adam steps per start
+    :param lr: Adam's step size
+    :param restarts: random starts besides ``θ = 0``
+    :param seed: seed of the random starts
+    :return: the best ``J`` and its ``θ`` of shape ``(N, L)``
+    """
+    import torch as th
+
+    features = th.as_tensor(env.policy_features, dtype=th.float64)  # (N, S, A, L)
+    transition = th.as_tensor(env.transition_flat, dtype=th.float64)  # (S, A^N, S)
+    reward = th.as_tensor(env.team_mean_reward_flat, dtype=th.float64)  # (S, A^N)
+    n_states = env.n_states
+    ones = th.ones(1, n_states, dtype=th.float64)
+
+    def gain(theta: th.Tensor) -> th.Tensor:
+        probs = th.softmax((features * theta[:, None, None, :]).sum(-1), dim=-1)  # (N, S, A)
+        joint = probs[0]
+        for i in range(1, env.n_agents):
+            joint = (joint.unsqueeze(-1) * probs[i].unsqueeze(1)).reshape(n_states, -1)
+        p_pi = th.einsum("sj,sjt->st", joint, transition)
+        # d (P − I) = 0 with Σ d = 1: replace one balance equation by the normalisation.
+        system = th.cat([(p_pi.T - th.eye(n_states, dtype=th.float64))[:-1], ones])
+        rhs = th.zeros(n_states, dtype=th.float64)
+        rhs[-1] = 1.0
+        d = th.linalg.solve(system, rhs)
+        return d @ (joint * reward).sum(-1)
+
+    rng = np.random.default_rng(seed)
+    shape = env.policy_features.shape[0], env.policy_features.shape[-1]
+    best_j, best_theta = -np.inf, np.zeros(shape)
+    for start in range(restarts + 1):
+        init = np.zeros(shape) if start == 0 else rng.normal(0.0, 1.0, size=shape)
+        theta = th.tensor(init, dtype=th.float64, requires_grad=True)
+        optimizer = th.optim.Adam([theta], lr=lr)
+        for _ in range(steps):
+            optimizer.zero_grad()
+            (-gain(theta)).backward()
+            optimizer.step()
+        with th.no_grad():
+            j = float(gain(theta))
+        if j > best_j:
+            best_j, best_theta = j, theta.detach().numpy().copy()
+    return best_j, best_theta
 
 
 def optimal_average_reward(env: RandomNetworkedMDP) -> float:

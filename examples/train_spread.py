@@ -7,6 +7,7 @@ This is the README's ``make demo``::
     python examples/train_spread.py --preset paper   # the paper's 2x64 ReLU, actor lr 1e-4, critic lr 2e-4
     python examples/train_spread.py --no-consensus   # ablation: every estimator fits only its own reward
     python examples/train_spread.py --algo qcentral  # a comparison: qcentral, qdecentral, qindependent, v...
+    python examples/train_spread.py --continuous     # Box(0, 1, (5,)) actions, as in the paper
 
 Each agent sees only its own reward (``reward_mode="private"``) and talks only to its two neighbours on a ring.
 The script evaluates the reloaded team and the uniform random policy on the same 100 reset seeds (a paired
@@ -82,6 +83,8 @@ class Args:
     seed: int = 0
     n_agents: int = 4
     max_cycles: int = 30
+    continuous: bool = False
+    """Box(0, 1, (5,)) actions (the paper's setting) instead of Discrete(5)"""
     eval_episodes: int = 100
     eval_seed: int = 10_000
     """episode k of the evaluation is reset with eval_seed + k, for both policies"""
@@ -147,14 +150,21 @@ def main(args: Args) -> dict:
     th.set_num_threads(args.threads)
     algo = ALGOS[args.algo]
     os.makedirs(args.out, exist_ok=True)
-    tag = args.algo + ("_paper" if args.preset == "paper" else "") + ("_noconsensus" if args.no_consensus else "")
+    tag = (
+        args.algo
+        + ("_paper" if args.preset == "paper" else "")
+        + ("_noconsensus" if args.no_consensus else "")
+        + ("_continuous" if args.continuous else "")
+    )
     hyper = copy.deepcopy(PRESETS[args.preset])
     consensus_kwargs = hyper.pop("consensus_kwargs")
     if args.no_consensus:
         consensus_kwargs["rounds"] = 0
 
     def make_env():
-        return spread.parallel_env(N=args.n_agents, max_cycles=args.max_cycles, reward_mode="private")
+        return spread.parallel_env(
+            N=args.n_agents, max_cycles=args.max_cycles, reward_mode="private", continuous_actions=args.continuous
+        )
 
     monitor_dir = os.path.join(args.out, f"monitor_{tag}")
     team = DecoTeam(
@@ -193,6 +203,7 @@ def main(args: Args) -> dict:
         "algorithm": algo.__name__,
         "preset": args.preset,
         "consensus": not args.no_consensus,
+        "continuous_actions": args.continuous,
         "timesteps": args.timesteps,
         "n_envs": args.n_envs,
         "seed": args.seed,

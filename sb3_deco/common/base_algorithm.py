@@ -20,6 +20,7 @@ with one rollout per iteration the difference is one mixing step of lag, and usi
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
@@ -30,11 +31,13 @@ from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import FloatSchedule, explained_variance, obs_as_tensor
 from torch import nn
-from torch.nn import functional as F
 
 from sb3_deco.common.buffers import DecoRolloutBuffer
+from sb3_deco.common.linear_features import FeatureTableRegressor
+from sb3_deco.common.losses import critic_loss, policy_gradient_loss, track_average
 from sb3_deco.common.policies import DecoPolicy
 from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
+from sb3_deco.common.schedules import StepDecay, rate_at
 from sb3_deco.common.utils import flat_dim, flatten_batch
 
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
@@ -50,8 +53,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     :param policy: the policy model to use (``"MlpPolicy"`` or a :class:`DecoPolicy` subclass)
     :param env: the agent's VecEnv view, given by :class:`~sb3_deco.common.team.DecoTeam`
-    :param learning_rate: actor learning rate, constant or a schedule of the progress remaining
-    :param critic_learning_rate: critic learning rate; the actor's when None
+    :param learning_rate: actor learning rate: constant, a schedule of the progress remaining, or a
+        :class:`~sb3_deco.common.schedules.StepDecay` on the step count (the paper's ``β_t = 1/t^0.95``)
+    :param critic_learning_rate: critic learning rate, of the same kinds; the actor's when None
     :param n_steps: steps per environment copy in a rollout
     :param batch_size: minibatch size of the actor-critic update
     :param n_epochs: epochs of the actor-critic update per rollout
@@ -66,7 +70,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param objective: ``"discounted"`` (γ and episode boundaries) or ``"average"`` (relative values with
         ``r − μ``, the paper's setting)
     :param critic_input: ``"state"`` (the global state ``s``, default) or ``"obs"`` (the agent's own observation)
-    :param estimator_learning_rate: SGD step size of the local reward-estimator fit
+    :param estimator_learning_rate: SGD step size of the local reward-estimator fit (constant or ``StepDecay``);
+        the fit minimises the squared error, so the step on ``λ`` is ``2 · rate · (r − R) ∇R``
     :param estimator_epochs: size of that fit per rollout, in passes over one rollout's worth of samples
     :param estimator_batch_size: its minibatch size
     :param estimator_buffer_size: how many recent ``(s, a, r^i)`` samples the fit draws from. The reward
@@ -74,9 +79,11 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         keep the estimator from over-fitting each rollout. ``0`` fits on the current rollout only.
     :param estimator_kwargs: ``net_arch`` (hidden sizes, ``[]`` for linear), ``activation_fn``,
         ``optimizer_class`` (default SGD) and ``optimizer_kwargs`` of the reward estimators, and
-        ``architecture``: ``"mlp"`` (default) or ``"pooled"`` (:class:`AgentPooledEstimator`, for teams of
-        interchangeable agents whose global state concatenates their observations; ``R(s, a; λ)`` only)
-    :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ``
+        ``architecture``: ``"mlp"`` (default), ``"pooled"`` (:class:`AgentPooledEstimator`, for teams of
+        interchangeable agents whose global state concatenates their observations; ``R(s, a; λ)`` only) or
+        ``"features"`` (:class:`~sb3_deco.common.linear_features.FeatureTableRegressor`, linear on the tables
+        ``joint_features`` ``(S, A^N, K)`` for ``λ`` and ``own_features`` ``(N, S, A, L)`` for ``ζ``)
+    :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ`` (constant or ``StepDecay``)
     :param n_baseline_samples: Q critics with Box actions: actions sampled from ``π^i`` for the Monte-Carlo
         counterfactual baseline ``mean_m Q(s, b_m)`` (and for expected-value bootstraps)
     :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
@@ -130,12 +137,12 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         max_grad_norm: float = 0.5,
         objective: str = "discounted",
         critic_input: str = "state",
-        estimator_learning_rate: float = 0.05,
+        estimator_learning_rate: float | StepDecay = 0.05,
         estimator_epochs: int = 4,
         estimator_batch_size: int = 256,
         estimator_buffer_size: int = 100_000,
         estimator_kwargs: dict[str, Any] | None = None,
-        mu_learning_rate: float = 0.1,
+        mu_learning_rate: float | StepDecay = 0.1,
         n_baseline_samples: int = 16,
         estimator_seed: int = 0,
         state_space: spaces.Space | None = None,
@@ -288,6 +295,10 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             state_dim=self.state_dim,
             joint_action_dim=self.joint_action_dim,
         )
+        policy_kwargs = dict(self.policy_kwargs)
+        if "agent_index" in inspect.signature(self.policy_class).parameters:
+            # Policies with per-agent tables (LinearFeaturePolicy) pick their own row.
+            policy_kwargs.setdefault("agent_index", self.agent_index)
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space,
             self.action_space,
@@ -295,7 +306,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             critic_input_dim=self._critic_input_dim(),
             critic_output_dim=self._critic_output_dim(),
             critic_lr_schedule=self.critic_lr_schedule,
-            **self.policy_kwargs,
+            **policy_kwargs,
         ).to(self.device)
         self.clip_range_schedule = None if self.clip_range is None else FloatSchedule(self.clip_range)
         self._setup_estimators()
@@ -306,20 +317,24 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         kwargs = self.estimator_kwargs
         arch, activation = kwargs.get("net_arch", (64, 64)), kwargs.get("activation_fn", nn.ReLU)
         architecture = kwargs.get("architecture", "mlp")
-        if architecture not in ("mlp", "pooled"):
-            raise ValueError(f"estimator architecture must be 'mlp' or 'pooled', got {architecture!r}")
+        if architecture not in ("mlp", "pooled", "features"):
+            raise ValueError(f"estimator architecture must be 'mlp', 'pooled' or 'features', got {architecture!r}")
         # A private RNG scope: every agent's λ starts from the same values (one shared seed),
         # without disturbing the global stream that seeds the rest of this agent.
         with th.random.fork_rng(devices=[]):
             th.manual_seed(seed)
             if architecture == "pooled" and joint:
                 model: RewardEstimator = self._pooled_estimator(arch, activation)
+            elif architecture == "features":
+                model = self._feature_estimator(joint)
             else:
                 model = RewardEstimator(input_dim, arch, activation)
+        if model.input_dim != input_dim:
+            raise ValueError(f"the {architecture!r} reward estimator reads {model.input_dim} inputs, not {input_dim}")
         model = model.to(self.device)
         optimizer_class = kwargs.get("optimizer_class", th.optim.SGD)
         optimizer = optimizer_class(
-            model.parameters(), lr=self.estimator_learning_rate, **kwargs.get("optimizer_kwargs", {})
+            model.parameters(), lr=rate_at(self.estimator_learning_rate, 1), **kwargs.get("optimizer_kwargs", {})
         )
         return model, optimizer
 
@@ -333,6 +348,20 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                 f"of {n} equal blocks (got state size {self.state_dim} and action sizes {sorted(action_blocks)})"
             )
         return AgentPooledEstimator(n, self.state_dim // n, action_blocks.pop(), net_arch, activation)
+
+    def _feature_estimator(self, joint: bool) -> FeatureTableRegressor:
+        # Linear on feature tables (paper Sec. 5.1): φ(s, a) for R(s, a; λ), f^i(s, a^i) for R(s, a^i; ζ).
+        key = "joint_features" if joint else "own_features"
+        table = self.estimator_kwargs.get(key)
+        if table is None or not isinstance(self.action_space, spaces.Discrete):
+            raise ValueError(
+                f"the 'features' estimator needs Discrete actions and estimator_kwargs[{key!r}]: "
+                "(S, A^N, K) joint features, or (N, S, A, L) own-action features"
+            )
+        table = np.asarray(table)
+        if not joint:
+            table = table[self.agent_index]
+        return FeatureTableRegressor(table, int(self.action_space.n))
 
     def _setup_estimators(self) -> None:
         if self.uses_reward_estimator:
@@ -412,15 +441,25 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         if block == 0:
             # Only the Central baselines see the team reward; everyone else tracks its own.
             source = buf.flat("team_rewards") if self.reward_source == "team" else rewards
-            self.mu = float(self.mu + self.mu_learning_rate * (float(source.mean()) - self.mu))
+            self.mu = float(track_average(self.mu, float(source.mean()), rate_at(self.mu_learning_rate, self._step)))
             if self.uses_reward_estimator:
                 self._fit_data = self._replay_samples(self._estimator_inputs(), self._tensor(rewards))
+                self._set_rate(self.estimator_optimizer, self.estimator_learning_rate)
         if self.uses_reward_estimator:
             share = max(1, round(self.estimator_epochs * len(rewards) / n_blocks))
             loss = fit_regression(
                 self.reward_estimator, self.estimator_optimizer, *self._fit_data, share, self.estimator_batch_size
             )
             self.logger.record("deco/estimator_loss", loss)
+
+    @property
+    def _step(self) -> int:
+        """The step count ``t`` of :class:`~sb3_deco.common.schedules.StepDecay` rates: steps per env copy so far."""
+        return self.num_timesteps // max(self.n_envs, 1)
+
+    def _set_rate(self, optimizer: th.optim.Optimizer, rate: float | StepDecay) -> None:
+        for group in optimizer.param_groups:
+            group["lr"] = rate_at(rate, self._step)
 
     def _replay_samples(self, inputs: th.Tensor, targets: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """
@@ -521,8 +560,13 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     # ------------------------------------------------------------------ update
     def _update_learning_rate(self, optimizers: Any) -> None:  # type: ignore[override]
-        actor_lr = self.lr_schedule(self._current_progress_remaining)
-        critic_lr = self.critic_lr_schedule(self._current_progress_remaining)
+        actor_lr, critic_lr = (
+            rate.at(self._step) if isinstance(rate, StepDecay) else schedule(self._current_progress_remaining)
+            for rate, schedule in (
+                (self.learning_rate, self.lr_schedule),
+                (self.critic_learning_rate, self.critic_lr_schedule),
+            )
+        )
         self.logger.record("train/learning_rate", actor_lr)
         self.logger.record("train/critic_learning_rate", critic_lr)
         actor_group, critic_group = self.policy.optimizer.param_groups
@@ -576,17 +620,15 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                 advantages = batch.advantages
                 if self.normalize_advantage and len(advantages) > 1:
                     advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-                if clip_range is None:
-                    policy_loss = -(advantages * log_prob).mean()
-                else:
+                policy_loss = policy_gradient_loss(log_prob, advantages, batch.old_log_prob, clip_range).mean()
+                if clip_range is not None:
                     ratio = th.exp(log_prob - batch.old_log_prob)
-                    surrogate = th.min(advantages * ratio, advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
-                    policy_loss = -surrogate.mean()
                     clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
                 entropy_loss = -th.mean(entropy) if entropy is not None else -th.mean(-log_prob)
                 loss = policy_loss + self.ent_coef * entropy_loss
                 if self.trains_critic:
-                    value_loss = F.mse_loss(batch.returns, self.q_values(self._critic_batch_input(batch), actions))
+                    values = self.q_values(self._critic_batch_input(batch), actions)
+                    value_loss = critic_loss(batch.returns, values).mean()
                     loss = loss + self.vf_coef * value_loss
                     value_losses.append(value_loss.item())
                 self.policy.optimizer.zero_grad()

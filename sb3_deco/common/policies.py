@@ -80,7 +80,6 @@ class DecoPolicy(BasePolicy):
         if net_arch is None:
             net_arch = dict(pi=[64, 64], vf=[64, 64])
         self.net_arch = net_arch
-        pi_arch, vf_arch = (net_arch["pi"], net_arch["vf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
         self.activation_fn = activation_fn
         self.ortho_init = ortho_init
         self.log_std_init = log_std_init
@@ -89,25 +88,7 @@ class DecoPolicy(BasePolicy):
 
         self.features_extractor = self.make_features_extractor()
         self.features_dim = self.features_extractor.features_dim
-        self.actor_net = nn.Sequential(*create_mlp(self.features_dim, -1, list(pi_arch), activation_fn))
-        latent_pi = pi_arch[-1] if len(pi_arch) > 0 else self.features_dim
-        self.action_dist: Distribution = make_proba_distribution(action_space)
-        if isinstance(action_space, spaces.Box):
-            self.action_net, self.log_std = self.action_dist.proba_distribution_net(  # type: ignore[call-arg, misc]
-                latent_dim=latent_pi, log_std_init=log_std_init
-            )
-        else:
-            self.action_net = self.action_dist.proba_distribution_net(latent_dim=latent_pi)  # type: ignore[call-arg]
-        self.critic = nn.Sequential(
-            *create_mlp(self.critic_input_dim, self.critic_output_dim, list(vf_arch), activation_fn)
-        )
-        if ortho_init:
-            gains = {self.features_extractor: np.sqrt(2), self.actor_net: np.sqrt(2), self.action_net: 0.01}
-            for module, gain in gains.items():
-                module.apply(partial(self.init_weights, gain=gain))
-            self.critic.apply(partial(self.init_weights, gain=np.sqrt(2)))
-            self.critic[-1].apply(partial(self.init_weights, gain=1.0))
-
+        self._build_networks()
         critic_lr_schedule = critic_lr_schedule or lr_schedule
         self.optimizer = self.optimizer_class(  # type: ignore[call-arg]
             [
@@ -116,6 +97,29 @@ class DecoPolicy(BasePolicy):
             ],
             **self.optimizer_kwargs,
         )
+
+    def _build_networks(self) -> None:
+        """Build the actor (features extractor, MLP, action head) and the critic MLP."""
+        net_arch = self.net_arch
+        pi_arch, vf_arch = (net_arch["pi"], net_arch["vf"]) if isinstance(net_arch, dict) else (net_arch, net_arch)
+        activation_fn = self.activation_fn
+        self.actor_net = nn.Sequential(*create_mlp(self.features_dim, -1, list(pi_arch), activation_fn))
+        latent_pi = pi_arch[-1] if len(pi_arch) > 0 else self.features_dim
+        self.action_dist: Distribution = make_proba_distribution(self.action_space)
+        if isinstance(self.action_space, spaces.Box):
+            self.action_net, self.log_std = self.action_dist.proba_distribution_net(  # type: ignore[call-arg, misc]
+                latent_dim=latent_pi, log_std_init=self.log_std_init
+            )
+        else:
+            self.action_net = self.action_dist.proba_distribution_net(latent_dim=latent_pi)  # type: ignore[call-arg]
+        critic = nn.Sequential(*create_mlp(self.critic_input_dim, self.critic_output_dim, list(vf_arch), activation_fn))
+        if self.ortho_init:
+            gains = {self.features_extractor: np.sqrt(2), self.actor_net: np.sqrt(2), self.action_net: 0.01}
+            for module, gain in gains.items():
+                module.apply(partial(self.init_weights, gain=gain))
+            critic.apply(partial(self.init_weights, gain=np.sqrt(2)))
+            critic[-1].apply(partial(self.init_weights, gain=1.0))
+        self.critic: nn.Module = critic
 
     def actor_parameters(self) -> list[nn.Parameter]:
         """:return: the parameters ``θ`` of the actor (features extractor, actor MLP, action head)"""

@@ -91,6 +91,7 @@ class VDeco(DecoOnPolicyAlgorithm):
             own_actions = np.clip(own_actions, self.action_space.low, self.action_space.high)
         own = flatten_batch(self.action_space, own_actions)
         x = self._tensor(np.concatenate([buf.flat("states"), own], axis=1))
+        self._set_rate(self.truncated_optimizer, self.estimator_learning_rate)
         loss = fit_regression(
             self.truncated_estimator,
             self.truncated_optimizer,

@@ -1,0 +1,234 @@
+"""Linear models on fixed feature tables: the function approximation of the paper's Sec. 5.1.
+
+On a finite MDP whose state is a ``Discrete(S)`` index (one-hot in every model input), every linear model
+looks its features up in a table:
+
+- the actor, a Boltzmann policy ``π(b | s) ∝ exp(θ · f(s, b))`` (:class:`LinearFeaturePolicy`);
+- the truncated critic ``Q̃(s, b) = ω_b · ϕ(s)`` (``ϕ(s) ⊗ onehot(b)``) and ``V(s) = ν · ϕ(s)``;
+- the joint critic ``Q(s, (b, a^{-i})) = w · φ(s, (b, a^{-i}))``;
+- the reward estimators ``R(s, a; λ) = λ · φ(s, a)`` and ``R(s, a^i; ζ) = ζ · f(s, a^i)``
+  (:class:`FeatureTableRegressor`, ``estimator_kwargs={"architecture": "features", ...}``).
+
+All parameters start at zero (the uniform policy). The paper leaves the features' use open; these are the
+choices of DESIGN.md §2. :mod:`sb3_deco.common.batched_linear` runs the same models batched over agents.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import CategoricalDistribution, Distribution
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.reward_estimators import RewardEstimator
+
+
+def feature_logits(features: th.Tensor, theta: th.Tensor) -> th.Tensor:
+    """
+    Logits of a Boltzmann policy linear in action features.
+
+    :param features: ``(..., n_actions, L)`` features ``f(s, b)`` of every action
+    :param theta: ``(..., L)`` policy parameters (broadcast against ``features``' leading axes)
+    :return: ``(..., n_actions)`` ``θ · f(s, b)``
+    """
+    return (features * theta.unsqueeze(-2)).sum(dim=-1)
+
+
+def block_indices(x: th.Tensor, n_states: int, n_blocks: int, block_size: int) -> tuple[th.Tensor, th.Tensor]:
+    """
+    Decode ``[onehot(s), onehot(a_1), ..., onehot(a_m)]`` rows.
+
+    :return: the state indices ``(batch,)`` and the action indices ``(batch, m)``
+    """
+    states = x[:, :n_states].argmax(dim=1)
+    actions = x[:, n_states:].reshape(len(x), n_blocks, block_size).argmax(dim=2)
+    return states, actions
+
+
+def ravel_actions(actions: th.Tensor, n_actions: int) -> th.Tensor:
+    """:return: the flat index of ``(..., m)`` actions, the first one most significant (NumPy's C order)"""
+    index = th.zeros(actions.shape[:-1], dtype=th.long, device=actions.device)
+    for k in range(actions.shape[-1]):
+        index = index * n_actions + actions[..., k]
+    return index
+
+
+class FeatureTableRegressor(RewardEstimator):
+    """
+    A linear regression ``w · φ(s, a_1, ..., a_m)`` on a feature table, for inputs
+    ``[onehot(s), onehot(a_1), ..., onehot(a_m)]``: the global ``R(s, a; λ)`` on ``φ(s, a)`` (all agents'
+    actions) or the truncated ``R(s, a^i; ζ)`` on ``f(s, a^i)`` (the agent's own).
+
+    :param features: ``(S, A^m, K)`` the features of every state and action tuple
+    :param n_actions: actions per block ``A``
+    """
+
+    features: th.Tensor
+
+    def __init__(self, features: np.ndarray, n_actions: int):
+        nn.Module.__init__(self)
+        table = np.asarray(features, dtype=np.float32)
+        n_states, n_tuples, _ = table.shape
+        self.n_states, self.n_actions = n_states, int(n_actions)
+        self.n_blocks = round(np.log(n_tuples) / np.log(n_actions))
+        if self.n_actions**self.n_blocks != n_tuples:
+            raise ValueError(f"feature table of {n_tuples} action tuples is not a power of n_actions={n_actions}")
+        self.input_dim = n_states + self.n_blocks * self.n_actions
+        self.register_buffer("features", th.as_tensor(table))
+        self.weight = nn.Parameter(th.zeros(table.shape[-1]))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        states, actions = block_indices(x, self.n_states, self.n_blocks, self.n_actions)
+        return self.features[states, ravel_actions(actions, self.n_actions)] @ self.weight
+
+
+class StateFeatureCritic(nn.Module):
+    """
+    ``ϕ(s) W`` on a one-hot state: ``V(s)`` with one output, ``Q̃(s, ·)`` (features ``ϕ(s) ⊗ onehot(b)``) with
+    one output per own action.
+
+    :param state_features: ``(S, D)`` the table ``ϕ``
+    :param n_outputs: 1 for V, ``n_actions`` for Q
+    """
+
+    features: th.Tensor
+
+    def __init__(self, state_features: np.ndarray, n_outputs: int):
+        super().__init__()
+        self.register_buffer("features", th.as_tensor(np.asarray(state_features, dtype=np.float32)))
+        self.weight = nn.Parameter(th.zeros(np.shape(state_features)[1], n_outputs))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return self.features[x.argmax(dim=1)] @ self.weight
+
+
+class JointFeatureCritic(nn.Module):
+    """
+    Agent i's joint critic ``Q(s, (b, a^{-i})) = w · φ(s, (b, a^{-i}))``, for every own action ``b``, on inputs
+    ``[onehot(s), onehot(a^j) for j ≠ i]``.
+
+    :param joint_features: ``(S, A^N, K)`` the table ``φ`` (flat joint-action axis, agent 0 most significant)
+    :param n_agents: N
+    :param n_actions: actions per agent
+    :param agent_index: i
+    """
+
+    features: th.Tensor
+
+    def __init__(self, joint_features: np.ndarray, n_agents: int, n_actions: int, agent_index: int):
+        super().__init__()
+        self.register_buffer("features", th.as_tensor(np.asarray(joint_features, dtype=np.float32)))
+        self.n_agents, self.n_actions, self.agent_index = n_agents, n_actions, agent_index
+        self.weight = nn.Parameter(th.zeros(np.shape(joint_features)[-1]))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        n_states = int(self.features.shape[0])
+        states, others = block_indices(x, n_states, self.n_agents - 1, self.n_actions)
+        own = th.arange(self.n_actions, device=x.device).view(1, -1, 1).expand(len(x), -1, 1)
+        spread = others.unsqueeze(1).expand(-1, self.n_actions, -1)
+        joint = th.cat([spread[..., : self.agent_index], own, spread[..., self.agent_index :]], dim=2)
+        return self.features[states.unsqueeze(1), ravel_actions(joint, self.n_actions)] @ self.weight
+
+
+class LinearFeaturePolicy(DecoPolicy):
+    """
+    A Boltzmann actor ``π(b | s) ∝ exp(θ · f^i(s, b))`` and a linear critic on feature tables, for a
+    ``Discrete(S)`` observation that is the state index (the random networked MDP). Use it with plain SGD
+    (``optimizer_class=th.optim.SGD``, the default here) to get the paper's linear actor and critic steps.
+
+    The critic follows the algorithm's critic input: the state alone gives ``Q̃(s, ·) = ϕ(s) W`` or
+    ``V(s) = ϕ(s) · ν``; the state with the others' actions (joint critics) gives ``w · φ(s, (b, a^{-i}))``.
+
+    :param observation_space: ``Discrete(S)``
+    :param action_space: ``Discrete(A)``
+    :param lr_schedule: actor learning-rate schedule
+    :param policy_features: ``(N, S, A, L)`` every agent's ``f^i(s, b)``; the agent uses row ``agent_index``
+    :param state_features: ``(S, D)`` the table ``ϕ(s)``
+    :param joint_features: ``(S, A^N, K)`` the table ``φ(s, a)`` (joint critics only)
+    :param agent_index: this agent's index ``i``
+    :param critic_input_dim: set by the algorithm
+    :param critic_output_dim: set by the algorithm
+    :param critic_lr_schedule: critic learning-rate schedule
+    :param optimizer_class: optimiser (SGD by default)
+    :param optimizer_kwargs: its keyword arguments
+    """
+
+    actor_features: th.Tensor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        policy_features: np.ndarray | None = None,
+        state_features: np.ndarray | None = None,
+        joint_features: np.ndarray | None = None,
+        agent_index: int = 0,
+        critic_input_dim: int = 1,
+        critic_output_dim: int = 1,
+        critic_lr_schedule: Schedule | None = None,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.SGD,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ):
+        if not (isinstance(observation_space, spaces.Discrete) and isinstance(action_space, spaces.Discrete)):
+            raise ValueError("LinearFeaturePolicy needs a Discrete state-index observation and Discrete actions")
+        if policy_features is None or state_features is None:
+            raise ValueError("LinearFeaturePolicy needs policy_features (N, S, A, L) and state_features (S, D)")
+        self.policy_features = np.asarray(policy_features)
+        self.state_features = np.asarray(state_features)
+        self.joint_features = None if joint_features is None else np.asarray(joint_features)
+        self.agent_index = int(agent_index)
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            critic_input_dim=critic_input_dim,
+            critic_output_dim=critic_output_dim,
+            critic_lr_schedule=critic_lr_schedule,
+            net_arch=[],
+            ortho_init=False,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs or {},
+        )
+
+    def _build_networks(self) -> None:
+        table = self.policy_features[self.agent_index]
+        n_states, n_actions = table.shape[:2]
+        self.register_buffer("actor_features", th.as_tensor(table, dtype=th.float32))
+        self.theta = nn.Parameter(th.zeros(table.shape[-1]))
+        self.action_dist = CategoricalDistribution(n_actions)
+        if self.critic_input_dim == n_states:
+            self.critic = StateFeatureCritic(self.state_features, self.critic_output_dim)
+        else:
+            if self.joint_features is None:
+                raise ValueError("a joint critic needs joint_features (S, A^N, K)")
+            n_agents = self.policy_features.shape[0]
+            self.critic = JointFeatureCritic(self.joint_features, n_agents, n_actions, self.agent_index)
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        return [self.theta]
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        return dict(
+            observation_space=self.observation_space,
+            action_space=self.action_space,
+            lr_schedule=self._dummy_schedule,
+            policy_features=self.policy_features,
+            state_features=self.state_features,
+            joint_features=self.joint_features,
+            agent_index=self.agent_index,
+            critic_input_dim=self.critic_input_dim,
+            critic_output_dim=self.critic_output_dim,
+            optimizer_class=self.optimizer_class,
+            optimizer_kwargs=self.optimizer_kwargs,
+        )
+
+    def get_distribution(self, obs: PyTorchObs) -> Distribution:
+        states = th.as_tensor(obs, device=self.device).long().reshape(-1)
+        logits = feature_logits(self.actor_features[states], self.theta)
+        return self.action_dist.proba_distribution(action_logits=logits)

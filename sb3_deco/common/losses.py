@@ -1,0 +1,52 @@
+"""The update maths of one agent, written once for the per-agent learners and the batched linear path.
+
+Each function returns per-sample terms. A per-agent learner averages them over its minibatch; the batched
+path (:mod:`sb3_deco.common.batched_linear`, one sample per agent per step) sums them over agents, which gives
+every agent the gradient of its own loss because the agents' parameters are disjoint.
+"""
+
+from __future__ import annotations
+
+import torch as th
+
+
+def policy_gradient_loss(
+    log_prob: th.Tensor, advantages: th.Tensor, old_log_prob: th.Tensor | None = None, clip_range: float | None = None
+) -> th.Tensor:
+    """
+    The actor's loss per sample: ``−Ã log π(a | o)`` (the paper's plain step ``θ ← θ + β Ã ∇ log π``), or PPO's
+    clipped surrogate ``−min(Ã ρ, Ã clip(ρ, 1 ± ε))`` with ``ρ = π / π_old``.
+
+    :param log_prob: ``log π(a | o)`` of the actions taken
+    :param advantages: their advantages ``Ã``
+    :param old_log_prob: the log-probabilities at collection time (PPO only)
+    :param clip_range: PPO's ``ε``; None for the plain policy gradient
+    :return: the loss terms, same shape as ``log_prob``
+    """
+    if clip_range is None:
+        return -(advantages * log_prob)
+    assert old_log_prob is not None
+    ratio = th.exp(log_prob - old_log_prob)
+    return -th.min(advantages * ratio, advantages * th.clamp(ratio, 1 - clip_range, 1 + clip_range))
+
+
+def critic_loss(targets: th.Tensor, values: th.Tensor) -> th.Tensor:
+    """
+    The critic's squared TD error per sample, ``(y − Q)²``. With ``vf_coef = 0.5`` and SGD its step is the
+    paper's critic step ``ω ← ω + α (y − Q) ∇Q`` (Alg. 1, line 10).
+
+    :param targets: the TD(λ)/SARSA targets ``y`` (no gradient flows through them)
+    :param values: the critic's values of the samples
+    """
+    return (targets.detach() - values) ** 2
+
+
+def track_average(mu: float | th.Tensor, target: float | th.Tensor, rate: float) -> float | th.Tensor:
+    """
+    The average-reward estimate's step ``μ̃ = μ + α_μ (r − μ)`` (Alg. 1 and 2, line 7).
+
+    :param mu: the current estimate(s)
+    :param target: the reward (mean over the rollout)
+    :param rate: ``α_μ``
+    """
+    return mu + rate * (target - mu)
