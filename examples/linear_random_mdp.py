@@ -69,6 +69,8 @@ class Run:
     beta_scale: float
     n_agents: int = 10
     n_states: int = 10
+    beta_offset: float = 0.0
+    """t_0 of β_t = cβ / (t + t_0)^0.95 (0 is the paper's schedule)"""
     reward_features: int | None = None
     """K of the estimator's φ(s, a): None is the env's own table (K=12); 0 is tabular (one-hot (s, a))"""
     record_every: int = 100
@@ -160,7 +162,7 @@ def one_run(run: Run) -> dict:
         VARIANTS[run.variant],
         env,
         graph,
-        learning_rate=StepDecay(cb, 0.95),
+        learning_rate=StepDecay(cb, 0.95, run.beta_offset),
         critic_learning_rate=StepDecay(ca, 0.85),
         # The squared-error fit's gradient carries a factor 2: half the rate is Alg. 1's λ step with α_t.
         estimator_learning_rate=StepDecay(ca / 2, 0.85),
@@ -382,6 +384,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, help="override the setting's horizon")
     parser.add_argument("--alpha-scale", type=float, help="cα of α_t = cα / t^0.85 (critic, μ, λ)")
     parser.add_argument("--beta-scale", type=float, help="cβ of β_t = cβ / t^0.95 (actor)")
+    parser.add_argument("--beta-offset", type=float, default=0.0, help="t_0 of β_t = cβ / (t + t_0)^0.95")
     parser.add_argument("--reward-features", type=int, help="K of the estimator's φ(s, a); 0 for tabular")
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--sweep", action="store_true", help="the step-size sweep that chose the tuned setting")
@@ -409,6 +412,7 @@ def study(args: argparse.Namespace, setting: dict) -> None:
     label = (
         f"{args.setting}: {setting['iterations']} iterations, "
         f"cα={setting['alpha_scale']:g}, cβ={setting['beta_scale']:g}"
+        + (f", β offset {args.beta_offset:g}" if args.beta_offset else "")
     )
     if args.plot_only:
         with open(os.path.join(args.out, "results.json")) as f:
@@ -418,7 +422,14 @@ def study(args: argparse.Namespace, setting: dict) -> None:
     else:
         refs = references(args.seeds, 10, 10, args.jobs)
         runs = [
-            Run(name, seed, reward_features=args.reward_features, record_every=args.record_every, **setting)
+            Run(
+                name,
+                seed,
+                reward_features=args.reward_features,
+                record_every=args.record_every,
+                beta_offset=args.beta_offset,
+                **setting,
+            )
             for name in args.variants
             for seed in args.seeds
         ]

@@ -127,6 +127,13 @@ def test_batched_path_matches_the_per_agent_path_over_200_iterations(algo):
     assert np.abs(mine["theta"]).max() > 0.1, "the policies moved, so the comparison is not between two zeros"
 
 
+def test_step_decay_values():
+    assert StepDecay(2.0, 0.5).at(4) == pytest.approx(1.0) and StepDecay(2.0, 0.5).at(0) == pytest.approx(2.0)
+    assert StepDecay(2.0, 0.5, offset=5).at(4) == pytest.approx(2 / 3) and StepDecay(2.0, 0.5, offset=3)(1.0) == 1.0
+    with pytest.raises(ValueError, match="offset"):
+        StepDecay(1.0, 0.5, offset=-1)
+
+
 def test_step_decay_rates_continue_after_save_and_load(tmp_path):
     env = make_env()
     graph = nx.cycle_graph(env.n_agents)

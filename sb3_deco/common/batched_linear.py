@@ -68,7 +68,7 @@ def online_linear_kwargs(
     phi = env.reward_features_flat if joint_features is None else np.asarray(joint_features)
     phi_estimator = phi if estimator_features is None else np.asarray(estimator_features)
     if isinstance(critic_rate, StepDecay):
-        half: float | StepDecay = StepDecay(critic_rate.scale / 2, critic_rate.power)
+        half: float | StepDecay = StepDecay(critic_rate.scale / 2, critic_rate.power, critic_rate.offset)
     else:
         half = critic_rate / 2
     return dict(
