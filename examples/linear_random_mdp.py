@@ -38,7 +38,7 @@ import torch as th  # noqa: E402
 
 from envs import random_mdp  # noqa: E402
 from sb3_deco import QCentral, QDecentral, QDeco, VCentral, VDecentral, VDeco  # noqa: E402
-from sb3_deco.common.batched_linear import BatchedLinearTeam  # noqa: E402
+from sb3_deco.common.batched_linear import BatchedLinearTeam, squared_error_rate  # noqa: E402
 from sb3_deco.common.schedules import StepDecay  # noqa: E402
 
 VARIANTS = {
@@ -164,8 +164,7 @@ def one_run(run: Run) -> dict:
         graph,
         learning_rate=StepDecay(cb, 0.95, run.beta_offset),
         critic_learning_rate=StepDecay(ca, 0.85),
-        # The squared-error fit's gradient carries a factor 2: half the rate is Alg. 1's λ step with α_t.
-        estimator_learning_rate=StepDecay(ca / 2, 0.85),
+        estimator_learning_rate=squared_error_rate(StepDecay(ca, 0.85)),  # Alg. 1's λ step with α_t
         mu_learning_rate=StepDecay(ca, 0.85),
         estimator_features=estimator_table(env, run.reward_features, run.seed),
         consensus_kwargs={"rounds": 1, "edge_drop_prob": run.edge_drop_prob},

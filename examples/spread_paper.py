@@ -77,7 +77,7 @@ def one_run(job: dict) -> dict:
     )
     cpu, wall = time.process_time(), time.time()
     summary = train_spread.main(args)
-    tag = job["algo"] + ("_paper" if job["preset"] == "paper" else "") + ("_continuous" if job["continuous"] else "")
+    tag = train_spread.run_tag(args)
     record = {
         "variant": VARIANTS[job["algo"]],
         "algo": job["algo"],

@@ -146,16 +146,21 @@ def learning_curve(monitor: str, random_mean: float, final: float, title: str, p
     plt.close(fig)
 
 
-def main(args: Args) -> dict:
-    th.set_num_threads(args.threads)
-    algo = ALGOS[args.algo]
-    os.makedirs(args.out, exist_ok=True)
-    tag = (
+def run_tag(args: Args) -> str:
+    """:return: the suffix of this run's files: the algorithm, then the options that change it"""
+    return (
         args.algo
         + ("_paper" if args.preset == "paper" else "")
         + ("_noconsensus" if args.no_consensus else "")
         + ("_continuous" if args.continuous else "")
     )
+
+
+def main(args: Args) -> dict:
+    th.set_num_threads(args.threads)
+    algo = ALGOS[args.algo]
+    os.makedirs(args.out, exist_ok=True)
+    tag = run_tag(args)
     hyper = copy.deepcopy(PRESETS[args.preset])
     consensus_kwargs = hyper.pop("consensus_kwargs")
     if args.no_consensus:

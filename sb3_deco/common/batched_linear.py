@@ -45,6 +45,16 @@ if TYPE_CHECKING:
 Sampler = Callable[[np.ndarray, str], np.ndarray]
 
 
+def squared_error_rate(rate: float | StepDecay) -> float | StepDecay:
+    """
+    :return: the rate at which SGD on ``(r − w·φ)²`` takes the step ``w ← w + rate' (r − w·φ) φ`` of the paper's
+        listing: half of ``rate``, since the squared error's gradient carries a factor 2
+    """
+    if isinstance(rate, StepDecay):
+        return StepDecay(rate.scale / 2, rate.power, rate.offset)
+    return rate / 2
+
+
 def online_linear_kwargs(
     env: RandomNetworkedMDP,
     actor_rate: float | StepDecay,
@@ -67,10 +77,6 @@ def online_linear_kwargs(
     """
     phi = env.reward_features_flat if joint_features is None else np.asarray(joint_features)
     phi_estimator = phi if estimator_features is None else np.asarray(estimator_features)
-    if isinstance(critic_rate, StepDecay):
-        half: float | StepDecay = StepDecay(critic_rate.scale / 2, critic_rate.power, critic_rate.offset)
-    else:
-        half = critic_rate / 2
     return dict(
         policy=LinearFeaturePolicy,
         policy_kwargs=dict(policy_features=env.policy_features, state_features=env.state_features, joint_features=phi),
@@ -85,7 +91,7 @@ def online_linear_kwargs(
         max_grad_norm=float("inf"),
         learning_rate=actor_rate,
         critic_learning_rate=critic_rate,
-        estimator_learning_rate=half,
+        estimator_learning_rate=squared_error_rate(critic_rate),
         mu_learning_rate=critic_rate,
         estimator_epochs=1,
         estimator_batch_size=1,
@@ -232,8 +238,8 @@ class BatchedLinearTeam:
         """One online iteration of every agent (the module docstring's steps 1–5)."""
         algo, n = self.algo_class, self.n_agents
         s = self.state
-        with th.no_grad():
-            probs_s = self._probs(s)
+        log_probs = th.log_softmax(feature_logits(self.policy_features[:, s], self.theta), dim=-1)
+        probs_s = log_probs.detach().exp()
         actions = th.as_tensor(self.sampler(probs_s.numpy().astype(np.float64), "act"), dtype=th.long)
         obs, rew, _, _, _ = self.env.step({agent: int(actions[i]) for i, agent in enumerate(self.agents)})
         rewards_64 = np.array([rew[agent] for agent in self.agents])
@@ -277,7 +283,6 @@ class BatchedLinearTeam:
             targets = critic_rewards - self.mu + next_values
 
         # 4–5. Advantages, then the actor and critic steps on the same losses as DecoOnPolicyAlgorithm.train.
-        log_probs = th.log_softmax(feature_logits(self.policy_features[:, s], self.theta), dim=-1)
         taken = log_probs.gather(1, actions.view(-1, 1)).squeeze(1)
         if algo.critic_kind == "q":
             q_all = self._q_all(s, actions)
