@@ -1,16 +1,21 @@
 """The paper's Sec. 5.2 study on MPE Cooperative Spread (Fig. 6): all eight variants over several seeds.
 
-Every variant trains with the tuned defaults of ``train_spread.py`` (2x64 networks), private rewards for Deco,
-Decentral and Independent, the true team reward for Central, and a ring graph. The paper's preset (actor lr
-1e-4, critic lr 2e-4, 2x64 ReLU) also runs for Q-Deco, V-Deco and their Central counterparts::
+Every variant trains with a preset of ``train_spread.py`` (2x64 networks), private rewards for Deco, Decentral
+and Independent, the team reward ``r̄`` (the mean of the private rewards) for Central, and a ring graph::
 
-    python examples/spread_paper.py --budget 150000 --seeds 0 1 2 --jobs 2 --out results/spread_paper
-    python examples/spread_paper.py --continuous ...   # Box(0, 1, (5,)) actions, as the paper ran Spread
+    python examples/spread_paper.py --setting paper --budget 300000 --seeds 0 1 2 --presets tuned
+    python examples/spread_paper.py --budget 150000 --seeds 0 1 2 --presets tuned   # discrete, private rewards
 
-Each run is ``train_spread.main`` (train, save, reload, evaluate on 100 paired reset seeds against the uniform
-random policy). A run whose summary already exists is read back, not retrained, so an interrupted study resumes.
-Writes ``spread_study.json`` (every run's numbers, per-variant medians, binned curves) and ``spread_study.png``
-(team return against joint env steps, mean ± std over seeds), and prints the table.
+``--setting paper`` is Sec. 5.2 as written: Box(0, 1, (5,)) actions and ``reward_mode="nearest"`` (each agent's
+distance to its closest landmark, −1 per collision). ``--presets`` picks ``tuned``, ``paper`` (actor lr 1e-4,
+critic lr 2e-4, 2x64 ReLU) and/or ``defaults`` (the library's defaults).
+
+Each run is ``train_spread.main`` (train on the vectorised Spread, save, reload, evaluate on mpe2 over 100 reset
+seeds, paired against the uniform random policy and, for Box actions, the stand-still policy). All runs use the
+same evaluation seeds, so variants are also compared paired: Q-Deco against Q-Central and Q-Decentral (and V
+likewise), per training seed. A run whose record already exists is read back, not retrained, so an interrupted
+study resumes. Writes ``spread_study<suffix>.json`` (every run, per-variant summaries, paired comparisons, binned
+curves) and ``spread_study<suffix>.png`` (team return against joint env steps, mean ± std over seeds).
 """
 
 from __future__ import annotations
@@ -43,12 +48,21 @@ VARIANTS = {
     "vdecentral": "V-Decentral",
     "vindependent": "V-Independent",
 }
-PAPER_PRESET_VARIANTS = ("qdeco", "vdeco", "qcentral", "vcentral")
+PRESETS = ("tuned", "paper", "defaults")
+#: Deco against its counterparts, paired on the same training and evaluation seeds.
+COUNTERPARTS = {
+    "qdeco": ("qcentral", "qdecentral", "qindependent"),
+    "vdeco": ("vcentral", "vdecentral", "vindependent"),
+}
 N_BINS = 20
 
 
-def run_dir(out: str, algo: str, preset: str, seed: int, continuous: bool) -> str:
-    return os.path.join(out, "runs", f"{algo}_{preset}{'_continuous' if continuous else ''}_seed{seed}")
+def setting_suffix(continuous: bool, reward_mode: str) -> str:
+    return ("_continuous" if continuous else "") + ("" if reward_mode == "private" else f"_{reward_mode}")
+
+
+def run_dir(out: str, algo: str, preset: str, seed: int, continuous: bool, reward_mode: str) -> str:
+    return os.path.join(out, "runs", f"{algo}_{preset}{setting_suffix(continuous, reward_mode)}_seed{seed}")
 
 
 def curve(monitor: str, budget: int) -> list[float | None]:
@@ -61,7 +75,7 @@ def curve(monitor: str, budget: int) -> list[float | None]:
 
 def one_run(job: dict) -> dict:
     """Train and evaluate one (variant, preset, seed); returns its record (read back when it exists)."""
-    out = run_dir(job["out"], job["algo"], job["preset"], job["seed"], job["continuous"])
+    out = run_dir(job["out"], job["algo"], job["preset"], job["seed"], job["continuous"], job["reward_mode"])
     record_path = os.path.join(out, "record.json")
     if os.path.exists(record_path):
         with open(record_path) as f:
@@ -72,6 +86,7 @@ def one_run(job: dict) -> dict:
         timesteps=job["budget"],
         seed=job["seed"],
         continuous=job["continuous"],
+        reward_mode=job["reward_mode"],
         eval_episodes=job["eval_episodes"],
         out=out,
     )
@@ -85,11 +100,19 @@ def one_run(job: dict) -> dict:
         "seed": job["seed"],
         "budget": job["budget"],
         "continuous": job["continuous"],
+        "reward_mode": job["reward_mode"],
         "cpu_seconds": time.process_time() - cpu,
         "wall_seconds": time.time() - wall,
         "curve": curve(os.path.join(out, f"monitor_{tag}", "team.monitor.csv"), job["budget"]),
         **{k: summary[k] for k in ("trained_mean", "random_mean", "mean_diff", "se_diff", "train_seconds")},
         "estimator_r2": float(np.mean(list(summary["estimator_r2"].values()))) if summary["estimator_r2"] else None,
+        "evaluation": summary["evaluation"],
+        "episode_returns": summary["episodes"]["returns"],
+        **{
+            k: summary[k]
+            for k in ("stand_still_mean", "mean_diff_vs_stand_still", "se_diff_vs_stand_still")
+            if k in summary
+        },
     }
     with open(record_path, "w") as f:
         json.dump(record, f, indent=2)
@@ -98,13 +121,15 @@ def one_run(job: dict) -> dict:
 
 def aggregate(records: list[dict]) -> list[dict]:
     rows = []
-    for preset in ("tuned", "paper"):
+    for preset in PRESETS:
         for algo, name in VARIANTS.items():
             runs = [r for r in records if r["algo"] == algo and r["preset"] == preset]
             if not runs:
                 continue
             final = np.array([r["trained_mean"] for r in runs])
             gain = np.array([r["mean_diff"] for r in runs])
+            still = [r["mean_diff_vs_stand_still"] for r in runs if "mean_diff_vs_stand_still" in r]
+            ev = [r["evaluation"] for r in runs]
             r2 = [r["estimator_r2"] for r in runs if r["estimator_r2"] is not None]
             curves = np.array([[np.nan if v is None else v for v in r["curve"]] for r in runs])
             with warnings.catch_warnings():  # a bin no episode ended in (tiny budgets only) stays NaN
@@ -121,6 +146,13 @@ def aggregate(records: list[dict]) -> list[dict]:
                     "gain_median": float(np.median(gain)),
                     "gain_mean": float(gain.mean()),
                     "gain_min": float(gain.min()),
+                    "gain_per_seed": gain.tolist(),
+                    "gain_se_per_seed": [r["se_diff"] for r in runs],
+                    "gain_vs_stand_still_per_seed": still,
+                    "gain_vs_stand_still_se_per_seed": [r["se_diff_vs_stand_still"] for r in runs if still],
+                    "score_mean": float(np.mean([e["score_mean"] for e in ev])),
+                    "occupied_final_mean": float(np.mean([e.get("occupied_landmarks_final_mean", np.nan) for e in ev])),
+                    "collisions_mean": float(np.mean([e.get("collisions_sum_mean", np.nan) for e in ev])),
                     "estimator_r2_median": float(np.median(r2)) if r2 else None,
                     "curve_mean": curve_mean.tolist(),
                     "curve_std": curve_std.tolist(),
@@ -130,7 +162,40 @@ def aggregate(records: list[dict]) -> list[dict]:
     return rows
 
 
-def plot(rows: list[dict], random_mean: float, budget: int, path: str, continuous: bool) -> None:
+def compare(records: list[dict]) -> list[dict]:
+    """Deco against each counterpart: per training seed, the paired mean difference over the shared eval seeds."""
+    out = []
+    by_key = {(r["algo"], r["preset"], r["seed"]): r for r in records}
+    for deco, others in COUNTERPARTS.items():
+        for other in others:
+            for preset in PRESETS:
+                seeds = sorted(s for (a, p, s) in by_key if a == deco and p == preset and (other, p, s) in by_key)
+                if not seeds:
+                    continue
+                per_seed, se = [], []
+                for seed in seeds:
+                    diff = np.array(by_key[(deco, preset, seed)]["episode_returns"]) - np.array(
+                        by_key[(other, preset, seed)]["episode_returns"]
+                    )
+                    per_seed.append(float(diff.mean()))
+                    se.append(float(diff.std(ddof=1) / np.sqrt(len(diff))))
+                spread = float(np.std(per_seed, ddof=1) / np.sqrt(len(per_seed))) if len(per_seed) > 1 else float("nan")
+                out.append(
+                    {
+                        "deco": VARIANTS[deco],
+                        "other": VARIANTS[other],
+                        "preset": preset,
+                        "seeds": seeds,
+                        "diff_per_seed": per_seed,
+                        "se_per_seed": se,
+                        "diff_mean": float(np.mean(per_seed)),
+                        "se_over_seeds": spread,
+                    }
+                )
+    return out
+
+
+def plot(rows: list[dict], random_mean: float, budget: int, path: str, continuous: bool, reward_mode: str) -> None:
     x = (np.arange(N_BINS) + 0.5) * budget / N_BINS
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharey=True)
     colours = {"Deco": "tab:blue", "Central": "tab:green", "Decentral": "tab:orange", "Independent": "tab:gray"}
@@ -140,13 +205,13 @@ def plot(rows: list[dict], random_mean: float, budget: int, path: str, continuou
                 continue
             kind = row["variant"].split("-", 1)[1]
             mean, std = np.array(row["curve_mean"]), np.array(row["curve_std"])
-            paper = row["preset"] == "paper"
-            label = row["variant"] + (" (paper lr)" if paper else "") + f", {len(row['seeds'])} seeds"
+            paper = row["preset"] != "tuned"
+            label = row["variant"] + ("" if not paper else f" ({row['preset']})") + f", {len(row['seeds'])} seeds"
             ax.plot(x, mean, color=colours[kind], ls="--" if paper else "-", lw=2, label=label)
             if not paper:
                 ax.fill_between(x, mean - std, mean + std, color=colours[kind], alpha=0.12)
         ax.axhline(random_mean, color="tab:red", ls=":", label=f"uniform random ({random_mean:.1f})")
-        ax.set_title(f"{family}-variants on Spread (N=4, private rewards{', Box actions' if continuous else ''})")
+        ax.set_title(f"{family}-variants on Spread (N=4, {reward_mode} rewards{', Box actions' if continuous else ''})")
         ax.set_xlabel("joint env steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
@@ -161,21 +226,24 @@ def main() -> None:
     parser.add_argument("--budget", type=int, default=150_000, help="joint env steps per run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
-    parser.add_argument("--no-paper-preset", action="store_true", help="skip the paper-lr runs")
+    parser.add_argument("--presets", nargs="+", choices=PRESETS, default=["tuned"])
+    parser.add_argument("--setting", choices=["paper"], help="paper: --continuous --reward-mode nearest (Sec. 5.2)")
     parser.add_argument("--continuous", action="store_true", help="Box(0, 1, (5,)) actions")
+    parser.add_argument("--reward-mode", choices=["private", "nearest", "shared"], default="private")
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one torch thread each)")
     parser.add_argument("--out", default="results/spread_paper")
     args = parser.parse_args()
+    if args.setting == "paper":
+        args.continuous, args.reward_mode = True, "nearest"
 
-    jobs = [
-        {"algo": a, "preset": p, "seed": s}
-        for p in ("tuned", "paper")
-        for a in args.variants
-        if p == "tuned" or (a in PAPER_PRESET_VARIANTS and not args.no_paper_preset)
-        for s in args.seeds
-    ]
-    common = {"budget": args.budget, "continuous": args.continuous, "eval_episodes": args.eval_episodes}
+    jobs = [{"algo": a, "preset": p, "seed": s} for p in args.presets for a in args.variants for s in args.seeds]
+    common = {
+        "budget": args.budget,
+        "continuous": args.continuous,
+        "reward_mode": args.reward_mode,
+        "eval_episodes": args.eval_episodes,
+    }
     jobs = [{**j, **common, "out": args.out} for j in jobs]
     start = time.time()
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
@@ -183,33 +251,51 @@ def main() -> None:
     wall = time.time() - start
 
     rows = aggregate(records)
+    comparisons = compare(records)
     random_mean = float(np.mean([r["random_mean"] for r in records]))
-    suffix = "_continuous" if args.continuous else ""
+    suffix = setting_suffix(args.continuous, args.reward_mode)
     result = {
         "budget": args.budget,
         "seeds": args.seeds,
         "continuous": args.continuous,
+        "reward_mode": args.reward_mode,
         "jobs": args.jobs,
         "wall_seconds_this_invocation": wall,
         "cpu_seconds_all_runs": float(sum(r["cpu_seconds"] for r in records)),
         "random_mean": random_mean,
         "variants": rows,
+        "comparisons": comparisons,
         "runs": records,
     }
     with open(os.path.join(args.out, f"spread_study{suffix}.json"), "w") as f:
         json.dump(result, f, indent=2)
     png = os.path.join(args.out, f"spread_study{suffix}.png")
-    plot(rows, random_mean, args.budget, png, args.continuous)
+    plot(rows, random_mean, args.budget, png, args.continuous, args.reward_mode)
 
     print()
-    print(f"Spread, N=4, {args.budget} joint steps per run, seeds {args.seeds}; uniform random {random_mean:.2f}")
-    print(f"{'variant':<16}{'preset':<7}{'final return':>14}{'gain (median)':>15}{'gain (min)':>12}{'R²':>7}")
+    print(
+        f"Spread, N=4, {args.reward_mode} rewards, {'Box' if args.continuous else 'Discrete'} actions, "
+        f"{args.budget} joint steps per run, seeds {args.seeds}; uniform random {random_mean:.2f}"
+    )
+    header = f"{'variant':<16}{'preset':<9}{'final return':>14}{'gain (median)':>15}{'gain (min)':>12}"
+    print(header + f"{'vs still':>10}{'score':>8}{'occupied':>10}{'R²':>7}")
     for row in rows:
         r2 = "" if row["estimator_r2_median"] is None else f"{row['estimator_r2_median']:.2f}"
+        still = row["gain_vs_stand_still_per_seed"]
+        still_txt = f"{np.median(still):+.2f}" if still else ""
         print(
-            f"{row['variant']:<16}{row['preset']:<7}"
+            f"{row['variant']:<16}{row['preset']:<9}"
             f"{row['final_return_median']:>8.2f} ± {row['final_return_std']:<4.2f}"
-            f"{row['gain_median']:>+14.2f}{row['gain_min']:>+12.2f}{r2:>7}"
+            f"{row['gain_median']:>+14.2f}{row['gain_min']:>+12.2f}{still_txt:>10}"
+            f"{row['score_mean']:>8.2f}{row['occupied_final_mean']:>10.2f}{r2:>7}"
+        )
+    print()
+    print("Deco minus counterpart, paired on the same eval seeds (per training seed ± SE; mean ± SE over seeds)")
+    for c in comparisons:
+        seeds = ", ".join(f"{d:+.2f}±{e:.2f}" for d, e in zip(c["diff_per_seed"], c["se_per_seed"], strict=True))
+        print(
+            f"{c['deco']:<8} - {c['other']:<14}{c['preset']:<9}{seeds:<40}"
+            f"{c['diff_mean']:+.2f} ± {c['se_over_seeds']:.2f}"
         )
     cpu_min = result["cpu_seconds_all_runs"] / 60
     print(f"CPU time of all runs {cpu_min:.1f} min; this invocation {wall / 60:.1f} min wall")

@@ -8,11 +8,14 @@ This is the README's ``make demo``::
     python examples/train_spread.py --no-consensus   # ablation: every estimator fits only its own reward
     python examples/train_spread.py --algo qcentral  # a comparison: qcentral, qdecentral, qindependent, v...
     python examples/train_spread.py --continuous     # Box(0, 1, (5,)) actions, as in the paper
+    python examples/train_spread.py --continuous --reward-mode nearest --preset paper   # Sec. 5.2 as written
 
-Each agent sees only its own reward (``reward_mode="private"``) and talks only to its two neighbours on a ring.
-The script evaluates the reloaded team and the uniform random policy on the same 100 reset seeds (a paired
-comparison), reports how well every agent's reward estimator ``R(s, a; λ^i)`` predicts the team reward on
-fresh steps, and writes ``summary_<algo>.json`` and ``learning_curve_<algo>.png`` to ``--out``.
+Each agent sees only its own reward (``reward_mode="private"`` by default) and talks only to its two neighbours on
+a ring. Training steps :class:`envs.spread_vec.VectorSpread`, which equals mpe2 step by step (tested) and is ~20×
+faster; ``--env-backend mpe2`` steps mpe2 copies instead. The script evaluates the reloaded team on mpe2's own env,
+with the uniform random policy (and, for Box actions, the stand-still policy) on the same 100 reset seeds (paired
+comparisons), reports how well every agent's reward estimator ``R(s, a; λ^i)`` predicts the team reward ``r̄`` on
+fresh steps, and writes ``summary_<tag>.json`` and ``learning_curve_<tag>.png`` to ``--out``.
 """
 
 from __future__ import annotations
@@ -36,8 +39,9 @@ from torch import nn  # noqa: E402
 
 import sb3_deco  # noqa: E402
 from envs import spread  # noqa: E402
+from envs.spread_vec import VectorSpread  # noqa: E402
 from sb3_deco import DecoTeam  # noqa: E402
-from sb3_deco.common.evaluation import evaluate_team, random_policy  # noqa: E402
+from sb3_deco.common.evaluation import EpisodeStats, random_policy, run_episodes, stand_still_policy  # noqa: E402
 
 ALGOS = {
     name.lower(): getattr(sb3_deco, name)
@@ -62,6 +66,8 @@ PRESETS: dict[str, dict] = {
         consensus_kwargs={"rounds": 40, "fit_blocks": 32},
     ),
 }
+# The library's own defaults (DecoTeam(algo, env, graph, n_envs=8) with nothing else set).
+PRESETS["defaults"] = dict(consensus_kwargs={})
 # The paper's Sec. 5.2 networks and learning rates, everything else as tuned.
 PRESETS["paper"] = {
     **PRESETS["tuned"],
@@ -76,7 +82,7 @@ class Args:
     algo: str = "qdeco"
     """qdeco, vdeco, or a comparison: qcentral, vcentral, qdecentral, vdecentral, qindependent, vindependent"""
     preset: str = "tuned"
-    """tuned or paper"""
+    """tuned, paper (the paper's learning rates and ReLU networks) or defaults (the library's defaults)"""
     timesteps: int = 400_000
     """joint env steps (one step of one env copy, all agents acting)"""
     n_envs: int = 8
@@ -85,6 +91,11 @@ class Args:
     max_cycles: int = 30
     continuous: bool = False
     """Box(0, 1, (5,)) actions (the paper's setting) instead of Discrete(5)"""
+    reward_mode: str = "private"
+    """private (landmark i's coverage term), nearest (the paper's: own distance to the closest landmark, -1 per
+    collision) or shared"""
+    env_backend: str = "vector"
+    """vector (envs.spread_vec, equal to mpe2 and faster) or mpe2"""
     eval_episodes: int = 100
     eval_seed: int = 10_000
     """episode k of the evaluation is reset with eval_seed + k, for both policies"""
@@ -99,6 +110,14 @@ class Args:
     extra: dict = field(default_factory=dict)
 
 
+CHOICES = {
+    "algo": list(ALGOS),
+    "preset": list(PRESETS),
+    "reward_mode": list(spread.REWARD_MODES),
+    "env_backend": ["vector", "mpe2"],
+}
+
+
 def parse_args() -> Args:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in dataclasses.fields(Args):
@@ -107,9 +126,8 @@ def parse_args() -> Args:
         flag = "--" + f.name.replace("_", "-")
         if f.type in ("bool", bool):
             parser.add_argument(flag, action="store_true", default=f.default)
-        elif f.name in ("algo", "preset"):
-            choices = list(ALGOS) if f.name == "algo" else list(PRESETS)
-            parser.add_argument(flag, choices=choices, default=f.default)
+        elif f.name in CHOICES:
+            parser.add_argument(flag, choices=CHOICES[f.name], default=f.default)
         else:
             kind = int if f.type in ("int", int) else str
             parser.add_argument(flag, type=kind, default=f.default)
@@ -150,10 +168,21 @@ def run_tag(args: Args) -> str:
     """:return: the suffix of this run's files: the algorithm, then the options that change it"""
     return (
         args.algo
-        + ("_paper" if args.preset == "paper" else "")
+        + ("" if args.preset == "tuned" else f"_{args.preset}")
         + ("_noconsensus" if args.no_consensus else "")
         + ("_continuous" if args.continuous else "")
+        + ("" if args.reward_mode == "private" else f"_{args.reward_mode}")
     )
+
+
+def episode_record(stats: EpisodeStats) -> dict:
+    """:return: per-episode arrays as lists (for paired comparisons between runs on the same reset seeds)"""
+    return {
+        "returns": stats.returns.tolist(),
+        "scores": stats.scores.tolist(),
+        **{f"{k}_sum": v.tolist() for k, v in stats.info_sums.items()},
+        **{f"{k}_final": v.tolist() for k, v in stats.info_final.items()},
+    }
 
 
 def main(args: Args) -> dict:
@@ -166,15 +195,19 @@ def main(args: Args) -> dict:
     if args.no_consensus:
         consensus_kwargs["rounds"] = 0
 
+    env_kwargs = dict(
+        N=args.n_agents, max_cycles=args.max_cycles, reward_mode=args.reward_mode, continuous_actions=args.continuous
+    )
+
     def make_env():
-        return spread.parallel_env(
-            N=args.n_agents, max_cycles=args.max_cycles, reward_mode="private", continuous_actions=args.continuous
-        )
+        return spread.parallel_env(**env_kwargs)
+
+    train_env = VectorSpread(num_envs=args.n_envs, **env_kwargs) if args.env_backend == "vector" else make_env
 
     monitor_dir = os.path.join(args.out, f"monitor_{tag}")
     team = DecoTeam(
         algo,
-        make_env,
+        train_env,
         graph=nx.cycle_graph(args.n_agents),
         n_envs=args.n_envs,
         seed=args.seed,
@@ -185,7 +218,8 @@ def main(args: Args) -> dict:
         **hyper,
     )
     print(
-        f"Training {algo.__name__} ({args.preset}) on Spread N={args.n_agents}, private rewards, ring graph, "
+        f"Training {algo.__name__} ({args.preset}) on Spread N={args.n_agents}, {args.reward_mode} rewards, "
+        f"{'Box' if args.continuous else 'Discrete'} actions, ring graph, "
         f"{args.timesteps} joint steps over {args.n_envs} env copies"
     )
     start = time.time()
@@ -197,11 +231,14 @@ def main(args: Args) -> dict:
     team = DecoTeam.load(model_dir, env=make_env)
     print(f"Saved and reloaded {model_dir}")
 
+    # Evaluation on mpe2's own env, whatever the training backend.
     env = make_env()
-    trained = team.evaluate(
-        args.eval_episodes, deterministic=args.deterministic, seed=args.eval_seed, return_episode_rewards=True
-    )
-    rand = evaluate_team(env, random_policy(env, seed=args.seed), args.eval_episodes, seed=args.eval_seed)
+    stats = team.evaluate_episodes(args.eval_episodes, deterministic=args.deterministic, seed=args.eval_seed)
+    rand_stats = run_episodes(env, random_policy(env, seed=args.seed), args.eval_episodes, seed=args.eval_seed)
+    trained, rand = stats.returns, rand_stats.returns
+    still = None
+    if args.continuous:
+        still = run_episodes(env, stand_still_policy(env), args.eval_episodes, seed=args.eval_seed).returns
     r2 = team.estimator_r2(n_steps=3000, seed=args.eval_seed) if algo.uses_reward_estimator else {}
     cmp = paired(trained, rand)
     summary = {
@@ -209,6 +246,8 @@ def main(args: Args) -> dict:
         "preset": args.preset,
         "consensus": not args.no_consensus,
         "continuous_actions": args.continuous,
+        "reward_mode": args.reward_mode,
+        "env_backend": args.env_backend,
         "timesteps": args.timesteps,
         "n_envs": args.n_envs,
         "seed": args.seed,
@@ -221,9 +260,17 @@ def main(args: Args) -> dict:
         "random_std": float(rand.std()),
         **cmp,
         "margin_over_3se": bool(cmp["mean_diff"] >= 2.0 and cmp["mean_diff"] > 3 * cmp["se_diff"]),
+        "evaluation": stats.summary(),
+        "random_evaluation": rand_stats.summary(),
+        "episodes": episode_record(stats),
+        "random_returns": rand.tolist(),
         "estimator_r2": r2,
         "hyperparameters": json.loads(json.dumps(PRESETS[args.preset], default=str)),
     }
+    if still is not None:
+        summary["stand_still_mean"] = float(still.mean())
+        summary["stand_still_returns"] = still.tolist()
+        summary.update({f"{k}_vs_stand_still": v for k, v in paired(trained, still).items()})
     with open(os.path.join(args.out, f"summary_{tag}.json"), "w") as f:
         json.dump(summary, f, indent=2)
     png = os.path.join(args.out, f"learning_curve_{tag}.png")
@@ -231,7 +278,7 @@ def main(args: Args) -> dict:
         os.path.join(monitor_dir, "team.monitor.csv"),
         summary["random_mean"],
         summary["trained_mean"],
-        f"{algo.__name__} on Spread (N={args.n_agents}, private rewards)",
+        f"{algo.__name__} on Spread (N={args.n_agents}, {args.reward_mode} rewards)",
         png,
     )
 
@@ -240,6 +287,18 @@ def main(args: Args) -> dict:
     print(f"{'uniform random':<28} {rand.mean():>9.2f} ± {rand.std():<6.2f}")
     print(f"{algo.__name__ + ' (reloaded)':<28} {trained.mean():>9.2f} ± {trained.std():<6.2f}")
     print(f"{'paired difference':<28} {cmp['mean_diff']:>+9.2f} ± {cmp['se_diff']:<6.2f} (standard error)")
+    if still is not None:
+        print(f"{'stand still (all-zero)':<28} {still.mean():>9.2f} ± {still.std():<6.2f}")
+        print(
+            f"{'difference to stand still':<28} {summary['mean_diff_vs_stand_still']:>+9.2f} ± "
+            f"{summary['se_diff_vs_stand_still']:<6.2f} (standard error)"
+        )
+    ev = stats.summary()
+    if "occupied_landmarks_final_mean" in ev:
+        print(
+            f"coverage score {ev['score_mean']:.2f}, landmarks occupied at the last step "
+            f"{ev['occupied_landmarks_final_mean']:.2f}, collisions per episode {ev['collisions_sum_mean']:.2f}"
+        )
     if r2:
         print("estimator R² vs team reward: " + ", ".join(f"{a} {v:.3f}" for a, v in r2.items()))
     print(f"training time {train_time:.0f} s; wrote {png} and summary_{tag}.json")

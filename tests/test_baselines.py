@@ -16,12 +16,16 @@ def make(algo, **kwargs):
     return DecoTeam(algo, lambda: TinyTeamEnv(), nx.path_graph(3), n_envs=2, seed=0, **{**SMALL, **kwargs})
 
 
-def test_q_central_critics_are_per_agent_and_learn_the_team_reward():
+def test_q_central_shares_one_critic_trained_on_the_team_reward():
     team = make(QCentral).learn(48)
-    # Each agent's joint critic reads (s, a^{-i}): a different layout per agent, so they are not shared.
-    assert len({id(m.policy.critic) for m in team.models.values()}) == 3
+    # One canonical [s, a] layout, so one critic serves every agent; agent 0 trains it.
+    assert len({id(m.policy.critic) for m in team.models.values()}) == 1
+    assert [m.trains_critic for m in team.models.values()] == [True, False, False]
     model = team.models["agent_1"]
     np.testing.assert_array_equal(model._training_rewards(), model.rollout_buffer.team_rewards)
+    # r̄ is the mean of the agents' private rewards.
+    private = np.mean([m.rollout_buffer.private_rewards for m in team.models.values()], axis=0)
+    np.testing.assert_allclose(model.rollout_buffer.team_rewards, private, atol=1e-6)
 
 
 def test_v_central_shares_one_critic_trained_on_the_team_reward(tmp_path):
@@ -45,14 +49,18 @@ def test_q_central_advantage_is_coma_counterfactual_on_the_joint_critic():
     model = team.models["agent_1"]
     buf = model.rollout_buffer
     states, joint = buf.flat("states"), buf.flat("joint_actions")
-    # agent_1's own block is columns 2:4 of the one-hot joint action; the critic sees the others' columns.
-    x = th.as_tensor(np.concatenate([states, joint[:, [0, 1, 4, 5]]], axis=1))
+    assert model.policy.critic_input_dim == states.shape[1] + joint.shape[1]
+    # agent_1's own block is columns 2:4 of the one-hot joint action: substitute each own action b there.
+    q = np.zeros((len(states), 2), dtype=np.float32)
     with th.no_grad():
-        q = model.policy.critic_values(x)
+        for b in range(2):
+            with_b = joint.copy()
+            with_b[:, 2:4] = np.eye(2)[b]
+            q[:, b] = model.policy.critic_values(th.as_tensor(np.concatenate([states, with_b], axis=1)))[:, 0]
         probs = model.policy.action_probabilities(th.as_tensor(buf.flat("observations")))
     actions = th.as_tensor(buf.flat("actions").reshape(-1))
-    np.testing.assert_allclose(buf.advantages.reshape(-1), counterfactual_advantage(q, probs, actions), atol=1e-6)
-    assert model.policy.critic_input_dim == states.shape[1] + 4
+    expected = counterfactual_advantage(th.as_tensor(q), probs, actions)
+    np.testing.assert_allclose(buf.advantages.reshape(-1), expected, atol=1e-6)
 
 
 @pytest.mark.parametrize("algo", [QDecentral, VDecentral])
@@ -79,3 +87,68 @@ def test_independent_variants_exchange_nothing(algo):
 def test_critic_input_obs_is_refused_where_critics_must_agree(algo):
     with pytest.raises(ValueError, match="critic_input='obs' cannot work"):
         make(algo, critic_input="obs")
+
+
+def _team_q(team, states, joint):
+    """Every agent's Q(s, a) of the same (s, a), each read through its own critic path."""
+    out = {}
+    for agent, model in team.models.items():
+        obs = np.zeros((len(states), 2), dtype=np.float32)  # the policy's input; Q(s, a) does not depend on it
+        taken, _ = model._q_and_baseline(states, obs, joint, th.zeros(len(states)))
+        out[agent] = taken.numpy()
+    return out
+
+
+@pytest.mark.parametrize("algo", [QDecentral, QCentral])
+def test_joint_critics_holding_the_same_function_still_do_after_mixing(algo):
+    team = make(algo, consensus_kwargs={"rounds": 1}).learn(32)
+    models = list(team.models.values())
+    buf = models[0].rollout_buffer
+    states, joint = buf.states.reshape(-1, buf.state_dim), buf.joint_actions.reshape(-1, buf.joint_action_dim)
+    if algo is QDecentral:
+        critics = [th.nn.utils.parameters_to_vector(m.policy.critic.parameters()).detach() for m in models]
+        assert max(float((c - critics[0]).abs().max()) for c in critics) > 1e-3, "trained apart: a real test"
+        # Give every agent agent_0's critic function, then run one round of the team's own mixing.
+        for m in models[1:]:
+            m.policy.critic.load_state_dict(models[0].policy.critic.state_dict())
+        before = _team_q(team, states, joint)
+        vectors = {a: m.consensus_vector() for a, m in team.models.items()}
+        for agent, vector in team.consensus.mix(vectors, rounds=1).items():
+            team.models[agent].load_consensus_vector(vector)
+    else:
+        assert len({id(m.policy.critic) for m in models}) == 1
+        before = _team_q(team, states, joint)
+    after = _team_q(team, states, joint)
+    for agent in team.agents:
+        np.testing.assert_allclose(after[agent], before["agent_0"], atol=1e-6)
+    assert np.std(after["agent_0"]) > 1e-4
+
+
+@pytest.mark.parametrize("algo", [QDecentral, VDecentral])
+def test_mixed_critics_start_from_one_shared_initialisation(algo):
+    team = make(algo)
+    critics = [th.nn.utils.parameters_to_vector(m.policy.critic.parameters()) for m in team.models.values()]
+    assert all(th.equal(c, critics[0]) for c in critics)
+    actors = [th.nn.utils.parameters_to_vector(m.policy.actor_parameters()) for m in team.models.values()]
+    assert not th.equal(actors[0], actors[1]), "actors still start apart (seed + i)"
+
+
+@pytest.mark.parametrize("algo", [QCentral, VCentral])
+def test_central_trains_on_the_mean_of_the_private_rewards_in_nearest_mode(algo):
+    from envs import spread
+
+    team = DecoTeam(
+        algo, lambda: spread.parallel_env(N=3, reward_mode="nearest"), nx.cycle_graph(3), n_envs=2, seed=0, **SMALL
+    )
+    team.learn(16)
+    private = np.stack([m.rollout_buffer.private_rewards for m in team.models.values()])
+    for model in team.models.values():
+        np.testing.assert_allclose(model._training_rewards(), private.mean(axis=0), atol=1e-6)
+    # In "nearest" mode r̄ is not mpe2's coverage score, so the test tells the two apart.
+    env = spread.parallel_env(N=3, reward_mode="nearest")
+    env.reset(seed=0)
+    gaps = []
+    for _ in range(10):
+        _, rewards, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+        gaps.append(abs(np.mean(list(rewards.values())) - infos["agent_0"]["team_reward"]))
+    assert max(gaps) > 0.05

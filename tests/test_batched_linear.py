@@ -41,17 +41,14 @@ def test_feature_table_models_read_the_env_tables():
     expected = env.reward_features[(states, *joint.T)] @ regressor.weight.detach().numpy()
     np.testing.assert_allclose(regressor(x).detach().numpy(), expected, rtol=1e-5, atol=1e-5)
 
-    i = 2
-    critic = JointFeatureCritic(env.reward_features_flat, n, a, i)
+    # The joint critic reads the canonical [s, a^1, ..., a^N]; substituting b into agent i's block gives (b, a^{-i}).
+    critic = JointFeatureCritic(env.reward_features_flat, a)
     critic.weight.data = th.as_tensor(rng.normal(size=critic.weight.shape), dtype=th.float32)
-    others = np.delete(joint, i, axis=1)
-    out = critic(onehot_rows([s] + [a] * (n - 1), np.column_stack([states, others]))).detach().numpy()
-    for b in range(a):
-        with_b = joint.copy()
-        with_b[:, i] = b
-        np.testing.assert_allclose(
-            out[:, b], env.reward_features[(states, *with_b.T)] @ critic.weight.detach().numpy(), rtol=1e-5, atol=1e-5
-        )
+    out = critic(x).detach().numpy()
+    assert out.shape == (32, 1)
+    np.testing.assert_allclose(
+        out[:, 0], env.reward_features[(states, *joint.T)] @ critic.weight.detach().numpy(), rtol=1e-5, atol=1e-5
+    )
 
 
 class _Recorder(BaseCallback):

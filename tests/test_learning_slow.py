@@ -1,7 +1,10 @@
-"""Long learning checks (``pytest -m slow``): a trained team beats the uniform random policy on Spread.
+"""Long learning checks (``pytest -m slow``) on Spread.
 
-The settings and budget are ``make demo``'s (examples/train_spread.py, tuned preset, 400k joint steps); each
-case takes about 10 minutes on 2 cores.
+- A trained team beats the uniform random policy (discrete actions): ``make demo``'s settings and budget
+  (examples/train_spread.py, tuned preset, 400k joint steps), a few minutes per case on 2 cores.
+- No collapse with Box actions (issue 8): the library defaults on continuous Spread beat the stand-still
+  policy (all-zero actions) by more than 2 standard errors of the paired difference over 100 reset seeds,
+  after 150k joint steps on the vectorised Spread (about 1.5 minutes per case).
 """
 
 import networkx as nx
@@ -10,8 +13,9 @@ import pytest
 import torch as th
 
 from envs import spread
+from envs.spread_vec import VectorSpread
 from sb3_deco import DecoTeam, QDeco, VDeco
-from sb3_deco.common.evaluation import evaluate_team, random_policy
+from sb3_deco.common.evaluation import evaluate_team, random_policy, run_episodes, stand_still_policy
 
 
 @pytest.mark.slow
@@ -49,3 +53,21 @@ def _check_beats_random(algo) -> None:
     diff = trained - rand
     se = diff.std(ddof=1) / np.sqrt(len(diff))
     assert diff.mean() >= 2.0 and diff.mean() > 3 * se, (diff.mean(), se)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", [QDeco, VDeco])
+def test_library_defaults_do_not_collapse_on_continuous_spread(algo):
+    threads = th.get_num_threads()
+    th.set_num_threads(1)
+    try:
+        team = DecoTeam(algo, VectorSpread(num_envs=8, continuous_actions=True), nx.cycle_graph(4), seed=0)
+        team.learn(150_000)
+        trained = team.evaluate(100, seed=10_000, return_episode_rewards=True, deterministic=False)
+        env = spread.parallel_env(continuous_actions=True)
+        still = run_episodes(env, stand_still_policy(env), 100, seed=10_000).returns
+    finally:
+        th.set_num_threads(threads)
+    diff = trained - still
+    se = diff.std(ddof=1) / np.sqrt(len(diff))
+    assert diff.mean() > 2 * se, (diff.mean(), se)

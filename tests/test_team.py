@@ -95,8 +95,16 @@ def test_bootstrap_at_truncation_not_termination(algo, terminate):
     terminal_state = buf.terminal_states[-1]
     terminal_obs = th.as_tensor(buf.terminal_obs[-1])
     with th.no_grad():
-        x = model._critic_x(terminal_state, buf.terminal_obs[-1], buf.terminal_joint_actions[-1])
-        critic = model.policy.critic_values(x)
+        if model.joint_critic:
+            # Σ_b π(b | o') Q(s', (b, a'^{-i})): each own action substituted into agent 0's block (columns 0:2).
+            joint = np.repeat(buf.terminal_joint_actions[-1], 2, axis=0)
+            joint[:, 0:2] = np.eye(2)
+            critic = model.policy.critic_values(
+                th.as_tensor(np.concatenate([np.repeat(terminal_state, 2, 0), joint], 1))
+            )
+            critic = critic.reshape(1, 2)
+        else:
+            critic = model.policy.critic_values(model._critic_x(terminal_state, buf.terminal_obs[-1]))
         if model.critic_kind == "q":
             terminal_value = float((model.policy.action_probabilities(terminal_obs) * critic).sum())
         else:
@@ -209,7 +217,7 @@ def test_consensus_runs_after_local_fits_and_logs(tmp_path):
     for sub in ["agent_0", "team"]:
         assert any(f.startswith("events.out.tfevents") for f in os.listdir(run / sub))
     rows = (run / "team.monitor.csv").read_text().splitlines()
-    assert rows[0].startswith("#") and rows[1] == "r,l,t"
+    assert rows[0].startswith("#") and rows[1] == "r,l,t,score"
     assert len(rows) - 2 == 2 * (32 // 5)  # 2 env copies, 32 steps each, episodes of 5
     returns = [float(r.split(",")[0]) for r in rows[2:]]
     assert all(np.isfinite(returns)) and all(int(r.split(",")[1]) == 5 for r in rows[2:])

@@ -10,11 +10,14 @@ from sb3_deco.vdeco.vdeco import VDeco
 
 class QCentral(QDeco):
     """
-    Q-Central: a COMA-style critic ``Q(s, a)`` on the joint action, trained on the true team reward ``r̄``;
-    agent i's advantage is ``Q(s, a) − Σ_b π^i(b | o^i) Q(s, (b, a^{-i}))``.
+    Q-Central: one COMA-style critic ``Q(s, a)`` on the joint action, shared by every agent and trained on the
+    true team reward ``r̄``; agent i's advantage is ``Q(s, a) − Σ_b π^i(b | o^i) Q(s, (b, a^{-i}))``, with each
+    own action ``b`` substituted into agent i's block of the canonical joint action.
 
-    Each agent keeps its own joint critic: it reads ``(s, a^{-i})`` and outputs one value per own action, a
-    layout that differs from agent to agent (COMA shares one network by adding an agent-id input instead).
+    The critic reads ``[s, a^1, ..., a^N]`` in agent order, the same layout for every agent, so one network
+    serves all (agent 0 trains it on the team's transitions, which every agent shares). COMA's agent-id input
+    is not needed: the critic's target ``r̄`` is the same for every agent, and the substitution that makes the
+    baseline agent-specific happens outside the network.
 
     A centralised-training reference: it needs every agent's reward. Train it through
     :class:`~sb3_deco.common.team.DecoTeam`; parameters as :class:`~sb3_deco.QDeco`.
@@ -24,6 +27,7 @@ class QCentral(QDeco):
     consensus_on = ()
     reward_source = "team"
     joint_critic = True
+    shares_critic = True
 
 
 class VCentral(VDeco):

@@ -43,7 +43,10 @@ from sb3_deco.common.utils import flat_dim, flatten_batch
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
 
 OBJECTIVES = ("discounted", "average")
+#: The mixed critics' shared initial value is drawn from ``estimator_seed + CRITIC_SEED_OFFSET``.
+CRITIC_SEED_OFFSET = 7919
 CRITIC_INPUTS = ("state", "obs")
+Q_ADVANTAGES = ("auto", "critic", "return")
 
 
 class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
@@ -86,6 +89,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ`` (constant or ``StepDecay``)
     :param n_baseline_samples: Q critics with Box actions: actions sampled from ``π^i`` for the Monte-Carlo
         counterfactual baseline ``mean_m Q(s, b_m)`` (and for expected-value bootstraps)
+    :param q_advantage: Q variants: the first term of Eq. 5's advantage, ``"critic"`` (``Q(s, a^i)``),
+        ``"return"`` (its TD(λ) target) or ``"auto"`` (``"critic"`` for Discrete, ``"return"`` for Box actions;
+        see :class:`~sb3_deco.QDeco`)
     :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
     :param state_space: the global state's space (taken from the team's view when None)
     :param joint_action_spaces: every agent's action space, in agent order (from the view when None)
@@ -144,6 +150,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         estimator_kwargs: dict[str, Any] | None = None,
         mu_learning_rate: float | StepDecay = 0.1,
         n_baseline_samples: int = 16,
+        q_advantage: str = "auto",
         estimator_seed: int = 0,
         state_space: spaces.Space | None = None,
         joint_action_spaces: Sequence[spaces.Space] | None = None,
@@ -199,6 +206,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.estimator_kwargs = dict(estimator_kwargs or {})
         self.mu_learning_rate = mu_learning_rate
         self.n_baseline_samples = n_baseline_samples
+        if q_advantage not in Q_ADVANTAGES:
+            raise ValueError(f"q_advantage must be one of {Q_ADVANTAGES}, got {q_advantage!r}")
+        self.q_advantage = q_advantage
         self.estimator_seed = estimator_seed
         #: The agent's average-reward estimate ``μ^i`` (mixed by consensus in the Deco variants).
         self.mu = 0.0
@@ -260,20 +270,30 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     def _critic_input_dim(self) -> int:
         if self.joint_critic:
-            base = self.state_dim + self.joint_action_dim - flat_dim(self.action_space)
-        else:
-            base = flat_dim(self.observation_space) if self.critic_input == "obs" else self.state_dim
+            # One canonical layout for every agent: [s, a^1, ..., a^N] in agent order (DESIGN.md §2).
+            return self.state_dim + self.joint_action_dim
+        base = flat_dim(self.observation_space) if self.critic_input == "obs" else self.state_dim
         return base + (flat_dim(self.action_space) if self._q_takes_action else 0)
 
-    def _others(self, joint_actions: np.ndarray | th.Tensor) -> np.ndarray | th.Tensor:
-        """The joint action without this agent's own block: ``a^{-i}``."""
+    @property
+    def _own_block(self) -> slice:
+        """Columns of this agent's action in the flat joint action."""
         assert self.joint_action_spaces is not None
         start = sum(flat_dim(sp) for sp in self.joint_action_spaces[: self.agent_index])
-        stop = start + flat_dim(self.action_space)
-        return joint_actions[:, [k for k in range(joint_actions.shape[1]) if not start <= k < stop]]
+        return slice(start, start + flat_dim(self.action_space))
+
+    def substitute_own_action(self, joint_actions: th.Tensor, own: th.Tensor) -> th.Tensor:
+        """
+        :param joint_actions: ``(batch, joint_action_dim)`` flat joint actions
+        :param own: ``(batch, flat_dim(action_space))`` flat executed own actions
+        :return: the joint actions ``(b, a^{-i})`` with agent i's block replaced by ``own``
+        """
+        joint = joint_actions.clone()
+        joint[:, self._own_block] = own
+        return joint
 
     def _critic_output_dim(self) -> int:
-        if self.critic_kind == "q" and isinstance(self.action_space, spaces.Discrete):
+        if self.critic_kind == "q" and isinstance(self.action_space, spaces.Discrete) and not self.joint_critic:
             return int(self.action_space.n)
         return 1
 
@@ -296,9 +316,13 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             joint_action_dim=self.joint_action_dim,
         )
         policy_kwargs = dict(self.policy_kwargs)
-        if "agent_index" in inspect.signature(self.policy_class).parameters:
+        policy_params = inspect.signature(self.policy_class).parameters
+        if "agent_index" in policy_params:
             # Policies with per-agent tables (LinearFeaturePolicy) pick their own row.
             policy_kwargs.setdefault("agent_index", self.agent_index)
+        if "critic" in self.consensus_on and "critic_seed" in policy_params:
+            # Critics that consensus averages start equal (one shared seed), as the estimators do.
+            policy_kwargs.setdefault("critic_seed", self.estimator_seed + CRITIC_SEED_OFFSET)
         self.policy = self.policy_class(  # type: ignore[assignment]
             self.observation_space,
             self.action_space,
@@ -533,7 +557,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     def _critic_x(self, states: np.ndarray, obs: np.ndarray, joint_actions: np.ndarray | None = None) -> th.Tensor:
         if self.joint_critic:
             assert joint_actions is not None
-            return self._tensor(np.concatenate([states, self._others(joint_actions)], axis=1))
+            return self._tensor(np.concatenate([states, joint_actions], axis=1))
         if self.critic_input == "obs":
             return self._tensor(flatten_batch(self.observation_space, obs))
         return self._tensor(states)
@@ -572,30 +596,34 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         actor_group, critic_group = self.policy.optimizer.param_groups
         actor_group["lr"], critic_group["lr"] = actor_lr, critic_lr
 
-    def clip_actions(self, actions: th.Tensor) -> th.Tensor:
-        """:return: Box actions clipped to the bounds, as the env executes them (others unchanged)"""
+    def executed_actions(self, actions: np.ndarray) -> np.ndarray:
+        """
+        :param actions: ``(n, ...)`` policy-space actions, as :meth:`act` returns and the buffer stores them
+        :return: the actions as the env executes them (Box: squashed or clipped to the bounds)
+        """
         if not isinstance(self.action_space, spaces.Box):
             return actions
-        low = th.as_tensor(self.action_space.low, device=actions.device)
-        high = th.as_tensor(self.action_space.high, device=actions.device)
-        return th.max(th.min(actions, high), low)
+        with th.no_grad():
+            return self.policy.env_action(self._tensor(np.asarray(actions, dtype=np.float32))).cpu().numpy()
 
     def q_values(self, x: th.Tensor, actions: th.Tensor) -> th.Tensor:
         """
-        :param x: ``(batch, ...)`` the critic's input without the action
-        :param actions: ``(batch, ...)`` own actions
-        :return: ``(batch,)`` ``Q(x, a^i)`` (V critics ignore the actions)
+        :param x: ``(batch, ...)`` the critic's input without the own action (joint critics: ``[s, a]``, which
+            holds it already)
+        :param actions: ``(batch, ...)`` own policy-space actions
+        :return: ``(batch,)`` ``Q(x, a^i)`` (V critics and joint critics ignore ``actions``)
         """
-        if self.critic_kind == "v":
+        if self.critic_kind == "v" or self.joint_critic:
             return self.policy.critic_values(x).squeeze(1)
         if self._q_takes_action:
-            flat = self.clip_actions(actions).reshape(len(x), -1).float()
+            # The critic reads the executed action, as the env and the estimators see it.
+            flat = self.policy.env_action(actions.float()).reshape(len(x), -1)
             return self.policy.critic_values(th.cat([x, flat], dim=1)).squeeze(1)
         return self.policy.critic_values(x).gather(1, actions.long().view(-1, 1)).squeeze(1)
 
     def _critic_batch_input(self, batch: Any) -> th.Tensor:
         if self.joint_critic:
-            return th.cat([batch.states, self._others(batch.joint_actions)], dim=1)  # type: ignore[list-item]
+            return th.cat([batch.states, batch.joint_actions], dim=1)
         if self.critic_input == "obs":
             return self._tensor(flatten_batch(self.observation_space, batch.observations.cpu().numpy()))
         return batch.states

@@ -167,7 +167,8 @@ class BatchedLinearTeam:
         kind, d = algo_class.critic_kind, self.state_features.shape[1]
         self.theta = th.zeros(n, self.policy_features.shape[-1], requires_grad=True)
         if kind == "q" and algo_class.joint_critic:
-            self.critic = th.zeros(n, self.joint_features.shape[-1], requires_grad=True)
+            shared = 1 if algo_class.shares_critic else n
+            self.critic = th.zeros(shared, self.joint_features.shape[-1], requires_grad=True)
         elif kind == "q":
             self.critic = th.zeros(n, d, a, requires_grad=True)
         else:
@@ -354,7 +355,8 @@ class BatchedLinearTeam:
             if self.algo_class.critic_kind == "v":
                 return (self.state_features @ self.critic.T).T.expand(self.n_agents, -1).double().numpy()
             if self.algo_class.joint_critic:
-                return th.einsum("sjk,nk->nsj", self.joint_features, self.critic).double().numpy()
+                tables = th.einsum("sjk,nk->nsj", self.joint_features, self.critic)
+                return tables.expand(self.n_agents, -1, -1).double().numpy()
             return th.einsum("sd,nda->nsa", self.state_features, self.critic).double().numpy()
 
     def estimator_tables(self) -> np.ndarray | None:

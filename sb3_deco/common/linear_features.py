@@ -5,7 +5,7 @@ looks its features up in a table:
 
 - the actor, a Boltzmann policy ``π(b | s) ∝ exp(θ · f(s, b))`` (:class:`LinearFeaturePolicy`);
 - the truncated critic ``Q̃(s, b) = ω_b · ϕ(s)`` (``ϕ(s) ⊗ onehot(b)``) and ``V(s) = ν · ϕ(s)``;
-- the joint critic ``Q(s, (b, a^{-i})) = w · φ(s, (b, a^{-i}))``;
+- the joint critic ``Q(s, a) = w · φ(s, a)``, evaluated at ``(b, a^{-i})`` for the counterfactual baseline;
 - the reward estimators ``R(s, a; λ) = λ · φ(s, a)`` and ``R(s, a^i; ζ) = ζ · f(s, a^i)``
   (:class:`FeatureTableRegressor`, ``estimator_kwargs={"architecture": "features", ...}``).
 
@@ -107,32 +107,18 @@ class StateFeatureCritic(nn.Module):
         return self.features[x.argmax(dim=1)] @ self.weight
 
 
-class JointFeatureCritic(nn.Module):
+class JointFeatureCritic(FeatureTableRegressor):
     """
-    Agent i's joint critic ``Q(s, (b, a^{-i})) = w · φ(s, (b, a^{-i}))``, for every own action ``b``, on inputs
-    ``[onehot(s), onehot(a^j) for j ≠ i]``.
+    The joint critic ``Q(s, a) = w · φ(s, a)`` on inputs ``[onehot(s), onehot(a^1), ..., onehot(a^N)]``: the
+    canonical layout every agent shares (the counterfactual ``(b, a^{-i})`` is substituted into the input).
+    One output column, as the critics' ``(batch, 1)`` convention.
 
     :param joint_features: ``(S, A^N, K)`` the table ``φ`` (flat joint-action axis, agent 0 most significant)
-    :param n_agents: N
     :param n_actions: actions per agent
-    :param agent_index: i
     """
 
-    features: th.Tensor
-
-    def __init__(self, joint_features: np.ndarray, n_agents: int, n_actions: int, agent_index: int):
-        super().__init__()
-        self.register_buffer("features", th.as_tensor(np.asarray(joint_features, dtype=np.float32)))
-        self.n_agents, self.n_actions, self.agent_index = n_agents, n_actions, agent_index
-        self.weight = nn.Parameter(th.zeros(np.shape(joint_features)[-1]))
-
     def forward(self, x: th.Tensor) -> th.Tensor:
-        n_states = int(self.features.shape[0])
-        states, others = block_indices(x, n_states, self.n_agents - 1, self.n_actions)
-        own = th.arange(self.n_actions, device=x.device).view(1, -1, 1).expand(len(x), -1, 1)
-        spread = others.unsqueeze(1).expand(-1, self.n_actions, -1)
-        joint = th.cat([spread[..., : self.agent_index], own, spread[..., self.agent_index :]], dim=2)
-        return self.features[states.unsqueeze(1), ravel_actions(joint, self.n_actions)] @ self.weight
+        return super().forward(x).unsqueeze(1)
 
 
 class LinearFeaturePolicy(DecoPolicy):
@@ -142,7 +128,7 @@ class LinearFeaturePolicy(DecoPolicy):
     (``optimizer_class=th.optim.SGD``, the default here) to get the paper's linear actor and critic steps.
 
     The critic follows the algorithm's critic input: the state alone gives ``Q̃(s, ·) = ϕ(s) W`` or
-    ``V(s) = ϕ(s) · ν``; the state with the others' actions (joint critics) gives ``w · φ(s, (b, a^{-i}))``.
+    ``V(s) = ϕ(s) · ν``; the state with the joint action (joint critics) gives ``w · φ(s, a)``.
 
     :param observation_space: ``Discrete(S)``
     :param action_space: ``Discrete(A)``
@@ -207,8 +193,7 @@ class LinearFeaturePolicy(DecoPolicy):
         else:
             if self.joint_features is None:
                 raise ValueError("a joint critic needs joint_features (S, A^N, K)")
-            n_agents = self.policy_features.shape[0]
-            self.critic = JointFeatureCritic(self.joint_features, n_agents, n_actions, self.agent_index)
+            self.critic = JointFeatureCritic(self.joint_features, n_actions)
 
     def actor_parameters(self) -> list[nn.Parameter]:
         return [self.theta]

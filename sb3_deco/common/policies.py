@@ -4,6 +4,10 @@ Unlike SB3's ``ActorCriticPolicy``, the actor and the critic see different input
 ``π_θ^i(a^i | o^i)`` sees the agent's own observation (decentralised execution), while the critic
 sees what the algorithm gives it, by default the global state ``s`` (DESIGN.md §2). The critic's
 output size is set by the algorithm: one value per own action for the Q-variant, one for V.
+
+Bounded ``Box`` actions use a tanh-squashed Gaussian by default (:mod:`sb3_deco.common.distributions`): the
+rollout buffer stores the policy-space sample, :meth:`DecoPolicy.env_action` maps it to the executed action,
+and ``predict`` returns executed actions.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Flatten
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from sb3_deco.common.distributions import BoundedDistribution, make_box_distribution
+
 
 class DecoPolicy(BasePolicy):
     """
@@ -34,7 +40,12 @@ class DecoPolicy(BasePolicy):
     :param net_arch: hidden sizes, a list for both or ``dict(pi=[...], vf=[...])``
     :param activation_fn: activation function
     :param ortho_init: orthogonal initialisation, as in SB3's PPO
-    :param log_std_init: initial log standard deviation (Box actions)
+    :param log_std_init: initial log standard deviation (Box actions, Gaussian distributions)
+    :param action_distribution: Box actions only: ``"squashed"`` (tanh-squashed Gaussian scaled to the bounds,
+        the default for bounded boxes), ``"beta"`` or ``"clipped"`` (SB3's Gaussian, clipped when executed);
+        see :mod:`sb3_deco.common.distributions`
+    :param critic_seed: when set, the critic's initial weights are drawn from this seed (critics that consensus
+        mixes start equal, DESIGN.md §2)
     :param use_sde: unsupported; kept for SB3's constructor call
     :param features_extractor_class: the actor's features extractor
     :param features_extractor_kwargs: its keyword arguments
@@ -55,6 +66,8 @@ class DecoPolicy(BasePolicy):
         activation_fn: type[nn.Module] = nn.Tanh,
         ortho_init: bool = True,
         log_std_init: float = 0.0,
+        action_distribution: str | None = None,
+        critic_seed: int | None = None,
         use_sde: bool = False,
         features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
@@ -83,6 +96,10 @@ class DecoPolicy(BasePolicy):
         self.activation_fn = activation_fn
         self.ortho_init = ortho_init
         self.log_std_init = log_std_init
+        if action_distribution is not None and not isinstance(action_space, spaces.Box):
+            raise ValueError(f"action_distribution={action_distribution!r} applies to Box actions, not {action_space}")
+        self.action_distribution = action_distribution
+        self.critic_seed = critic_seed
         self.critic_input_dim = int(critic_input_dim)
         self.critic_output_dim = int(critic_output_dim)
 
@@ -105,26 +122,40 @@ class DecoPolicy(BasePolicy):
         activation_fn = self.activation_fn
         self.actor_net = nn.Sequential(*create_mlp(self.features_dim, -1, list(pi_arch), activation_fn))
         latent_pi = pi_arch[-1] if len(pi_arch) > 0 else self.features_dim
-        self.action_dist: Distribution = make_proba_distribution(self.action_space)
+        self.action_dist: Distribution
+        self.log_std: nn.Parameter | None = None
         if isinstance(self.action_space, spaces.Box):
-            self.action_net, self.log_std = self.action_dist.proba_distribution_net(  # type: ignore[call-arg, misc]
-                latent_dim=latent_pi, log_std_init=self.log_std_init
-            )
+            box_dist = make_box_distribution(self.action_space, self.action_distribution)
+            self.action_dist = box_dist
+            if box_dist.has_log_std:
+                self.action_net, self.log_std = box_dist.proba_distribution_net(  # type: ignore[call-arg, misc]
+                    latent_dim=latent_pi, log_std_init=self.log_std_init
+                )
+            else:
+                self.action_net = box_dist.proba_distribution_net(latent_dim=latent_pi)  # type: ignore[assignment]
         else:
+            self.action_dist = make_proba_distribution(self.action_space)
             self.action_net = self.action_dist.proba_distribution_net(latent_dim=latent_pi)  # type: ignore[call-arg]
-        critic = nn.Sequential(*create_mlp(self.critic_input_dim, self.critic_output_dim, list(vf_arch), activation_fn))
         if self.ortho_init:
             gains = {self.features_extractor: np.sqrt(2), self.actor_net: np.sqrt(2), self.action_net: 0.01}
             for module, gain in gains.items():
                 module.apply(partial(self.init_weights, gain=gain))
-            critic.apply(partial(self.init_weights, gain=np.sqrt(2)))
-            critic[-1].apply(partial(self.init_weights, gain=1.0))
+        # A private RNG scope when seeded: critics that consensus averages start from the same weights.
+        with th.random.fork_rng(devices=[], enabled=self.critic_seed is not None):
+            if self.critic_seed is not None:
+                th.manual_seed(self.critic_seed)
+            critic = nn.Sequential(
+                *create_mlp(self.critic_input_dim, self.critic_output_dim, list(vf_arch), activation_fn)
+            )
+            if self.ortho_init:
+                critic.apply(partial(self.init_weights, gain=np.sqrt(2)))
+                critic[-1].apply(partial(self.init_weights, gain=1.0))
         self.critic: nn.Module = critic
 
     def actor_parameters(self) -> list[nn.Parameter]:
         """:return: the parameters ``θ`` of the actor (features extractor, actor MLP, action head)"""
         params = [*self.features_extractor.parameters(), *self.actor_net.parameters(), *self.action_net.parameters()]
-        if isinstance(self.action_space, spaces.Box):
+        if self.log_std is not None:
             params.append(self.log_std)
         return params
 
@@ -139,6 +170,8 @@ class DecoPolicy(BasePolicy):
                 activation_fn=self.activation_fn,
                 ortho_init=self.ortho_init,
                 log_std_init=self.log_std_init,
+                action_distribution=self.action_distribution,
+                critic_seed=self.critic_seed,
                 features_extractor_class=self.features_extractor_class,
                 features_extractor_kwargs=self.features_extractor_kwargs,
                 optimizer_class=self.optimizer_class,
@@ -153,23 +186,36 @@ class DecoPolicy(BasePolicy):
         :return: the action distribution ``π_θ(· | o)``
         """
         latent = self.actor_net(self.extract_features(obs, self.features_extractor))
-        mean_actions = self.action_net(latent)
-        if isinstance(self.action_space, spaces.Box):
-            return self.action_dist.proba_distribution(mean_actions, self.log_std)  # type: ignore[call-arg]
-        return self.action_dist.proba_distribution(action_logits=mean_actions)  # type: ignore[call-arg]
+        params = self.action_net(latent)
+        if self.log_std is not None:
+            return self.action_dist.proba_distribution(params, self.log_std)  # type: ignore[call-arg]
+        if isinstance(self.action_dist, BoundedDistribution):
+            return self.action_dist.proba_distribution(params)  # type: ignore[call-arg]
+        return self.action_dist.proba_distribution(action_logits=params)  # type: ignore[call-arg]
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor]:
         """
         :param obs: a batch of the agent's observations
         :param deterministic: take the mode instead of sampling
-        :return: actions and their log-probabilities
+        :return: policy-space actions (what the rollout buffer stores; :meth:`env_action` executes them) and
+            their log-probabilities
         """
         distribution = self.get_distribution(obs)
         actions = distribution.get_actions(deterministic=deterministic)
         return actions, distribution.log_prob(actions)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        return self.get_distribution(observation).get_actions(deterministic=deterministic)
+        # SB3's predict() returns what this gives (clipped to the Box, a no-op here): executed actions.
+        return self.env_action(self.get_distribution(observation).get_actions(deterministic=deterministic))
+
+    def env_action(self, actions: th.Tensor) -> th.Tensor:
+        """
+        :param actions: policy-space actions (as stored in the rollout buffer)
+        :return: the actions as the env executes them (squashed or clipped to the bounds for Box, else unchanged)
+        """
+        if isinstance(self.action_dist, BoundedDistribution):
+            return self.action_dist.env_action(actions)
+        return actions
 
     def action_probabilities(self, obs: PyTorchObs) -> th.Tensor:
         """

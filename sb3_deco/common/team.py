@@ -36,8 +36,9 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from stable_baselines3.common.utils import get_latest_run_id
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.batched_env import BatchedJointEnv, is_batched_env
 from sb3_deco.common.consensus import ConsensusManager
-from sb3_deco.common.evaluation import evaluate_team
+from sb3_deco.common.evaluation import EpisodeStats, run_episodes
 from sb3_deco.common.utils import joint_action_vector
 from sb3_deco.common.vec_env import AgentVecEnv, JointVecEnv
 from sb3_deco.version import __version__
@@ -93,7 +94,9 @@ class DecoTeam:
 
     :param algo_class: the per-agent algorithm, e.g. :class:`~sb3_deco.QDeco` or :class:`~sb3_deco.VDeco`
     :param env: a zero-argument factory returning a PettingZoo ``ParallelEnv``, or an instance
-        (copies for ``n_envs > 1`` are rebuilt from its EzPickle arguments)
+        (copies for ``n_envs > 1`` are rebuilt from its EzPickle arguments), or a batched env that steps all its
+        copies at once (``is_batched = True``, e.g. :class:`envs.spread_vec.VectorSpread`; ``n_envs`` is its
+        ``num_envs``, and evaluation uses its ``make_parallel_env()``)
     :param graph: the communication graph; nodes are the agent names or ``0..N-1`` in ``possible_agents`` order
     :param n_envs: number of env copies stepped together
     :param seed: agent ``i``'s networks get ``seed + i``; env copy ``k`` is first reset with ``seed + k``; the
@@ -163,14 +166,23 @@ class DecoTeam:
         self.verbose = verbose
         self.tensorboard_log = tensorboard_log
         self.monitor_dir = monitor_dir
-        self._factory, instance = env_factory(env, self.n_envs)
-        if instance is not None and self.n_envs == 1:
-            fns: list[Callable[[], ParallelEnv]] = [lambda: instance]
+        self.joint_env: JointVecEnv | BatchedJointEnv
+        if is_batched_env(env):
+            # All copies in one object (e.g. envs.spread_vec.VectorSpread); it evaluates on its ParallelEnv twin.
+            if self.n_envs not in (1, env.num_envs):  # type: ignore[union-attr]
+                raise ValueError(f"n_envs={self.n_envs} differs from the batched env's num_envs={env.num_envs}")  # type: ignore[union-attr]
+            self.n_envs = int(env.num_envs)  # type: ignore[union-attr]
+            self._factory, self._instance = getattr(env, "make_parallel_env", None), None
+            self.joint_env = BatchedJointEnv(env)
         else:
-            assert self._factory is not None
-            fns = [self._factory] * self.n_envs
-        self._instance = instance
-        self.joint_env = JointVecEnv(fns)
+            self._factory, instance = env_factory(env, self.n_envs)
+            if instance is not None and self.n_envs == 1:
+                fns: list[Callable[[], ParallelEnv]] = [lambda: instance]
+            else:
+                assert self._factory is not None
+                fns = [self._factory] * self.n_envs
+            self._instance = instance
+            self.joint_env = JointVecEnv(fns)
         self.agents = list(self.joint_env.agents)
         # Validate the graph before any network is built, so bad input fails fast.
         self.consensus = ConsensusManager(graph, self.agents, seed=seed, **(consensus_kwargs or {}))
@@ -202,6 +214,7 @@ class DecoTeam:
 
     def _reset_episode_stats(self) -> None:
         self._ep_team_return = np.zeros(self.n_envs)
+        self._ep_score = np.zeros(self.n_envs)
         self._ep_agent_return = np.zeros((self.n_envs, len(self.agents)))
         self._ep_length = np.zeros(self.n_envs, dtype=np.int64)
 
@@ -260,7 +273,7 @@ class DecoTeam:
                 self._monitor_file.write(f"#{json.dumps(header)}\n")
             self._monitor_writer = csv.writer(self._monitor_file)
             if fresh:
-                self._monitor_writer.writerow(["r", "l", "t"])
+                self._monitor_writer.writerow(["r", "l", "t", "score"])
         return run_dir
 
     def _close_monitor(self) -> None:
@@ -339,7 +352,10 @@ class DecoTeam:
         assert self._obs is not None and self._states is not None
         for n_step in range(n_steps):
             sampled = [m.act(self._obs[a]) for a, m in self.models.items()]
-            actions = [self.joint_env.executed_action(i, act) for i, (act, _) in enumerate(sampled)]
+            actions = [
+                self.joint_env.executed_action(i, m.executed_actions(act))
+                for i, (m, (act, _)) in enumerate(zip(models, sampled, strict=True))
+            ]
             step = self.joint_env.step(actions)
             dones = step.dones
             agent_infos = self._track_episodes(step)
@@ -391,12 +407,16 @@ class DecoTeam:
 
     def _sample_joint_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """:return: ``(n_envs, joint_action_dim)`` a joint action drawn from the current policies at ``obs``"""
-        actions = [self.joint_env.executed_action(i, self.models[a].act(obs[a])[0]) for i, a in enumerate(self.agents)]
+        actions = [
+            self.joint_env.executed_action(i, self.models[a].executed_actions(self.models[a].act(obs[a])[0]))
+            for i, a in enumerate(self.agents)
+        ]
         return joint_action_vector(self.joint_env.action_spaces, actions)
 
     def _track_episodes(self, step: Any) -> list[list[dict[str, Any]]]:
         """Per-agent SB3-style infos (``episode``, ``TimeLimit.truncated``, ``terminal_observation``); the monitor."""
         self._ep_team_return += step.team_rewards
+        self._ep_score += step.scores
         self._ep_agent_return += step.rewards
         self._ep_length += 1
         per_agent: list[list[dict[str, Any]]] = [[] for _ in self.agents]
@@ -404,10 +424,17 @@ class DecoTeam:
         for k in range(self.n_envs):
             done = bool(step.dones[k])
             if done:
-                team_ep = {"r": float(self._ep_team_return[k]), "l": int(self._ep_length[k]), "t": elapsed}
+                team_ep = {
+                    "r": float(self._ep_team_return[k]),
+                    "l": int(self._ep_length[k]),
+                    "t": elapsed,
+                    "score": float(self._ep_score[k]),
+                }
                 self.ep_info_buffer.append(team_ep)
                 if self._monitor_writer is not None:
-                    self._monitor_writer.writerow([round(team_ep["r"], 6), team_ep["l"], elapsed])
+                    self._monitor_writer.writerow(
+                        [round(team_ep["r"], 6), team_ep["l"], elapsed, round(team_ep["score"], 6)]
+                    )
             for i, agent in enumerate(self.agents):
                 info = dict(step.infos[k][agent])
                 if done:
@@ -421,6 +448,7 @@ class DecoTeam:
                 per_agent[i].append(info)
             if done:
                 self._ep_team_return[k] = 0.0
+                self._ep_score[k] = 0.0
                 self._ep_agent_return[k] = 0.0
                 self._ep_length[k] = 0
         return per_agent
@@ -485,6 +513,7 @@ class DecoTeam:
         fps = (self.num_timesteps - self._steps_at_start) / elapsed
         if self.ep_info_buffer:
             self.logger.record("team/ep_return_mean", float(np.mean([e["r"] for e in self.ep_info_buffer])))
+            self.logger.record("team/ep_score_mean", float(np.mean([e["score"] for e in self.ep_info_buffer])))
             self.logger.record("team/ep_len_mean", float(np.mean([e["l"] for e in self.ep_info_buffer])))
         self.logger.record("time/fps", fps)
         self.logger.record("time/iterations", iteration)
@@ -533,7 +562,11 @@ class DecoTeam:
     def _eval_env(self) -> ParallelEnv:
         if self._factory is not None:
             return self._factory()
-        assert self._instance is not None
+        if self._instance is None:
+            raise ValueError(
+                "this team trains on a batched env without make_parallel_env(): evaluate it with "
+                "sb3_deco.common.evaluation.run_episodes on an equivalent PettingZoo ParallelEnv"
+            )
         return self._instance
 
     def evaluate(
@@ -544,9 +577,8 @@ class DecoTeam:
         return_episode_rewards: bool = False,
     ) -> tuple[float, float] | np.ndarray:
         """
-        Team return (sum over steps of the team reward) over whole episodes on a fresh env.
-
-        The env's ``info["team_reward"]`` is scored where it reports one, else the mean private reward.
+        Team return ``Σ_t r̄_t`` (``r̄`` the mean of the agents' rewards) over whole episodes on a fresh env.
+        :meth:`evaluate_episodes` also gives the env's own score and its numeric infos.
 
         :param n_episodes: number of episodes
         :param deterministic: act with each policy's mode
@@ -554,14 +586,29 @@ class DecoTeam:
         :param return_episode_rewards: return the per-episode team returns instead of mean and std
         :return: ``(mean, std)`` of the team return, or the array of returns
         """
-        env = self._eval_env()
-        returns = evaluate_team(env, lambda obs: self.predict(obs, deterministic=deterministic)[0], n_episodes, seed)
-        if self._factory is None:
-            # The training env itself was used: the next learn() must start a fresh episode.
-            self._obs = None
+        returns = self.evaluate_episodes(n_episodes, deterministic, seed).returns
         if return_episode_rewards:
             return returns
         return float(np.mean(returns)), float(np.std(returns))
+
+    def evaluate_episodes(
+        self, n_episodes: int = 100, deterministic: bool = True, seed: int | None = None
+    ) -> EpisodeStats:
+        """
+        Per-episode team returns ``Σ_t r̄_t``, the env's own score (``info["team_reward"]`` where reported, e.g.
+        Spread's coverage objective) and numeric infos (Spread: ``occupied_landmarks``, ``collisions``).
+
+        :param n_episodes: number of episodes
+        :param deterministic: act with each policy's mode
+        :param seed: episode ``k`` is reset with ``seed + k``
+        :return: the statistics (:class:`~sb3_deco.common.evaluation.EpisodeStats`)
+        """
+        env = self._eval_env()
+        stats = run_episodes(env, lambda obs: self.predict(obs, deterministic=deterministic)[0], n_episodes, seed)
+        if self._factory is None:
+            # The training env itself was used: the next learn() must start a fresh episode.
+            self._obs = None
+        return stats
 
     def estimator_r2(
         self, n_steps: int = 3000, seed: int | None = None, deterministic: bool = False
@@ -663,7 +710,10 @@ class DecoTeam:
         graph.add_edges_from(tuple(e) for e in edges)
         seed = consensus.pop("seed", None)
         team = cls.__new__(cls)
-        n = int(meta.get("n_envs", 1)) if n_envs is None else n_envs
+        if is_batched_env(env):
+            n = int(env.num_envs)  # type: ignore[union-attr]
+        else:
+            n = int(meta.get("n_envs", 1)) if n_envs is None else n_envs
         team._init_runtime(algo_class, env, graph, n, seed, consensus, verbose, tensorboard_log, monitor_dir)
         team.seed = meta.get("seed")
         if team.agents != list(agents):

@@ -60,3 +60,14 @@ def joint_action_vector(action_spaces: Sequence[spaces.Space], actions: Sequence
     :return: ``(n_envs, Σ_i flat_dim)`` the joint action ``a`` as one vector per env
     """
     return np.concatenate([flatten_batch(sp, a) for sp, a in zip(action_spaces, actions, strict=True)], axis=1)
+
+
+def executed_box_action(space: spaces.Space, action: np.ndarray) -> np.ndarray:
+    """
+    :param space: an agent's action space
+    :param action: ``(n_envs, ...)`` actions
+    :return: Box actions clipped to the bounds, as an env executes them; other actions unchanged
+    """
+    if isinstance(space, spaces.Box):
+        return np.clip(action, space.low, space.high)
+    return action

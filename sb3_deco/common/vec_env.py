@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -18,7 +18,10 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_deco.common.utils import flat_dim, flatten_batch, joint_action_vector
+from sb3_deco.common.utils import executed_box_action, flat_dim, flatten_batch, joint_action_vector
+
+if TYPE_CHECKING:
+    from sb3_deco.common.batched_env import BatchedJointEnv
 
 
 @dataclass
@@ -31,8 +34,10 @@ class JointStep:
     states: np.ndarray
     #: ``(n_envs, n_agents)`` private rewards, in agent order
     rewards: np.ndarray
-    #: the team reward ``r̄`` (the env's ``info["team_reward"]`` where given, else the mean reward)
+    #: the team reward ``r̄ = mean_i r^i``, the mean of the private rewards in every reward mode (paper Sec. 2)
     team_rewards: np.ndarray
+    #: the env's own score of the step: its ``info["team_reward"]`` where it reports one, else ``r̄``
+    scores: np.ndarray
     #: the joint action that was executed (flat, one-hot for Discrete)
     joint_actions: np.ndarray
     terminated: np.ndarray
@@ -126,10 +131,7 @@ class JointVecEnv:
         :param action: ``(n_envs, ...)`` the policy's actions
         :return: the actions as executed (Box actions clipped to the bounds)
         """
-        space = self.action_spaces[index]
-        if isinstance(space, spaces.Box):
-            return np.clip(action, space.low, space.high)
-        return action
+        return executed_box_action(self.action_spaces[index], action)
 
     def step(self, actions: Sequence[np.ndarray]) -> JointStep:
         """
@@ -141,6 +143,7 @@ class JointVecEnv:
         joint = joint_action_vector(self.action_spaces, actions)
         rewards = np.zeros((n, n_agents), dtype=np.float64)
         team = np.zeros(n, dtype=np.float64)
+        scores = np.zeros(n, dtype=np.float64)
         terminated = np.zeros(n, dtype=bool)
         truncated = np.zeros(n, dtype=bool)
         infos: list[dict[str, dict[str, Any]]] = []
@@ -157,7 +160,8 @@ class JointVecEnv:
                 bad = [a for i, a in enumerate(self.agents) if not np.isfinite(rewards[k, i])]
                 raise ValueError(f"non-finite reward from agent(s) {bad} in env copy {k}: {rewards[k].tolist()}")
             first_info = info.get(self.agents[0], {}) if info else {}
-            team[k] = float(first_info["team_reward"]) if "team_reward" in first_info else float(rewards[k].mean())
+            team[k] = float(rewards[k].mean())
+            scores[k] = float(first_info["team_reward"]) if "team_reward" in first_info else team[k]
             done_flags = [bool(term[a]) or bool(trunc[a]) for a in self.agents]
             if any(done_flags) and not all(done_flags):
                 raise ValueError(
@@ -187,7 +191,17 @@ class JointVecEnv:
             else:
                 terminal_states[ended] = self._state_rows({a: terminal_obs[a][ended] for a in self.agents})
         return JointStep(
-            self.obs, self.states, rewards, team, joint, terminated, truncated, infos, terminal_obs, terminal_states
+            self.obs,
+            self.states,
+            rewards,
+            team,
+            scores,
+            joint,
+            terminated,
+            truncated,
+            infos,
+            terminal_obs,
+            terminal_states,
         )
 
     def _env_action(self, action: np.ndarray, index: int) -> Any:
@@ -207,11 +221,11 @@ class AgentVecEnv(VecEnv):
     The view is stepped by :class:`~sb3_deco.common.team.DecoTeam`, never by the model: ``reset``
     returns the agent's slice of the current joint observation, and ``seed`` is left to the team.
 
-    :param joint: the team's joint env
+    :param joint: the team's joint env (ParallelEnv copies or a batched env)
     :param agent_index: the agent's index in ``possible_agents``
     """
 
-    def __init__(self, joint: JointVecEnv, agent_index: int):
+    def __init__(self, joint: JointVecEnv | BatchedJointEnv, agent_index: int):
         self.joint = joint
         self.agent_index = agent_index
         self.agent = joint.agents[agent_index]

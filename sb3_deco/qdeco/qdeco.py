@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -47,6 +47,13 @@ class QDeco(DecoOnPolicyAlgorithm):
     COMA-style joint critic. With Box actions the critic reads the action, and the baseline is a Monte-Carlo
     mean over ``n_baseline_samples`` actions drawn from ``π^i``.
 
+    ``q_advantage`` chooses the first term of Eq. 5: ``"critic"`` uses ``Q̃^i(s, a^i)`` itself (the paper's
+    form), ``"return"`` its TD(λ) target (the SARSA λ-return of ``r̂``), and ``"auto"`` (default) takes
+    ``"critic"`` for Discrete actions and ``"return"`` for Box actions. With Box actions the critic's slope in
+    ``a^i`` is small and partly spurious early on; normalised advantages amplify it, and on continuous Spread
+    every action component drifted into the squashing's saturation (stand-still) under ``"critic"``, while
+    ``"return"`` learned (NOTES.md has the numbers).
+
     Paper: Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms, Sec. 4, Alg. 1.
     Train it through :class:`~sb3_deco.common.team.DecoTeam`; the parameters are those of
     :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`.
@@ -56,6 +63,12 @@ class QDeco(DecoOnPolicyAlgorithm):
     critic_kind = "q"
     supported_action_spaces_ = (spaces.Discrete, spaces.Box)
 
+    @property
+    def _advantage_source(self) -> str:
+        if self.q_advantage == "auto":
+            return "return" if isinstance(self.action_space, spaces.Box) else "critic"
+        return self.q_advantage
+
     def _q_and_baseline(
         self, states: np.ndarray, obs: np.ndarray, joint: np.ndarray | None, actions: th.Tensor | None
     ) -> tuple[th.Tensor | None, th.Tensor]:
@@ -64,8 +77,10 @@ class QDeco(DecoOnPolicyAlgorithm):
         exact for Discrete actions, a Monte-Carlo mean over ``n_baseline_samples`` draws from ``π`` for Box.
         """
         with th.no_grad():
-            x = self._critic_x(states, obs, joint)
             distribution = self.policy.get_distribution(self._tensor(obs))
+            if self.joint_critic:
+                return self._joint_q_and_baseline(states, joint, distribution, actions is not None)
+            x = self._critic_x(states, obs, joint)
             if not self._q_takes_action:
                 q_all = self.policy.critic_values(x)
                 baseline = counterfactual_baseline(q_all, distribution.distribution.probs)  # type: ignore[union-attr]
@@ -74,6 +89,32 @@ class QDeco(DecoOnPolicyAlgorithm):
             draws = [self.q_values(x, distribution.sample()) for _ in range(self.n_baseline_samples)]
             baseline = th.stack(draws).mean(dim=0)
             return (None if actions is None else self.q_values(x, actions)), baseline
+
+    def _joint_q_and_baseline(
+        self, states: np.ndarray, joint: np.ndarray | None, distribution: Any, with_taken: bool
+    ) -> tuple[th.Tensor | None, th.Tensor]:
+        """
+        A joint critic ``Q(s, a)`` in the canonical layout: the baseline ``Σ_b π^i(b | o) Q(s, (b, a^{-i}))``
+        substitutes each own action ``b`` into agent i's block of ``a`` (COMA's counterfactual; a Monte-Carlo
+        mean over draws from ``π^i`` for Box actions).
+        """
+        assert joint is not None
+        s, a = self._tensor(states), self._tensor(joint)
+        n = len(s)
+        if isinstance(self.action_space, spaces.Discrete):
+            k = int(self.action_space.n)
+            own = th.eye(k, device=a.device).repeat(n, 1)  # row r: own action r % k
+            probs = distribution.distribution.probs
+        else:
+            k = self.n_baseline_samples
+            draws = th.stack([distribution.sample() for _ in range(k)], dim=1)  # (n, k, ...)
+            own = self.policy.env_action(draws).reshape(n * k, -1)
+            probs = th.full((n, k), 1.0 / k, device=a.device)
+        rows = self.substitute_own_action(a.repeat_interleave(k, dim=0), own)
+        q_all = self.policy.critic_values(th.cat([s.repeat_interleave(k, dim=0), rows], dim=1)).reshape(n, k)
+        baseline = counterfactual_baseline(q_all, probs)
+        taken = self.policy.critic_values(th.cat([s, a], dim=1)).squeeze(1) if with_taken else None
+        return taken, baseline
 
     def finish_rollout(self) -> None:
         buf = self.rollout_buffer
@@ -105,5 +146,9 @@ class QDeco(DecoOnPolicyAlgorithm):
         last_values = self._q_and_baseline(buf.last_states, buf.last_obs, buf.last_joint_actions, None)[1]
         _, returns = self._gae(rewards, q_taken, last_values.cpu().numpy())
         buf.returns = returns
+        if self._advantage_source == "return":
+            # Q(s, a^i) of Eq. 5 replaced by its TD(λ) target: the observed r̂ and the next state carry the
+            # action's effect, which a Box-action critic's slope in a^i does not resolve (NOTES.md).
+            advantages = returns - baseline.cpu().numpy().reshape(shape)
         buf.advantages = advantages.astype(np.float32)
         self.logger.record("deco/critic_reward_mean", float(rewards.mean()))
