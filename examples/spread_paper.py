@@ -47,7 +47,10 @@ VARIANTS = {
     "vcentral": "V-Central",
     "vdecentral": "V-Decentral",
     "vindependent": "V-Independent",
+    "qcentral_peragent": "Q-Central (per-agent critics)",
 }
+#: The eight variants of the paper's comparison (the default); others are ablations to ask for by name.
+PAPER_VARIANTS = [v for v in VARIANTS if v != "qcentral_peragent"]
 PRESETS = ("tuned", "paper", "defaults")
 #: Deco against its counterparts, paired on the same training and evaluation seeds.
 COUNTERPARTS = {
@@ -195,7 +198,15 @@ def compare(records: list[dict]) -> list[dict]:
     return out
 
 
-def plot(rows: list[dict], random_mean: float, budget: int, path: str, continuous: bool, reward_mode: str) -> None:
+def plot(
+    rows: list[dict],
+    random_mean: float,
+    still_mean: float | None,
+    budget: int,
+    path: str,
+    continuous: bool,
+    reward_mode: str,
+) -> None:
     x = (np.arange(N_BINS) + 0.5) * budget / N_BINS
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharey=True)
     colours = {"Deco": "tab:blue", "Central": "tab:green", "Decentral": "tab:orange", "Independent": "tab:gray"}
@@ -203,14 +214,18 @@ def plot(rows: list[dict], random_mean: float, budget: int, path: str, continuou
         for row in rows:
             if not row["variant"].startswith(family):
                 continue
-            kind = row["variant"].split("-", 1)[1]
+            kind = row["variant"].split("-", 1)[1].split(" ")[0]
             mean, std = np.array(row["curve_mean"]), np.array(row["curve_std"])
-            paper = row["preset"] != "tuned"
-            label = row["variant"] + ("" if not paper else f" ({row['preset']})") + f", {len(row['seeds'])} seeds"
-            ax.plot(x, mean, color=colours[kind], ls="--" if paper else "-", lw=2, label=label)
-            if not paper:
+            # Presets other than tuned, and ablations such as per-agent critics, are dashed and unshaded.
+            plain = row["preset"] == "tuned" and " " not in row["variant"]
+            label = row["variant"] + ("" if row["preset"] == "tuned" else f" ({row['preset']})")
+            label += f", {len(row['seeds'])} seeds"
+            ax.plot(x, mean, color=colours[kind], ls="-" if plain else "--", lw=2, label=label)
+            if plain:
                 ax.fill_between(x, mean - std, mean + std, color=colours[kind], alpha=0.12)
         ax.axhline(random_mean, color="tab:red", ls=":", label=f"uniform random ({random_mean:.1f})")
+        if still_mean is not None:
+            ax.axhline(still_mean, color="black", ls="-.", lw=1, label=f"stand still ({still_mean:.1f})")
         ax.set_title(f"{family}-variants on Spread (N=4, {reward_mode} rewards{', Box actions' if continuous else ''})")
         ax.set_xlabel("joint env steps")
         ax.grid(alpha=0.3)
@@ -225,7 +240,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--budget", type=int, default=150_000, help="joint env steps per run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=PAPER_VARIANTS)
     parser.add_argument("--presets", nargs="+", choices=PRESETS, default=["tuned"])
     parser.add_argument("--setting", choices=["paper"], help="paper: --continuous --reward-mode nearest (Sec. 5.2)")
     parser.add_argument("--continuous", action="store_true", help="Box(0, 1, (5,)) actions")
@@ -270,7 +285,16 @@ def main() -> None:
     with open(os.path.join(args.out, f"spread_study{suffix}.json"), "w") as f:
         json.dump(result, f, indent=2)
     png = os.path.join(args.out, f"spread_study{suffix}.png")
-    plot(rows, random_mean, args.budget, png, args.continuous, args.reward_mode)
+    stills = [r["stand_still_mean"] for r in records if "stand_still_mean" in r]
+    plot(
+        rows,
+        random_mean,
+        float(np.mean(stills)) if stills else None,
+        args.budget,
+        png,
+        args.continuous,
+        args.reward_mode,
+    )
 
     print()
     print(

@@ -47,6 +47,7 @@ ALGOS = {
     name.lower(): getattr(sb3_deco, name)
     for name in ("QDeco", "VDeco", "QCentral", "VCentral", "QDecentral", "VDecentral", "QIndependent", "VIndependent")
 }
+ALGOS["qcentral_peragent"] = sb3_deco.baselines.QCentralPerAgent
 
 #: Hyperparameters per preset. "tuned" was chosen by short runs on a 2-core machine (see NOTES.md).
 PRESETS: dict[str, dict] = {

@@ -147,8 +147,9 @@ def test_central_trains_on_the_mean_of_the_private_rewards_in_nearest_mode(algo)
     # In "nearest" mode r̄ is not mpe2's coverage score, so the test tells the two apart.
     env = spread.parallel_env(N=3, reward_mode="nearest")
     env.reset(seed=0)
+    rng = np.random.default_rng(0)
     gaps = []
     for _ in range(10):
-        _, rewards, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+        _, rewards, _, _, infos = env.step({a: int(rng.integers(5)) for a in env.agents})
         gaps.append(abs(np.mean(list(rewards.values())) - infos["agent_0"]["team_reward"]))
     assert max(gaps) > 0.05

@@ -47,3 +47,14 @@ class VCentral(VDeco):
 
     def _actor_rewards(self, r_hat: np.ndarray) -> np.ndarray:
         return r_hat
+
+
+class QCentralPerAgent(QCentral):
+    """
+    Q-Central with one joint critic per agent instead of one shared critic: the ablation of sharing (issue 8).
+
+    Every agent's critic has the same canonical ``[s, a]`` layout and the same target ``r̄``; they differ only in
+    their initial weights and in the bootstrap's own-action expectation. Not one of the paper's variants.
+    """
+
+    shares_critic = False

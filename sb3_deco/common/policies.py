@@ -136,21 +136,30 @@ class DecoPolicy(BasePolicy):
         else:
             self.action_dist = make_proba_distribution(self.action_space)
             self.action_net = self.action_dist.proba_distribution_net(latent_dim=latent_pi)  # type: ignore[call-arg]
+        # The critic is built before the actor's weights are drawn (so unseeded critics keep the global stream's
+        # order); a seeded one is built and initialised in a private RNG scope, so that critics which consensus
+        # mixes start from the same weights.
+        seeded = self.critic_seed is not None
+        with th.random.fork_rng(devices=[], enabled=seeded):
+            if seeded:
+                th.manual_seed(self.critic_seed)  # type: ignore[arg-type]
+            critic = nn.Sequential(
+                *create_mlp(self.critic_input_dim, self.critic_output_dim, list(vf_arch), activation_fn)
+            )
+            if seeded:
+                self._init_critic(critic)
         if self.ortho_init:
             gains = {self.features_extractor: np.sqrt(2), self.actor_net: np.sqrt(2), self.action_net: 0.01}
             for module, gain in gains.items():
                 module.apply(partial(self.init_weights, gain=gain))
-        # A private RNG scope when seeded: critics that consensus averages start from the same weights.
-        with th.random.fork_rng(devices=[], enabled=self.critic_seed is not None):
-            if self.critic_seed is not None:
-                th.manual_seed(self.critic_seed)
-            critic = nn.Sequential(
-                *create_mlp(self.critic_input_dim, self.critic_output_dim, list(vf_arch), activation_fn)
-            )
-            if self.ortho_init:
-                critic.apply(partial(self.init_weights, gain=np.sqrt(2)))
-                critic[-1].apply(partial(self.init_weights, gain=1.0))
+        if not seeded:
+            self._init_critic(critic)
         self.critic: nn.Module = critic
+
+    def _init_critic(self, critic: nn.Sequential) -> None:
+        if self.ortho_init:
+            critic.apply(partial(self.init_weights, gain=np.sqrt(2)))
+            critic[-1].apply(partial(self.init_weights, gain=1.0))
 
     def actor_parameters(self) -> list[nn.Parameter]:
         """:return: the parameters ``θ`` of the actor (features extractor, actor MLP, action head)"""
