@@ -599,8 +599,12 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     def executed_actions(self, actions: np.ndarray) -> np.ndarray:
         """
         :param actions: ``(n, ...)`` policy-space actions, as :meth:`act` returns and the buffer stores them
-        :return: the actions as the env executes them (Box: squashed or clipped to the bounds)
+        :return: the actions as the env executes them (Box: squashed or clipped to the bounds; Discrete: shifted by
+            the space's ``start``)
         """
+        if isinstance(self.action_space, spaces.Discrete):
+            start = int(self.action_space.start)
+            return np.asarray(actions) + start if start else actions
         if not isinstance(self.action_space, spaces.Box):
             return actions
         with th.no_grad():

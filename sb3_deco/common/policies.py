@@ -220,10 +220,13 @@ class DecoPolicy(BasePolicy):
     def env_action(self, actions: th.Tensor) -> th.Tensor:
         """
         :param actions: policy-space actions (as stored in the rollout buffer)
-        :return: the actions as the env executes them (squashed or clipped to the bounds for Box, else unchanged)
+        :return: the actions as the env executes them (squashed or clipped to the bounds for Box, shifted by
+            ``start`` for Discrete, else unchanged)
         """
         if isinstance(self.action_dist, BoundedDistribution):
             return self.action_dist.env_action(actions)
+        if isinstance(self.action_space, spaces.Discrete) and int(self.action_space.start) != 0:
+            return actions + int(self.action_space.start)
         return actions
 
     def action_probabilities(self, obs: PyTorchObs) -> th.Tensor:

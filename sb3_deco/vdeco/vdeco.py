@@ -85,10 +85,8 @@ class VDeco(DecoOnPolicyAlgorithm):
         :return: the actor's reward, same shape
         """
         buf = self.rollout_buffer
-        own_actions = buf.flat("actions").reshape(-1, *(self.action_space.shape or ()))
-        if isinstance(self.action_space, spaces.Box):
-            # As executed, like the joint action that R(s, a; λ) reads.
-            own_actions = np.clip(own_actions, self.action_space.low, self.action_space.high)
+        # As executed (squashed Box actions, shifted Discrete ones), like the joint action that R(s, a; λ) reads.
+        own_actions = self.executed_actions(buf.flat("actions").reshape(-1, *(self.action_space.shape or ())))
         own = flatten_batch(self.action_space, own_actions)
         x = self._tensor(np.concatenate([buf.flat("states"), own], axis=1))
         self._set_rate(self.truncated_optimizer, self.estimator_learning_rate)
