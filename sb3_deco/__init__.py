@@ -5,6 +5,7 @@ Implements Q-Deco and V-Deco of "Decentralized Counterfactual Multi-Agent Actor-
 """
 
 from sb3_deco.baselines import QCentral, QDecentral, QIndependent, VCentral, VDecentral, VIndependent
+from sb3_deco.common.base_algorithm import TrainingDivergedError
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.team import DecoTeam
 from sb3_deco.qdeco import QDeco
@@ -18,6 +19,7 @@ __all__ = [
     "QDeco",
     "QDecentral",
     "QIndependent",
+    "TrainingDivergedError",
     "VCentral",
     "VDeco",
     "VDecentral",

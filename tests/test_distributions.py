@@ -161,3 +161,20 @@ def test_monte_carlo_counterfactual_advantage_has_mean_zero_under_the_policy(kin
     assert taken.std() > 1e-4, "the critic depends on the action, so the test is not between constants"
     se = advantage.std(ddof=1) / np.sqrt(len(advantage))
     assert abs(advantage.mean()) < 3 * se
+
+
+def test_v_deco_truncated_estimator_reads_the_executed_own_action(monkeypatch):
+    team = make_continuous_team(VDeco, "squashed", n_epochs=0).learn(16)
+    model = team.models["agent_1"]
+    seen = {}
+
+    def record(model_, optimizer, x, y, *args):
+        seen["x"] = x.clone()
+        return 0.0
+
+    monkeypatch.setattr("sb3_deco.vdeco.vdeco.fit_regression", record)
+    model._actor_rewards(model._training_rewards())
+    own = seen["x"][:, model.state_dim :].numpy()
+    executed = model.rollout_buffer.flat("joint_actions")[:, 1:2]
+    np.testing.assert_allclose(own, executed, atol=1e-6)
+    assert np.abs(model.rollout_buffer.flat("actions")).max() > 1.0, "pre-squash samples exceed the box"

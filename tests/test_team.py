@@ -316,3 +316,36 @@ def test_q_deco_box_baseline_is_the_mean_q_under_the_policy():
         (draws - baseline).mean(0).numpy(), 0.0, atol=3 * float(draws.std(0).max()) / 4000**0.5 + 1e-6
     )
     assert float(draws.std(0).max()) > 0, "Q must depend on the own action"
+
+
+class ShiftedActionEnv(TinyTeamEnv):
+    """TinyTeamEnv with ``Discrete(2, start=1)`` actions; it records every action it is sent."""
+
+    def __init__(self):
+        super().__init__(n_agents=2)
+        self.sent: list[int] = []
+
+    def action_space(self, agent):
+        return spaces.Discrete(2, start=1)
+
+    def step(self, actions):
+        for action in actions.values():
+            assert self.action_space("agent_0").contains(action), action
+            self.sent.append(int(action))
+        return super().step({a: int(v) - 1 for a, v in actions.items()})
+
+
+@pytest.mark.parametrize("algo", [QDeco, VDeco, QCentral])
+def test_discrete_start_actions_are_sent_shifted_and_encoded_from_zero(algo):
+    team = DecoTeam(algo, ShiftedActionEnv, nx.complete_graph(2), n_envs=1, seed=0, n_steps=8, batch_size=8, n_epochs=1)
+    team.learn(16)
+    sent = team.joint_env.envs[0].sent
+    assert set(sent) == {1, 2}
+    model = team.models["agent_0"]
+    policy_actions = model.rollout_buffer.actions.reshape(-1)
+    assert set(policy_actions.astype(int)) <= {0, 1}, "the buffer keeps the policy's 0-based index"
+    # The joint action's one-hot block of agent 0 is the executed action minus start.
+    joint = model.rollout_buffer.joint_actions.reshape(-1, 4)
+    np.testing.assert_array_equal(joint[:, :2].argmax(axis=1), policy_actions.astype(int))
+    actions, _ = team.predict({a: np.zeros((5, 2), np.float32) for a in team.agents}, deterministic=True)
+    assert all(set(np.asarray(v).tolist()) <= {1, 2} for v in actions.values())

@@ -42,6 +42,24 @@ from sb3_deco.common.utils import flat_dim, flatten_batch
 
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
 
+
+class TrainingDivergedError(FloatingPointError):
+    """A model's parameters became NaN or infinite; the message names the agent, the model and what to change."""
+
+
+#: What to change when a model diverges, by model.
+DIVERGENCE_ADVICE = {
+    "reward estimator": (
+        "its SGD step is too large for this reward and input scale: lower estimator_learning_rate, or fit it with "
+        "Adam (estimator_kwargs={'optimizer_class': torch.optim.Adam}, with a rate around 1e-3), or scale the "
+        "rewards and observations"
+    ),
+    "policy": (
+        "lower learning_rate or critic_learning_rate, keep max_grad_norm finite, or scale the rewards and "
+        "observations (rewards of magnitude ~1 per step suit the defaults)"
+    ),
+}
+
 OBJECTIVES = ("discounted", "average")
 #: The mixed critics' shared initial value is drawn from ``estimator_seed + CRITIC_SEED_OFFSET``.
 CRITIC_SEED_OFFSET = 7919
@@ -475,6 +493,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                 self.reward_estimator, self.estimator_optimizer, *self._fit_data, share, self.estimator_batch_size
             )
             self.logger.record("deco/estimator_loss", loss)
+            self.check_finite(self.reward_estimator, "reward estimator", "R(s, a; λ) after its local fit")
 
     @property
     def _step(self) -> int:
@@ -683,3 +702,26 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.logger.record("train/explained_variance", explained_variance(buf.values.flatten(), buf.returns.flatten()))
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.logger.record("deco/mu", self.mu)
+        self.check_finite(self.policy, "policy", "actor and critic after train()")
+
+    @property
+    def agent_name(self) -> str:
+        """The agent's name in the env (``agent <index>`` when the model has no team view)."""
+        return str(getattr(self.env, "agent", f"agent {self.agent_index}"))
+
+    def check_finite(self, module: nn.Module, kind: str, where: str) -> None:
+        """
+        Stop with a named error as soon as a model's parameters stop being finite, instead of a torch error about
+        invalid distribution parameters several calls later.
+
+        :param module: the model to check
+        :param kind: a key of :data:`DIVERGENCE_ADVICE`
+        :param where: which model, and at which step of the rollout
+        :raises TrainingDivergedError: if a parameter is NaN or infinite
+        """
+        bad = [name for name, p in module.named_parameters() if not bool(th.isfinite(p).all())]
+        if bad:
+            raise TrainingDivergedError(
+                f"{self.agent_name}'s {kind} diverged ({where}, step {self.num_timesteps}): non-finite "
+                f"parameters {bad[:3]}{' ...' if len(bad) > 3 else ''}. {DIVERGENCE_ADVICE[kind].capitalize()}"
+            )

@@ -54,6 +54,26 @@ def _is_parallel_env(env: Any) -> bool:
     return hasattr(env, "possible_agents") and callable(getattr(env, "step", None))
 
 
+def check_n_envs(n_envs: Any) -> int:
+    """
+    :param n_envs: the number of env copies the user asked for
+    :return: it as an int
+    :raises ValueError: unless it is an integer >= 1 (``1.5``, ``"2"`` or ``True`` are refused, not rounded)
+    """
+    if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or int(n_envs) < 1:
+        raise ValueError(f"n_envs must be an integer >= 1 (the number of env copies), got {n_envs!r}")
+    return int(n_envs)
+
+
+def check_graph(graph: Any, n_agents: int) -> None:
+    """:raises ValueError: if ``graph`` is not a networkx graph (the consensus manager checks its nodes and edges)"""
+    if not isinstance(graph, nx.Graph):
+        raise ValueError(
+            f"graph must be a networkx.Graph whose nodes are the agents (names, or 0..{n_agents - 1}), e.g. "
+            f"networkx.cycle_graph({n_agents}); got {type(graph).__name__}"
+        )
+
+
 def env_factory(env: EnvSpec, n_envs: int) -> tuple[Callable[[], ParallelEnv] | None, ParallelEnv | None]:
     """
     Resolve what the user passed as ``env``.
@@ -78,6 +98,20 @@ def env_factory(env: EnvSpec, n_envs: int) -> tuple[Callable[[], ParallelEnv] | 
     if callable(env):
         return env, None
     raise ValueError(f"env must be a PettingZoo ParallelEnv or a zero-argument factory, got {type(env).__name__}")
+
+
+def _zip_problem(path: str) -> str | None:
+    """:return: why ``path`` is not a readable SB3 model zip, or None"""
+    if not zipfile.is_zipfile(path):
+        return "not a zip archive"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            if "data" not in archive.namelist():
+                return "no 'data' entry (truncated or not an SB3 model)"
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        return f"unreadable zip ({exc})"
+    return f"damaged entry {bad!r}" if bad else None
 
 
 def _resolve_class(path: str) -> type[DecoOnPolicyAlgorithm]:
@@ -157,11 +191,10 @@ class DecoTeam:
         verbose: int,
         tensorboard_log: str | None,
         monitor_dir: str | None,
+        expected_agents: list[str] | None = None,
     ) -> None:
-        if int(n_envs) < 1:
-            raise ValueError(f"n_envs must be >= 1, got {n_envs}")
         self.algo_class = algo_class
-        self.n_envs = int(n_envs)
+        self.n_envs = check_n_envs(n_envs)
         self.seed = seed
         self.verbose = verbose
         self.tensorboard_log = tensorboard_log
@@ -184,7 +217,10 @@ class DecoTeam:
             self._instance = instance
             self.joint_env = JointVecEnv(fns)
         self.agents = list(self.joint_env.agents)
+        if expected_agents is not None and self.agents != list(expected_agents):
+            raise ValueError(f"the env's agents {self.agents} do not match the saved team's agents {expected_agents}")
         # Validate the graph before any network is built, so bad input fails fast.
+        check_graph(graph, len(self.agents))
         self.consensus = ConsensusManager(graph, self.agents, seed=seed, **(consensus_kwargs or {}))
         self._obs: dict[str, np.ndarray] | None = None
         self._states: np.ndarray | None = None
@@ -712,20 +748,26 @@ class DecoTeam:
         team = cls.__new__(cls)
         if is_batched_env(env):
             n = int(env.num_envs)  # type: ignore[union-attr]
+        elif n_envs is None:
+            # The saved number of copies, unless the env is an instance that cannot be copied.
+            n = int(meta.get("n_envs", 1))
+            if _is_parallel_env(env) and env_factory(env, 1)[0] is None:
+                n = 1
         else:
-            n = int(meta.get("n_envs", 1)) if n_envs is None else n_envs
-        team._init_runtime(algo_class, env, graph, n, seed, consensus, verbose, tensorboard_log, monitor_dir)
+            n = n_envs
+        team._init_runtime(
+            algo_class, env, graph, n, seed, consensus, verbose, tensorboard_log, monitor_dir, expected_agents=agents
+        )
         team.seed = meta.get("seed")
-        if team.agents != list(agents):
-            raise ValueError(f"the env's agents {team.agents} do not match the saved team's agents {agents}")
         team.models = {}
         for i, agent in enumerate(team.agents):
             view = AgentVecEnv(team.joint_env, i)
             file = os.path.join(path, f"{agent}.zip")
             if not os.path.exists(file):
                 raise FileNotFoundError(f"missing model file {file!r} of the saved team")
-            if not zipfile.is_zipfile(file):
-                raise ValueError(f"corrupted model file {file!r}: not a zip archive")
+            problem = _zip_problem(file)
+            if problem:
+                raise ValueError(f"corrupted model file {file!r}: {problem}; re-save the team or restore the file")
             try:
                 model = algo_class.load(file, env=view, device=device)
             except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError) as exc:

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_deco.common.utils import executed_box_action, flat_dim, flatten_batch, joint_action_vector
@@ -54,6 +54,32 @@ class JointStep:
         return self.terminated | self.truncated
 
 
+def check_parallel_env(env: Any) -> None:
+    """
+    :raises ValueError: for a PettingZoo AEC env (agents acting one at a time), which the team cannot step
+    """
+    if isinstance(env, AECEnv):
+        raise ValueError(
+            f"{type(env).__name__} is a PettingZoo AEC env (agents act in turn); DecoTeam steps all agents at once "
+            "and needs a ParallelEnv. Convert it with pettingzoo.utils.aec_to_parallel(env), which is valid when "
+            "every agent acts once per cycle and rewards are given at the cycle's end (as in MPE), or use the "
+            "env's own parallel_env()"
+        )
+
+
+def check_observation_spaces(agents: Sequence[str], observation_spaces: Sequence[spaces.Space]) -> None:
+    """:raises ValueError: naming the first agent whose observation space the team cannot encode"""
+    for agent, space in zip(agents, observation_spaces, strict=True):
+        try:
+            flat_dim(space)
+        except ValueError:
+            raise ValueError(
+                f"{agent}'s observation space {space} is not supported: the actor, the global state (critics) and "
+                "the reward estimator need Box, Discrete or MultiDiscrete observations. Flatten it first, e.g. "
+                "with supersuit.flatten_v0(env)"
+            ) from None
+
+
 class JointVecEnv:
     """
     ``n_envs`` copies of a PettingZoo ``ParallelEnv``, stepped together with auto-reset.
@@ -67,6 +93,7 @@ class JointVecEnv:
 
     def __init__(self, env_fns: Sequence[Callable[[], ParallelEnv]]):
         self.envs = [fn() for fn in env_fns]
+        check_parallel_env(self.envs[0])
         self.num_envs = len(self.envs)
         first = self.envs[0]
         self.agents: list[str] = list(first.possible_agents)
@@ -74,6 +101,7 @@ class JointVecEnv:
             if list(env.possible_agents) != self.agents:
                 raise ValueError("all env copies must have the same possible_agents")
         self.observation_spaces = [first.observation_space(a) for a in self.agents]
+        check_observation_spaces(self.agents, self.observation_spaces)
         self.action_spaces = [first.action_space(a) for a in self.agents]
         uses_env_state = (
             callable(getattr(first, "state", None))

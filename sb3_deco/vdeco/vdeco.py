@@ -99,5 +99,6 @@ class VDeco(DecoOnPolicyAlgorithm):
             self.estimator_batch_size,
         )
         self.logger.record("deco/truncated_estimator_loss", loss)
+        self.check_finite(self.truncated_estimator, "reward estimator", "the truncated R(s, a^i; ζ) after its fit")
         with th.no_grad():
             return self.truncated_estimator(x).cpu().numpy()
