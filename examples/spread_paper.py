@@ -242,6 +242,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=PAPER_VARIANTS)
     parser.add_argument("--presets", nargs="+", choices=PRESETS, default=["tuned"])
+    parser.add_argument("--markdown", action="store_true", help="also print the tables as Markdown")
     parser.add_argument("--setting", choices=["paper"], help="paper: --continuous --reward-mode nearest (Sec. 5.2)")
     parser.add_argument("--continuous", action="store_true", help="Box(0, 1, (5,)) actions")
     parser.add_argument("--reward-mode", choices=["private", "nearest", "shared"], default="private")
@@ -324,6 +325,46 @@ def main() -> None:
     cpu_min = result["cpu_seconds_all_runs"] / 60
     print(f"CPU time of all runs {cpu_min:.1f} min; this invocation {wall / 60:.1f} min wall")
     print(f"wrote {png} and spread_study{suffix}.json")
+    if args.markdown:
+        print()
+        print(markdown_tables(rows, comparisons, args.continuous))
+
+
+def markdown_tables(rows: list[dict], comparisons: list[dict], continuous: bool) -> str:
+    """:return: the study's two tables in Markdown (per variant; Deco against its counterparts)"""
+    still_head = " | gain over stand-still, per seed (± SE)" if continuous else ""
+    lines = [
+        "| variant | preset | final return, median (± std over seeds) | gain over random, per seed (± SE)"
+        + still_head
+        + " | score | landmarks occupied (last step) | collisions per episode | estimator R² |",
+        "|---" * (8 + bool(continuous)) + "|",
+    ]
+    for row in rows:
+        gains = ", ".join(
+            f"{g:+.2f} ± {e:.2f}" for g, e in zip(row["gain_per_seed"], row["gain_se_per_seed"], strict=True)
+        )
+        still = ""
+        if continuous:
+            pairs = zip(row["gain_vs_stand_still_per_seed"], row["gain_vs_stand_still_se_per_seed"], strict=True)
+            still = " | " + ", ".join(f"{g:+.2f} ± {e:.2f}" for g, e in pairs)
+        r2 = "" if row["estimator_r2_median"] is None else f"{row['estimator_r2_median']:.2f}"
+        lines.append(
+            f"| {row['variant']} | {row['preset']} | {row['final_return_median']:.2f} ± {row['final_return_std']:.2f}"
+            f" | {gains}{still} | {row['score_mean']:.2f} | {row['occupied_final_mean']:.2f}"
+            f" | {row['collisions_mean']:.2f} | {r2} |"
+        )
+    lines += [
+        "",
+        "| Deco − counterpart | preset | per training seed (± SE over 100 paired episodes) | mean ± SE over seeds |",
+    ]
+    lines.append("|---|---|---|---|")
+    for c in comparisons:
+        seeds = ", ".join(f"{d:+.2f} ± {e:.2f}" for d, e in zip(c["diff_per_seed"], c["se_per_seed"], strict=True))
+        lines.append(
+            f"| {c['deco']} − {c['other']} | {c['preset']} | {seeds} "
+            f"| {c['diff_mean']:+.2f} ± {c['se_over_seeds']:.2f} |"
+        )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

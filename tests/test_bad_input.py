@@ -81,7 +81,9 @@ def test_load_errors_name_the_real_problem(tmp_path):
 @pytest.mark.parametrize("algo", [QDeco, VDeco])
 def test_a_diverging_estimator_stops_with_a_named_error(algo):
     team = DecoTeam(algo, lambda: TinyTeamEnv(), nx.path_graph(3), n_envs=2, estimator_learning_rate=1e8, **SMALL)
-    with pytest.raises(TrainingDivergedError, match=r"agent_\d's reward estimator diverged.*estimator_learning_rate"):
+    with pytest.raises(
+        TrainingDivergedError, match=r"agent_\d's reward estimator diverged.*estimator_learning_rate.*torch.optim.Adam"
+    ):
         team.learn(64)
 
 

@@ -721,7 +721,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         """
         bad = [name for name, p in module.named_parameters() if not bool(th.isfinite(p).all())]
         if bad:
+            advice = DIVERGENCE_ADVICE[kind]
             raise TrainingDivergedError(
                 f"{self.agent_name}'s {kind} diverged ({where}, step {self.num_timesteps}): non-finite "
-                f"parameters {bad[:3]}{' ...' if len(bad) > 3 else ''}. {DIVERGENCE_ADVICE[kind].capitalize()}"
+                f"parameters {bad[:3]}{' ...' if len(bad) > 3 else ''}. {advice[0].upper()}{advice[1:]}"
             )
