@@ -349,3 +349,41 @@ def test_discrete_start_actions_are_sent_shifted_and_encoded_from_zero(algo):
     np.testing.assert_array_equal(joint[:, :2].argmax(axis=1), policy_actions.astype(int))
     actions, _ = team.predict({a: np.zeros((5, 2), np.float32) for a in team.agents}, deterministic=True)
     assert all(set(np.asarray(v).tolist()) <= {1, 2} for v in actions.values())
+
+
+class FactoredActionEnv(TinyTeamEnv):
+    """Agent 0 acts in MultiDiscrete([3, 2], start=[1, 0]), agent 1 in MultiBinary(3); both are checked on every step."""
+
+    def __init__(self):
+        super().__init__(n_agents=2)
+
+    def action_space(self, agent):
+        if agent == "agent_0":
+            return spaces.MultiDiscrete([3, 2], start=[1, 0])
+        return spaces.MultiBinary(3)
+
+    def step(self, actions):
+        for agent, action in actions.items():
+            assert self.action_space(agent).contains(np.asarray(action, dtype=self.action_space(agent).dtype)), action
+        moves = {"agent_0": int(actions["agent_0"][0] > 1), "agent_1": int(np.asarray(actions["agent_1"]).sum() > 1)}
+        return super().step(moves)
+
+
+@pytest.mark.parametrize("algo", [QDeco, VDeco, QCentral, QDecentral])
+def test_multi_discrete_and_multi_binary_actions_train_predict_and_round_trip(algo, tmp_path):
+    team = DecoTeam(algo, FactoredActionEnv, nx.complete_graph(2), n_envs=2, seed=0, n_steps=8, batch_size=16)
+    team.learn(48)
+    model = team.models["agent_0"]
+    # The joint action holds agent 0's two one-hot factors (3 + 2 columns, start removed) and agent 1's 3 bits.
+    joint = model.rollout_buffer.joint_actions.reshape(-1, 8)
+    assert np.all(joint[:, :3].sum(axis=1) == 1) and np.all(joint[:, 3:5].sum(axis=1) == 1)
+    assert set(np.unique(joint[:, 5:])) <= {0.0, 1.0}
+    team.save(str(tmp_path / "t"))
+    loaded = DecoTeam.load(str(tmp_path / "t"), env=FactoredActionEnv)
+    obs = {a: np.random.default_rng(0).uniform(-1, 1, (6, 2)).astype(np.float32) for a in team.agents}
+    first, _ = team.predict(obs, deterministic=True)
+    again, _ = loaded.predict(obs, deterministic=True)
+    env = FactoredActionEnv()
+    for agent in team.agents:
+        np.testing.assert_array_equal(first[agent], again[agent])
+        assert all(env.action_space(agent).contains(a.astype(env.action_space(agent).dtype)) for a in first[agent])

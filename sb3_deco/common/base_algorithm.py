@@ -38,7 +38,7 @@ from sb3_deco.common.losses import critic_loss, policy_gradient_loss, track_aver
 from sb3_deco.common.policies import DecoPolicy
 from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
 from sb3_deco.common.schedules import StepDecay, rate_at
-from sb3_deco.common.utils import flat_dim, flatten_batch
+from sb3_deco.common.utils import encode_policy_actions, flat_dim, flatten_batch
 
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
 
@@ -108,8 +108,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param n_baseline_samples: Q critics with Box actions: actions sampled from ``π^i`` for the Monte-Carlo
         counterfactual baseline ``mean_m Q(s, b_m)`` (and for expected-value bootstraps)
     :param q_advantage: Q variants: the first term of Eq. 5's advantage, ``"critic"`` (``Q(s, a^i)``),
-        ``"return"`` (its TD(λ) target) or ``"auto"`` (``"critic"`` for Discrete, ``"return"`` for Box actions;
-        see :class:`~sb3_deco.QDeco`)
+        ``"return"`` (its TD(λ) target) or ``"auto"`` (``"critic"`` for Discrete actions, ``"return"`` for actions
+        the critic reads as an input: Box, MultiDiscrete, MultiBinary; see :class:`~sb3_deco.QDeco`)
     :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
     :param state_space: the global state's space (taken from the team's view when None)
     :param joint_action_spaces: every agent's action space, in agent order (from the view when None)
@@ -284,7 +284,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     @property
     def _q_takes_action(self) -> bool:
         # A Q critic on a Box action reads the action; on a Discrete one it has one output per action.
-        return self.critic_kind == "q" and isinstance(self.action_space, spaces.Box)
+        return self.critic_kind == "q" and not isinstance(self.action_space, spaces.Discrete)
 
     def _critic_input_dim(self) -> int:
         if self.joint_critic:
@@ -615,15 +615,25 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         actor_group, critic_group = self.policy.optimizer.param_groups
         actor_group["lr"], critic_group["lr"] = actor_lr, critic_lr
 
+    def encode_own_actions(self, actions: th.Tensor) -> th.Tensor:
+        """
+        :param actions: ``(n, ...)`` policy-space own actions
+        :return: ``(n, flat_dim)`` their encoding in the joint action and in critic inputs: the executed action for
+            Box (squashed or clipped), one-hot for Discrete and MultiDiscrete factors, 0/1 for MultiBinary
+        """
+        if isinstance(self.action_space, spaces.Box):
+            return self.policy.env_action(actions.float()).reshape(len(actions), -1)
+        return encode_policy_actions(self.action_space, actions)
+
     def executed_actions(self, actions: np.ndarray) -> np.ndarray:
         """
         :param actions: ``(n, ...)`` policy-space actions, as :meth:`act` returns and the buffer stores them
         :return: the actions as the env executes them (Box: squashed or clipped to the bounds; Discrete: shifted by
             the space's ``start``)
         """
-        if isinstance(self.action_space, spaces.Discrete):
-            start = int(self.action_space.start)
-            return np.asarray(actions) + start if start else actions
+        if isinstance(self.action_space, (spaces.Discrete, spaces.MultiDiscrete)):
+            start = np.asarray(getattr(self.action_space, "start", 0))
+            return np.asarray(actions) + start.reshape(-1) if np.any(start) else actions
         if not isinstance(self.action_space, spaces.Box):
             return actions
         with th.no_grad():
@@ -639,9 +649,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         if self.critic_kind == "v" or self.joint_critic:
             return self.policy.critic_values(x).squeeze(1)
         if self._q_takes_action:
-            # The critic reads the executed action, as the env and the estimators see it.
-            flat = self.policy.env_action(actions.float()).reshape(len(x), -1)
-            return self.policy.critic_values(th.cat([x, flat], dim=1)).squeeze(1)
+            return self.policy.critic_values(th.cat([x, self.encode_own_actions(actions)], dim=1)).squeeze(1)
         return self.policy.critic_values(x).gather(1, actions.long().view(-1, 1)).squeeze(1)
 
     def _critic_batch_input(self, batch: Any) -> th.Tensor:

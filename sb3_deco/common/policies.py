@@ -225,8 +225,9 @@ class DecoPolicy(BasePolicy):
         """
         if isinstance(self.action_dist, BoundedDistribution):
             return self.action_dist.env_action(actions)
-        if isinstance(self.action_space, spaces.Discrete) and int(self.action_space.start) != 0:
-            return actions + int(self.action_space.start)
+        start = getattr(self.action_space, "start", None)
+        if isinstance(self.action_space, (spaces.Discrete, spaces.MultiDiscrete)) and np.any(start):
+            return actions + th.as_tensor(np.asarray(start).reshape(-1), device=actions.device)
         return actions
 
     def action_probabilities(self, obs: PyTorchObs) -> th.Tensor:

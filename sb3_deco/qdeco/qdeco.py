@@ -49,7 +49,8 @@ class QDeco(DecoOnPolicyAlgorithm):
 
     ``q_advantage`` chooses the first term of Eq. 5: ``"critic"`` uses ``Q̃^i(s, a^i)`` itself (the paper's
     form), ``"return"`` its TD(λ) target (the SARSA λ-return of ``r̂``), and ``"auto"`` (default) takes
-    ``"critic"`` for Discrete actions and ``"return"`` for Box actions. With Box actions the critic's slope in
+    ``"critic"`` for Discrete actions and ``"return"`` where the critic reads the action as an input (Box,
+    MultiDiscrete, MultiBinary; those use the Monte-Carlo baseline). With Box actions the critic's slope in
     ``a^i`` is small and partly spurious early on; normalised advantages amplify it, and on continuous Spread
     every action component drifted into the squashing's saturation (stand-still) under ``"critic"``, while
     ``"return"`` learned (NOTES.md has the numbers).
@@ -61,12 +62,12 @@ class QDeco(DecoOnPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}
     critic_kind = "q"
-    supported_action_spaces_ = (spaces.Discrete, spaces.Box)
+    supported_action_spaces_ = (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Box)
 
     @property
     def _advantage_source(self) -> str:
         if self.q_advantage == "auto":
-            return "return" if isinstance(self.action_space, spaces.Box) else "critic"
+            return "return" if self._q_takes_action else "critic"
         return self.q_advantage
 
     def _q_and_baseline(
@@ -108,7 +109,7 @@ class QDeco(DecoOnPolicyAlgorithm):
         else:
             k = self.n_baseline_samples
             draws = th.stack([distribution.sample() for _ in range(k)], dim=1)  # (n, k, ...)
-            own = self.policy.env_action(draws).reshape(n * k, -1)
+            own = self.encode_own_actions(draws.reshape(n * k, *draws.shape[2:]))
             probs = th.full((n, k), 1.0 / k, device=a.device)
         rows = self.substitute_own_action(a.repeat_interleave(k, dim=0), own)
         q_all = self.policy.critic_values(th.cat([s.repeat_interleave(k, dim=0), rows], dim=1)).reshape(n, k)

@@ -31,7 +31,7 @@ class VDeco(DecoOnPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}
     critic_kind = "v"
-    supported_action_spaces_ = (spaces.Discrete, spaces.Box)
+    supported_action_spaces_ = (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Box)
 
     #: Whether the actor's reward is the truncated ``R(s, a^i; ζ)`` (V-Deco) or another signal (baselines).
     uses_truncated_estimator: ClassVar[bool] = True
