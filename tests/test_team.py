@@ -260,12 +260,12 @@ def test_bad_input_raises_value_errors():
     with pytest.raises(ValueError, match="doubly stochastic"):
         DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), consensus_kwargs={"weights": np.ones((3, 3))}, **SMALL)
 
-    class MultiBinaryActions(TinyTeamEnv):
+    class DictActions(TinyTeamEnv):
         def action_space(self, agent):
-            return spaces.MultiBinary(2)
+            return spaces.Dict({"move": spaces.Discrete(2)})
 
-    with pytest.raises(ValueError, match="does not support"):
-        DecoTeam(QDeco, lambda: MultiBinaryActions(), nx.path_graph(3), **SMALL)
+    with pytest.raises(ValueError, match="QDeco does not support agent_0's action space Dict"):
+        DecoTeam(QDeco, lambda: DictActions(), nx.path_graph(3), **SMALL)
     with pytest.raises(ValueError, match="objective"):
         make_team(QDeco, objective="episodic")
     with pytest.raises(ValueError, match="critic_input"):
@@ -352,7 +352,7 @@ def test_discrete_start_actions_are_sent_shifted_and_encoded_from_zero(algo):
 
 
 class FactoredActionEnv(TinyTeamEnv):
-    """Agent 0 acts in MultiDiscrete([3, 2], start=[1, 0]), agent 1 in MultiBinary(3); both are checked on every step."""
+    """Agent 0 acts in MultiDiscrete([3, 2], start=[1, 0]), agent 1 in MultiBinary(3); every action is checked."""
 
     def __init__(self):
         super().__init__(n_agents=2)
