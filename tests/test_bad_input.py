@@ -36,14 +36,14 @@ def test_n_envs_must_be_a_positive_integer(n_envs):
     assert DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), n_envs=np.int64(2)).n_envs == 2
 
 
-class DictObsEnv(TinyTeamEnv):
+class TextObsEnv(TinyTeamEnv):
     def observation_space(self, agent):
-        return spaces.Dict({"x": spaces.Box(-1, 1, (2,))})
+        return spaces.Text(5)
 
 
 def test_unsupported_observation_spaces_name_the_agent_and_the_fix():
-    with pytest.raises(ValueError, match=r"agent_0's observation space Dict.*supersuit.flatten_v0"):
-        DecoTeam(QDeco, lambda: DictObsEnv(), nx.path_graph(3))
+    with pytest.raises(ValueError, match=r"agent_0's observation space Text.*supersuit.flatten_v0"):
+        DecoTeam(QDeco, lambda: TextObsEnv(), nx.path_graph(3))
 
 
 def test_joint_critics_accept_agents_with_different_action_spaces():

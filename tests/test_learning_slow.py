@@ -4,7 +4,7 @@
   (examples/train_spread.py, tuned preset, 400k joint steps), a few minutes per case on 2 cores.
 - No collapse with Box actions (issue 8): the library defaults on continuous Spread beat the stand-still
   policy (all-zero actions) by more than 2 standard errors of the paired difference over 100 reset seeds,
-  after 150k joint steps on the vectorised Spread (about 1.5 minutes per case).
+  after 300k joint steps on the vectorised Spread (about 3 minutes per case).
 """
 
 import networkx as nx
@@ -62,7 +62,7 @@ def test_library_defaults_do_not_collapse_on_continuous_spread(algo):
     th.set_num_threads(1)
     try:
         team = DecoTeam(algo, VectorSpread(num_envs=8, continuous_actions=True), nx.cycle_graph(4), seed=0)
-        team.learn(150_000)
+        team.learn(300_000)
         trained = team.evaluate(100, seed=10_000, return_episode_rewards=True, deterministic=False)
         env = spread.parallel_env(continuous_actions=True)
         still = run_episodes(env, stand_still_policy(env), 100, seed=10_000).returns

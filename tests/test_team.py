@@ -387,3 +387,32 @@ def test_multi_discrete_and_multi_binary_actions_train_predict_and_round_trip(al
     for agent in team.agents:
         np.testing.assert_array_equal(first[agent], again[agent])
         assert all(env.action_space(agent).contains(a.astype(env.action_space(agent).dtype)) for a in first[agent])
+
+
+class DictObsEnv(TinyTeamEnv):
+    """Observations as Dict spaces: a Box part and a Discrete part (the step count)."""
+
+    def observation_space(self, agent):
+        return spaces.Dict({"pos": spaces.Box(-10.0, 10.0, (1,), np.float32), "t": spaces.Discrete(self.length + 1)})
+
+    def _obs(self):
+        return {a: {"pos": np.array([self.x[i]], np.float32), "t": self.t} for i, a in enumerate(self.possible_agents)}
+
+
+@pytest.mark.parametrize("algo", [QDeco, VDecentral])
+def test_dict_observations_are_flattened_for_every_model(algo, tmp_path):
+    team = DecoTeam(algo, DictObsEnv, nx.path_graph(3), n_envs=2, seed=0, n_steps=8, batch_size=16)
+    model = team.models["agent_0"]
+    # Box(1) + one-hot Discrete(6): 7 floats per agent, 21 in the global state.
+    assert model.observation_space.shape == (7,) and model.state_dim == 21
+    team.learn(32)
+    env = DictObsEnv()
+    obs, _ = env.reset(seed=1)
+    single, _ = team.predict(obs, deterministic=True)
+    batch, _ = team.predict({a: [obs[a], obs[a]] for a in obs}, deterministic=True)
+    assert all(np.asarray(batch[a]).shape == (2,) and batch[a][0] == single[a] for a in obs)
+    mean, _ = team.evaluate(3, seed=0)
+    assert np.isfinite(mean)
+    team.save(str(tmp_path / "t"))
+    loaded = DecoTeam.load(str(tmp_path / "t"), env=DictObsEnv)
+    assert loaded.predict(obs, deterministic=True)[0] == single

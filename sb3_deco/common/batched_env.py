@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_deco.common.utils import executed_box_action, flat_dim, flatten_batch, joint_action_vector
-from sb3_deco.common.vec_env import JointStep, check_observation_spaces
+from sb3_deco.common.vec_env import JointStep, encoded_observation_space
 
 # Keys of a batched env's infos that are not per-copy scalars for the per-agent info dicts.
 _NON_SCALAR_INFOS = ("final_obs", "done")
@@ -55,7 +55,10 @@ class BatchedJointEnv:
         self.envs = [env] * self.num_envs
         self.agents: list[str] = list(env.possible_agents)
         self.observation_spaces = [env.observation_space(a) for a in self.agents]
-        check_observation_spaces(self.agents, self.observation_spaces)
+        for agent, space in zip(self.agents, self.observation_spaces, strict=True):
+            if encoded_observation_space(agent, space) is not space:
+                raise ValueError(f"{agent}'s {space}: a batched env must give flat (array) observations")
+        self.raw_observation_spaces = self.observation_spaces
         self.action_spaces = [env.action_space(a) for a in self.agents]
         dim = sum(flat_dim(sp) for sp in self.observation_spaces)
         self.raw_state_space: spaces.Space = spaces.Box(-np.inf, np.inf, (dim,), np.float32)

@@ -40,7 +40,7 @@ from sb3_deco.common.batched_env import BatchedJointEnv, is_batched_env
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.evaluation import EpisodeStats, run_episodes
 from sb3_deco.common.utils import joint_action_vector
-from sb3_deco.common.vec_env import AgentVecEnv, JointVecEnv
+from sb3_deco.common.vec_env import STRUCTURED_SPACES, AgentVecEnv, JointVecEnv, encode_observation
 from sb3_deco.version import __version__
 
 SelfDecoTeam = TypeVar("SelfDecoTeam", bound="DecoTeam")
@@ -591,9 +591,19 @@ class DecoTeam:
             raise ValueError(f"observation has keys {sorted(unknown)} that are not agents of this team {self.agents}")
         actions = {}
         for agent in observation:
-            action, _ = self.models[agent].predict(observation[agent], deterministic=deterministic)
+            obs = self._encode(agent, observation[agent])
+            action, _ = self.models[agent].predict(obs, deterministic=deterministic)
             actions[agent] = action
         return actions, state
+
+    def _encode(self, agent: str, obs: Any) -> Any:
+        # Dict / Tuple observations as the model sees them: flattened; a list is a batch of them.
+        space = self.joint_env.raw_observation_spaces[self.agents.index(agent)]
+        if not isinstance(space, STRUCTURED_SPACES):
+            return obs
+        if isinstance(obs, list):
+            return np.stack([encode_observation(space, o) for o in obs])
+        return encode_observation(space, obs)
 
     def _eval_env(self) -> ParallelEnv:
         if self._factory is not None:

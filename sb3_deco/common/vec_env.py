@@ -67,17 +67,40 @@ def check_parallel_env(env: Any) -> None:
         )
 
 
-def check_observation_spaces(agents: Sequence[str], observation_spaces: Sequence[spaces.Space]) -> None:
-    """:raises ValueError: naming the first agent whose observation space the team cannot encode"""
-    for agent, space in zip(agents, observation_spaces, strict=True):
-        try:
-            flat_dim(space)
-        except ValueError:
-            raise ValueError(
-                f"{agent}'s observation space {space} is not supported: the actor, the global state (critics) and "
-                "the reward estimator need Box, Discrete or MultiDiscrete observations. Flatten it first, e.g. "
-                "with supersuit.flatten_v0(env)"
-            ) from None
+STRUCTURED_SPACES = (spaces.Dict, spaces.Tuple)
+
+
+def encoded_observation_space(agent: str, space: spaces.Space) -> spaces.Space:
+    """
+    The observation space the agent's model sees: Dict and Tuple observations are flattened
+    (``gymnasium.spaces.flatten``: Box parts as they are, discrete parts one-hot) into a float32 Box, which the MLP
+    actor, the global state of the critics and the reward estimator read; other spaces are kept.
+
+    :param agent: the agent's name (for the error message)
+    :param space: its observation space in the env
+    :return: the encoded space
+    :raises ValueError: naming the agent, for spaces the team cannot encode
+    """
+    try:
+        if isinstance(space, STRUCTURED_SPACES):
+            flat = spaces.flatten_space(space)
+            assert isinstance(flat, spaces.Box)
+            return spaces.Box(flat.low.astype(np.float32), flat.high.astype(np.float32), flat.shape, np.float32)
+        flat_dim(space)
+    except (ValueError, NotImplementedError, AssertionError, TypeError):
+        raise ValueError(
+            f"{agent}'s observation space {space} is not supported: the actor, the global state (critics) and "
+            "the reward estimator need Box, Discrete, MultiDiscrete or MultiBinary observations, or Dict / Tuple "
+            "spaces of those. Flatten it first, e.g. with supersuit.flatten_v0(env)"
+        ) from None
+    return space
+
+
+def encode_observation(space: spaces.Space, obs: Any) -> np.ndarray:
+    """:return: one observation of the env's ``space`` as the agent's model sees it (flattened if structured)"""
+    if isinstance(space, STRUCTURED_SPACES):
+        return np.asarray(spaces.flatten(space, obs), dtype=np.float32)
+    return np.asarray(obs)
 
 
 class JointVecEnv:
@@ -100,8 +123,11 @@ class JointVecEnv:
         for env in self.envs[1:]:
             if list(env.possible_agents) != self.agents:
                 raise ValueError("all env copies must have the same possible_agents")
-        self.observation_spaces = [first.observation_space(a) for a in self.agents]
-        check_observation_spaces(self.agents, self.observation_spaces)
+        #: the env's observation spaces, and what the agents' models see (Dict / Tuple flattened)
+        self.raw_observation_spaces = [first.observation_space(a) for a in self.agents]
+        self.observation_spaces = [
+            encoded_observation_space(a, sp) for a, sp in zip(self.agents, self.raw_observation_spaces, strict=True)
+        ]
         self.action_spaces = [first.action_space(a) for a in self.agents]
         uses_env_state = (
             callable(getattr(first, "state", None))
@@ -131,7 +157,8 @@ class JointVecEnv:
         self._seeds = [None if seed is None else seed + k for k in range(self.num_envs)]
 
     def _stack_obs(self, per_env: list[dict[str, Any]]) -> dict[str, np.ndarray]:
-        return {a: np.stack([np.asarray(o[a]) for o in per_env]) for a in self.agents}
+        pairs = zip(self.agents, self.raw_observation_spaces, strict=True)
+        return {a: np.stack([encode_observation(sp, o[a]) for o in per_env]) for a, sp in pairs}
 
     def _state_rows(self, obs: dict[str, np.ndarray], envs: Sequence[int] | None = None) -> np.ndarray:
         if self.uses_env_state:
@@ -212,7 +239,9 @@ class JointVecEnv:
         if ended:
             for k in ended:
                 for a in self.agents:
-                    terminal_obs[a][k] = final_obs[k][a]
+                    terminal_obs[a][k] = encode_observation(
+                        self.raw_observation_spaces[self.agents.index(a)], final_obs[k][a]
+                    )
             if self.uses_env_state:
                 raw = np.stack([final_raw_states[k] for k in ended])
                 terminal_states[ended] = flatten_batch(self.raw_state_space, raw)
