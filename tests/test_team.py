@@ -416,3 +416,19 @@ def test_dict_observations_are_flattened_for_every_model(algo, tmp_path):
     team.save(str(tmp_path / "t"))
     loaded = DecoTeam.load(str(tmp_path / "t"), env=DictObsEnv)
     assert loaded.predict(obs, deterministic=True)[0] == single
+
+
+def test_learn_runs_on_one_torch_thread_by_default_and_restores_the_setting():
+    seen = []
+    previous = th.get_num_threads()
+    th.set_num_threads(2)
+    try:
+        team = make_team(QDeco)
+        team.learn(16, callback=lambda locals_, globals_: seen.append(th.get_num_threads()) or True)
+        assert set(seen) == {1} and th.get_num_threads() == 2
+        seen.clear()
+        team.torch_threads = None
+        team.learn(16, callback=lambda locals_, globals_: seen.append(th.get_num_threads()) or True)
+        assert set(seen) == {2}
+    finally:
+        th.set_num_threads(previous)

@@ -141,6 +141,9 @@ class DecoTeam:
     :param tensorboard_log: folder for TensorBoard: one run folder holds one sub-folder per agent and ``team``
     :param device: torch device of the agents
     :param monitor_dir: folder of the team monitor CSV (defaults to the TensorBoard run folder, if any)
+    :param torch_threads: torch's thread count while :meth:`learn` runs (restored afterwards); ``None`` leaves
+        torch's own. One thread is the default because these networks are small: on a 2-core machine the README
+        quick start ran at 1,033–1,148 joint steps/s with one thread and 105–114 with torch's default (issue 9)
     :param algo_kwargs: passed to every agent's ``algo_class`` (``policy`` included, default ``"MlpPolicy"``)
     """
 
@@ -156,6 +159,7 @@ class DecoTeam:
         tensorboard_log: str | None = None,
         device: th.device | str = "auto",
         monitor_dir: str | None = None,
+        torch_threads: int | None = 1,
         **algo_kwargs: Any,
     ):
         if not (isinstance(algo_class, type) and issubclass(algo_class, DecoOnPolicyAlgorithm)):
@@ -166,6 +170,7 @@ class DecoTeam:
         for i, space in enumerate(self.joint_env.action_spaces):
             if not algo_class.supports_action_space(space):
                 raise ValueError(f"{algo_class.__name__} does not support {self.agents[i]}'s action space {space}")
+        self.torch_threads = torch_threads
         policy = algo_kwargs.pop("policy", "MlpPolicy")
         estimator_seed = algo_kwargs.pop("estimator_seed", int(np.random.default_rng(seed).integers(2**31 - 1)))
         self.models: dict[str, DecoOnPolicyAlgorithm] = {}
@@ -339,6 +344,25 @@ class DecoTeam:
         :param progress_bar: show one progress bar for the team (needs tqdm and rich)
         :return: the team
         """
+        # torch's thread count only for the duration of learn() (see torch_threads), restored afterwards.
+        previous = th.get_num_threads()
+        threads = getattr(self, "torch_threads", None)
+        if threads is not None:
+            th.set_num_threads(threads)
+        try:
+            return self._learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+        finally:
+            th.set_num_threads(previous)
+
+    def _learn(
+        self: SelfDecoTeam,
+        total_timesteps: int,
+        callback: MaybeCallback,
+        log_interval: int,
+        tb_log_name: str | None,
+        reset_num_timesteps: bool,
+        progress_bar: bool,
+    ) -> SelfDecoTeam:
         tb_log_name = tb_log_name or self.algo_class.__name__
         self._configure_logging(tb_log_name, reset_num_timesteps)
         if reset_num_timesteps or self._obs is None:
@@ -725,6 +749,7 @@ class DecoTeam:
         verbose: int = 0,
         tensorboard_log: str | None = None,
         monitor_dir: str | None = None,
+        torch_threads: int | None = 1,
     ) -> DecoTeam:
         """
         Rebuild a saved team on ``env``, checking agents and spaces against it.
@@ -736,6 +761,7 @@ class DecoTeam:
         :param verbose: verbosity of further training
         :param tensorboard_log: TensorBoard folder of further training
         :param monitor_dir: folder of the team monitor CSV
+        :param torch_threads: torch's thread count during further :meth:`learn` calls (None: torch's own)
         :return: the team
         :raises ValueError: on a corrupted or mismatched save
         """
@@ -756,6 +782,7 @@ class DecoTeam:
         graph.add_edges_from(tuple(e) for e in edges)
         seed = consensus.pop("seed", None)
         team = cls.__new__(cls)
+        team.torch_threads = torch_threads
         if is_batched_env(env):
             n = int(env.num_envs)  # type: ignore[union-attr]
         elif n_envs is None:
