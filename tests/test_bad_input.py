@@ -101,3 +101,19 @@ def test_a_diverging_policy_stops_with_a_named_error():
     )
     with pytest.raises(TrainingDivergedError, match=r"agent_\d's policy diverged.*learning_rate"):
         team.learn(256)
+
+
+class LeavingAgentEnv(TinyTeamEnv):
+    """agent_2 is done after two steps while the others go on."""
+
+    def step(self, actions):
+        obs, rewards, terms, truncs, infos = super().step(actions)
+        if self.t == 2:
+            terms["agent_2"] = True
+        return obs, rewards, terms, truncs, infos
+
+
+def test_an_agent_that_leaves_early_is_named_with_what_to_do():
+    team = DecoTeam(QDeco, lambda: LeavingAgentEnv(), nx.path_graph(3), n_envs=1, **SMALL)
+    with pytest.raises(ValueError, match=r"\['agent_2'\] ended the episode .*\['agent_0', 'agent_1'\] go on.*Keep"):
+        team.learn(16)

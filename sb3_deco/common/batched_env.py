@@ -22,7 +22,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_deco.common.utils import executed_box_action, flat_dim, flatten_batch, joint_action_vector
-from sb3_deco.common.vec_env import JointStep, encoded_observation_space
+from sb3_deco.common.vec_env import JointStep, encoded_observation_space, raise_early_exit
 
 # Keys of a batched env's infos that are not per-copy scalars for the per-agent info dicts.
 _NON_SCALAR_INFOS = ("final_obs", "done")
@@ -130,8 +130,10 @@ class BatchedJointEnv:
         trunc_flags = np.stack([np.asarray(trunc[a], dtype=bool).reshape(n) for a in self.agents], axis=1)
         done_flags = term_flags | trunc_flags
         dones = done_flags.all(axis=1)
-        if (done_flags.any(axis=1) & ~dones).any():
-            raise ValueError("all agents must end an episode at the same step; agents that leave early are unsupported")
+        early = done_flags.any(axis=1) & ~dones
+        if early.any():
+            k = int(np.flatnonzero(early)[0])
+            raise_early_exit([a for i, a in enumerate(self.agents) if done_flags[k, i]], self.agents, k)
         terminated = np.asarray(term_flags.any(axis=1))
         truncated = dones & ~terminated
 

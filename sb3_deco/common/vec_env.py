@@ -103,6 +103,16 @@ def encode_observation(space: spaces.Space, obs: Any) -> np.ndarray:
     return np.asarray(obs)
 
 
+def raise_early_exit(ended: Sequence[str], agents: Sequence[str], copy: int) -> None:
+    """:raises ValueError: for agents that ended their episode before the others (not supported yet)"""
+    going_on = [a for a in agents if a not in ended]
+    raise ValueError(
+        f"agent(s) {list(ended)} ended the episode in env copy {copy} while {going_on} go on: every agent must end "
+        "an episode at the same step (agents that leave early are not supported yet). Keep a finished agent in the "
+        "env until the episode ends, e.g. with a fixed observation, its actions ignored and a zero reward"
+    )
+
+
 class JointVecEnv:
     """
     ``n_envs`` copies of a PettingZoo ``ParallelEnv``, stepped together with auto-reset.
@@ -219,9 +229,7 @@ class JointVecEnv:
             scores[k] = float(first_info["team_reward"]) if "team_reward" in first_info else team[k]
             done_flags = [bool(term[a]) or bool(trunc[a]) for a in self.agents]
             if any(done_flags) and not all(done_flags):
-                raise ValueError(
-                    "all agents must end an episode at the same step; agents that leave early are unsupported"
-                )
+                raise_early_exit([a for a, d in zip(self.agents, done_flags, strict=True) if d], self.agents, k)
             terminated[k] = any(bool(term[a]) for a in self.agents)
             truncated[k] = all(done_flags) and not terminated[k]
             infos.append({a: dict(info.get(a, {})) for a in self.agents})
