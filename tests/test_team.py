@@ -432,3 +432,43 @@ def test_learn_runs_on_one_torch_thread_by_default_and_restores_the_setting():
         assert set(seen) == {2}
     finally:
         th.set_num_threads(previous)
+
+
+class ImageObsEnv(TinyTeamEnv):
+    """Channel-last uint8 images (12×12×3): each agent sees a bright column where it stands."""
+
+    def __init__(self):
+        super().__init__(n_agents=2)
+
+    def observation_space(self, agent):
+        return spaces.Box(0, 255, (12, 12, 3), np.uint8)
+
+    def _obs(self):
+        out = {}
+        for i, agent in enumerate(self.possible_agents):
+            image = np.zeros((12, 12, 3), np.uint8)
+            image[:, int(np.clip((self.x[i] + 1) * 5.5, 0, 11)), i] = 255
+            out[agent] = image
+        return out
+
+
+@pytest.mark.parametrize("algo", [QDeco, VDeco])
+def test_channel_last_images_train_with_cnn_policy_predict_save_and_load(algo, tmp_path):
+    team = DecoTeam(
+        algo, ImageObsEnv, nx.complete_graph(2), n_envs=2, seed=0, n_steps=8, batch_size=16, policy="CnnPolicy"
+    )
+    model = team.models["agent_0"]
+    assert model.observation_space.shape == (3, 12, 12), "transposed to channel-first, as SB3 does"
+    assert type(model.policy.features_extractor).__name__ == "SmallCNN"
+    team.learn(32)
+    # The global state holds the pixels scaled to [0, 1].
+    assert model.rollout_buffer.states.max() == 1.0 and model.state_dim == 2 * 3 * 12 * 12
+    env = ImageObsEnv()
+    obs, _ = env.reset(seed=0)
+    single, _ = team.predict(obs, deterministic=True)
+    batch, _ = team.predict({a: np.stack([o, o]) for a, o in obs.items()}, deterministic=True)
+    assert all(batch[a][0] == single[a] for a in obs)
+    team.save(str(tmp_path / "t"))
+    loaded = DecoTeam.load(str(tmp_path / "t"), env=ImageObsEnv)
+    assert loaded.predict(obs, deterministic=True)[0] == single
+    assert np.isfinite(loaded.evaluate(2, seed=0)[0])

@@ -35,7 +35,7 @@ from torch import nn
 from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.linear_features import FeatureTableRegressor
 from sb3_deco.common.losses import critic_loss, policy_gradient_loss, track_average
-from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
 from sb3_deco.common.schedules import StepDecay, rate_at
 from sb3_deco.common.utils import encode_policy_actions, flat_dim, flatten_batch
@@ -123,7 +123,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param _init_setup_model: build the networks at construction
     """
 
-    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}  # type: ignore[assignment]
+    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy, "CnnPolicy": DecoCnnPolicy}  # type: ignore[assignment]
     rollout_buffer: DecoRolloutBuffer
     policy: DecoPolicy  # type: ignore[assignment]
 

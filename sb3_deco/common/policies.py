@@ -20,7 +20,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.distributions import Distribution, make_proba_distribution
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, create_mlp
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN, create_mlp
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
@@ -252,3 +252,60 @@ class DecoPolicy(BasePolicy):
         :return: ``(batch, critic_output_dim)`` critic outputs
         """
         return self.critic(critic_input)
+
+
+class SmallCNN(BaseFeaturesExtractor):
+    """
+    A CNN for small channel-first images, where SB3's ``NatureCNN`` (8×8 stride-4 first layer) needs at least
+    36×36 pixels: two 3×3 convolutions (the second with stride 2), then a linear layer.
+
+    :param observation_space: a channel-first image Box
+    :param features_dim: size of the output features
+    """
+
+    def __init__(self, observation_space: spaces.Box, features_dim: int = 128):
+        super().__init__(observation_space, features_dim)
+        channels = observation_space.shape[0]
+        self.cnn = nn.Sequential(
+            nn.Conv2d(channels, 16, kernel_size=3, stride=1, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(16, 32, kernel_size=3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with th.no_grad():
+            n_flat = self.cnn(th.zeros(1, *observation_space.shape)).shape[1]
+        self.linear = nn.Sequential(nn.Linear(n_flat, features_dim), nn.ReLU())
+
+    def forward(self, observations: th.Tensor) -> th.Tensor:
+        return self.linear(self.cnn(observations))
+
+
+class DecoCnnPolicy(DecoPolicy):
+    """
+    :class:`DecoPolicy` with a CNN features extractor for the actor's image observations (``policy="CnnPolicy"``):
+    SB3's ``NatureCNN`` for images of at least 36×36 pixels, :class:`SmallCNN` for smaller ones. The team hands the
+    model channel-first images (channel-last ones are transposed, as SB3's ``VecTransposeImage`` does) and the
+    pixels are scaled to ``[0, 1]``. The critics and the reward estimator read the global state: the env's own
+    ``state()`` where it has a ``state_space``, else the agents' flat pixels scaled to ``[0, 1]``, which is wide
+    for large images: prefer an env with a compact ``state()`` then.
+
+    Parameters as :class:`DecoPolicy`.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        features_extractor_class: type[BaseFeaturesExtractor] | None = None,
+        **kwargs: Any,
+    ):
+        if features_extractor_class is None:
+            shape = getattr(observation_space, "shape", ()) or ()
+            if len(shape) != 3:
+                raise ValueError(f"CnnPolicy needs image observations (a 3-d Box), got {observation_space}")
+            features_extractor_class = NatureCNN if min(shape[1:]) >= 36 else SmallCNN
+        super().__init__(
+            observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
+        )

@@ -40,7 +40,13 @@ from sb3_deco.common.batched_env import BatchedJointEnv, is_batched_env
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.evaluation import EpisodeStats, run_episodes
 from sb3_deco.common.utils import joint_action_vector
-from sb3_deco.common.vec_env import STRUCTURED_SPACES, AgentVecEnv, JointVecEnv, encode_observation
+from sb3_deco.common.vec_env import (
+    STRUCTURED_SPACES,
+    AgentVecEnv,
+    JointVecEnv,
+    encode_observation,
+    is_channel_last_image,
+)
 from sb3_deco.version import __version__
 
 SelfDecoTeam = TypeVar("SelfDecoTeam", bound="DecoTeam")
@@ -621,8 +627,11 @@ class DecoTeam:
         return actions, state
 
     def _encode(self, agent: str, obs: Any) -> Any:
-        # Dict / Tuple observations as the model sees them: flattened; a list is a batch of them.
+        # Observations as the model sees them: Dict / Tuple flattened (a list is a batch of them), channel-last
+        # images transposed.
         space = self.joint_env.raw_observation_spaces[self.agents.index(agent)]
+        if is_channel_last_image(space):
+            return encode_observation(space, obs)
         if not isinstance(space, STRUCTURED_SPACES):
             return obs
         if isinstance(obs, list):

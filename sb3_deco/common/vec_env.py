@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import AECEnv, ParallelEnv
+from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_deco.common.utils import executed_box_action, flat_dim, flatten_batch, joint_action_vector
@@ -70,17 +71,28 @@ def check_parallel_env(env: Any) -> None:
 STRUCTURED_SPACES = (spaces.Dict, spaces.Tuple)
 
 
+def is_channel_last_image(space: spaces.Space) -> bool:
+    """:return: whether ``space`` is a uint8 image with its 1, 3 or 4 channels last (SB3 transposes those)"""
+    return (
+        is_image_space(space, check_channels=True) and not is_image_space_channels_first(space)  # type: ignore[arg-type]
+    )
+
+
 def encoded_observation_space(agent: str, space: spaces.Space) -> spaces.Space:
     """
     The observation space the agent's model sees: Dict and Tuple observations are flattened
     (``gymnasium.spaces.flatten``: Box parts as they are, discrete parts one-hot) into a float32 Box, which the MLP
-    actor, the global state of the critics and the reward estimator read; other spaces are kept.
+    actor, the global state of the critics and the reward estimator read; channel-last uint8 images are transposed
+    to channel-first, as SB3's ``VecTransposeImage`` does for its CNNs; other spaces are kept.
 
     :param agent: the agent's name (for the error message)
     :param space: its observation space in the env
     :return: the encoded space
     :raises ValueError: naming the agent, for spaces the team cannot encode
     """
+    if is_channel_last_image(space):
+        assert isinstance(space, spaces.Box)
+        return spaces.Box(0, 255, (space.shape[2], space.shape[0], space.shape[1]), np.uint8)
     try:
         if isinstance(space, STRUCTURED_SPACES):
             flat = spaces.flatten_space(space)
@@ -97,10 +109,25 @@ def encoded_observation_space(agent: str, space: spaces.Space) -> spaces.Space:
 
 
 def encode_observation(space: spaces.Space, obs: Any) -> np.ndarray:
-    """:return: one observation of the env's ``space`` as the agent's model sees it (flattened if structured)"""
+    """
+    :return: an observation of the env's ``space`` as the agent's model sees it: flattened if structured,
+        channel-first if a channel-last image (also for a batch of images, ``(n, H, W, C)``)
+    """
     if isinstance(space, STRUCTURED_SPACES):
         return np.asarray(spaces.flatten(space, obs), dtype=np.float32)
+    if is_channel_last_image(space):
+        return np.moveaxis(np.asarray(obs), -1, -3)
     return np.asarray(obs)
+
+
+def flat_state_part(space: spaces.Space, obs: np.ndarray) -> np.ndarray:
+    """
+    :param space: an agent's (encoded) observation space
+    :param obs: ``(n, *shape)`` its observations
+    :return: their part of the global state: flat floats, with uint8 image pixels scaled to ``[0, 1]``
+    """
+    flat = flatten_batch(space, obs)
+    return flat / np.float32(255.0) if is_image_space(space) else flat
 
 
 def raise_early_exit(ended: Sequence[str], agents: Sequence[str], copy: int) -> None:
@@ -176,7 +203,7 @@ class JointVecEnv:
             raw = np.stack([np.asarray(self.envs[k].state()) for k in ids])
             return flatten_batch(self.raw_state_space, raw)
         return np.concatenate(
-            [flatten_batch(sp, obs[a]) for a, sp in zip(self.agents, self.observation_spaces, strict=True)], axis=1
+            [flat_state_part(sp, obs[a]) for a, sp in zip(self.agents, self.observation_spaces, strict=True)], axis=1
         )
 
     def reset(self) -> tuple[dict[str, np.ndarray], np.ndarray]:

@@ -9,7 +9,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 
 
 def counterfactual_baseline(q_values: th.Tensor, probs: th.Tensor) -> th.Tensor:
@@ -60,7 +60,7 @@ class QDeco(DecoOnPolicyAlgorithm):
     :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`.
     """
 
-    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}
+    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy, "CnnPolicy": DecoCnnPolicy}
     critic_kind = "q"
     supported_action_spaces_ = (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Box)
 

@@ -9,7 +9,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 from sb3_deco.common.reward_estimators import fit_regression
 from sb3_deco.common.utils import flat_dim, flatten_batch
 
@@ -29,7 +29,7 @@ class VDeco(DecoOnPolicyAlgorithm):
     :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`.
     """
 
-    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy}
+    policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy, "CnnPolicy": DecoCnnPolicy}
     critic_kind = "v"
     supported_action_spaces_ = (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary, spaces.Box)
 
