@@ -472,3 +472,54 @@ def test_channel_last_images_train_with_cnn_policy_predict_save_and_load(algo, t
     loaded = DecoTeam.load(str(tmp_path / "t"), env=ImageObsEnv)
     assert loaded.predict(obs, deterministic=True)[0] == single
     assert np.isfinite(loaded.evaluate(2, seed=0)[0])
+
+
+class RecordingEnv(TinyTeamEnv):
+    """TinyTeamEnv that records agent_2's actions."""
+
+    def __init__(self):
+        super().__init__(n_agents=3)
+        self.sent: list[int] = []
+
+    def step(self, actions):
+        self.sent.append(int(actions["agent_2"]))
+        return super().step(actions)
+
+
+@pytest.mark.parametrize("algo", [QDeco, VCentral, QCentral])
+def test_a_team_within_an_env_trains_on_its_own_rewards_while_others_act_fixed(algo, tmp_path):
+    fixed = {"agent_2": lambda obs: np.ones(len(obs), dtype=np.int64)}
+    team = DecoTeam(
+        algo,
+        RecordingEnv,
+        nx.path_graph(["agent_0", "agent_1"]),
+        n_envs=1,
+        seed=0,
+        fixed_policies=fixed,
+        n_steps=8,
+        batch_size=8,
+        n_epochs=1,
+    )
+    assert team.agents == ["agent_0", "agent_1"] and team.env_agents == ["agent_0", "agent_1", "agent_2"]
+    team.learn(16)
+    assert set(team.joint_env.envs[0].sent) == {1}
+    buf = team.models["agent_1"].rollout_buffer
+    own = np.stack([team.models[a].rollout_buffer.private_rewards for a in team.agents])
+    np.testing.assert_allclose(buf.team_rewards, own.mean(axis=0), atol=1e-6)  # agent_2's reward is not in r̄
+    assert buf.joint_actions.shape[-1] == 6, "the fixed agent's action is part of the joint action"
+    obs, _ = RecordingEnv().reset(seed=0)
+    actions, _ = team.predict(obs, deterministic=True)
+    assert actions["agent_2"] == 1 and set(actions) == set(obs)
+    team.save(str(tmp_path / "t"))
+    with pytest.raises(ValueError, match=r"fixed policies for \['agent_2'\]"):
+        DecoTeam.load(str(tmp_path / "t"), env=RecordingEnv)
+    loaded = DecoTeam.load(str(tmp_path / "t"), env=RecordingEnv, fixed_policies=fixed)
+    assert loaded.predict(obs, deterministic=True)[0] == actions
+
+
+def test_fixed_policies_must_name_env_agents_and_leave_a_learner():
+    with pytest.raises(ValueError, match="not agents of the env"):
+        DecoTeam(QDeco, RecordingEnv, nx.path_graph(3), fixed_policies={"adversary": lambda o: o})
+    everyone = {a: (lambda o: np.zeros(len(o), np.int64)) for a in ["agent_0", "agent_1", "agent_2"]}
+    with pytest.raises(ValueError, match="at least one learner"):
+        DecoTeam(QDeco, RecordingEnv, nx.path_graph(3), fixed_policies=everyone)

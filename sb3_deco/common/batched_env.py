@@ -59,6 +59,8 @@ class BatchedJointEnv:
             if encoded_observation_space(agent, space) is not space:
                 raise ValueError(f"{agent}'s {space}: a batched env must give flat (array) observations")
         self.raw_observation_spaces = self.observation_spaces
+        #: the agents (indices) whose mean reward is ``r̄`` (see :class:`~sb3_deco.common.vec_env.JointVecEnv`)
+        self.team_indices: list[int] = list(range(len(self.agents)))
         self.action_spaces = [env.action_space(a) for a in self.agents]
         dim = sum(flat_dim(sp) for sp in self.observation_spaces)
         self.raw_state_space: spaces.Space = spaces.Box(-np.inf, np.inf, (dim,), np.float32)
@@ -123,7 +125,7 @@ class BatchedJointEnv:
             bad = [a for i, a in enumerate(self.agents) if not finite[:, i].all()]
             copies = np.flatnonzero(~finite.all(axis=1)).tolist()
             raise ValueError(f"non-finite reward from agent(s) {bad} in env copies {copies}")
-        team = rewards.mean(axis=1)
+        team = rewards[:, self.team_indices].mean(axis=1)
         scores = np.asarray(info["team_reward"], dtype=np.float64).reshape(n) if "team_reward" in info else team.copy()
 
         term_flags = np.stack([np.asarray(term[a], dtype=bool).reshape(n) for a in self.agents], axis=1)

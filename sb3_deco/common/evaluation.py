@@ -63,6 +63,7 @@ def run_episodes(
     seed: int | None = None,
     max_steps: int = 100_000,
     info_keys: Sequence[str] = DEFAULT_INFO_KEYS,
+    team_agents: Sequence[str] | None = None,
 ) -> EpisodeStats:
     """
     Run whole episodes and record, per episode, the team return, the env's score and numeric infos.
@@ -73,9 +74,11 @@ def run_episodes(
     :param seed: episode ``k`` is reset with ``seed + k``, so that two policies can be compared paired
     :param max_steps: safety cap on the length of an episode of a continuing env
     :param info_keys: numeric per-step info values to sum and to read at the last step, where present
+    :param team_agents: the agents whose mean reward is ``r̄`` (all of them by default)
     :return: the per-episode statistics
     """
     agents = list(env.possible_agents)
+    team = list(team_agents) if team_agents is not None else agents
     returns, scores, lengths = np.zeros(n_episodes), np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
     sums: dict[str, np.ndarray] = {}
     finals: dict[str, np.ndarray] = {}
@@ -83,9 +86,9 @@ def run_episodes(
         obs, _ = env.reset(seed=None if seed is None else seed + episode)
         for _ in range(max_steps):
             obs, rewards, terminations, truncations, infos = env.step(act(obs))
-            team = float(np.mean([rewards[a] for a in agents]))
-            returns[episode] += team
-            scores[episode] += step_score(infos, team, agents)
+            r_bar = float(np.mean([rewards[a] for a in team]))
+            returns[episode] += r_bar
+            scores[episode] += step_score(infos, r_bar, agents)
             lengths[episode] += 1
             first = infos.get(agents[0], {}) if infos else {}
             for key in info_keys:

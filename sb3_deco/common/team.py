@@ -150,6 +150,11 @@ class DecoTeam:
     :param torch_threads: torch's thread count while :meth:`learn` runs (restored afterwards); ``None`` leaves
         torch's own. One thread is the default because these networks are small: on a 2-core machine the README
         quick start ran at 1,033–1,148 joint steps/s with one thread and 105–114 with torch's default (issue 9)
+    :param fixed_policies: env agents that are *not* in the team, each with the policy it acts with (a function
+        from a batch of its observations to a batch of actions, or anything with SB3's ``predict``, e.g. a trained
+        SB3 model). The team (the remaining agents) trains on ``r̄``, the mean of *its* agents' rewards, and the
+        graph's nodes are its agents; the others' observations and actions still enter the global state and the
+        joint action. This makes competitive tasks usable (e.g. MPE adversaries with a fixed policy).
     :param algo_kwargs: passed to every agent's ``algo_class`` (``policy`` included, default ``"MlpPolicy"``)
     """
 
@@ -166,16 +171,27 @@ class DecoTeam:
         device: th.device | str = "auto",
         monitor_dir: str | None = None,
         torch_threads: int | None = 1,
+        fixed_policies: dict[str, Any] | None = None,
         **algo_kwargs: Any,
     ):
         if not (isinstance(algo_class, type) and issubclass(algo_class, DecoOnPolicyAlgorithm)):
             raise ValueError(f"algo_class must be a Deco algorithm class such as QDeco, got {algo_class!r}")
         self._init_runtime(
-            algo_class, env, graph, n_envs, seed, consensus_kwargs, verbose, tensorboard_log, monitor_dir
+            algo_class,
+            env,
+            graph,
+            n_envs,
+            seed,
+            consensus_kwargs,
+            verbose,
+            tensorboard_log,
+            monitor_dir,
+            fixed_policies=fixed_policies,
         )
-        for i, space in enumerate(self.joint_env.action_spaces):
+        for agent in self.agents:
+            space = self.joint_env.action_spaces[self._env_index[agent]]
             if not algo_class.supports_action_space(space):
-                raise ValueError(f"{algo_class.__name__} does not support {self.agents[i]}'s action space {space}")
+                raise ValueError(f"{algo_class.__name__} does not support {agent}'s action space {space}")
         self.torch_threads = torch_threads
         policy = algo_kwargs.pop("policy", "MlpPolicy")
         estimator_seed = algo_kwargs.pop("estimator_seed", int(np.random.default_rng(seed).integers(2**31 - 1)))
@@ -183,7 +199,7 @@ class DecoTeam:
         for i, agent in enumerate(self.agents):
             self.models[agent] = algo_class(
                 policy,
-                AgentVecEnv(self.joint_env, i),
+                AgentVecEnv(self.joint_env, self._env_index[agent]),
                 seed=None if seed is None else seed + i,
                 estimator_seed=estimator_seed,
                 device=device,
@@ -203,6 +219,7 @@ class DecoTeam:
         tensorboard_log: str | None,
         monitor_dir: str | None,
         expected_agents: list[str] | None = None,
+        fixed_policies: dict[str, Any] | None = None,
     ) -> None:
         self.algo_class = algo_class
         self.n_envs = check_n_envs(n_envs)
@@ -227,7 +244,17 @@ class DecoTeam:
                 fns = [self._factory] * self.n_envs
             self._instance = instance
             self.joint_env = JointVecEnv(fns)
-        self.agents = list(self.joint_env.agents)
+        #: every agent of the env, in ``possible_agents`` order; the team's own learners are :attr:`agents`
+        self.env_agents: list[str] = list(self.joint_env.agents)
+        self.fixed_policies = dict(fixed_policies or {})
+        unknown = sorted(set(self.fixed_policies) - set(self.env_agents))
+        if unknown:
+            raise ValueError(f"fixed_policies names {unknown}, which are not agents of the env {self.env_agents}")
+        self.agents = [a for a in self.env_agents if a not in self.fixed_policies]
+        if not self.agents:
+            raise ValueError("fixed_policies covers every agent of the env: the team needs at least one learner")
+        self._env_index = {a: i for i, a in enumerate(self.env_agents)}
+        self.joint_env.team_indices = [self._env_index[a] for a in self.agents]
         if expected_agents is not None and self.agents != list(expected_agents):
             raise ValueError(f"the env's agents {self.agents} do not match the saved team's agents {expected_agents}")
         # Validate the graph before any network is built, so bad input fails fast.
@@ -418,11 +445,8 @@ class DecoTeam:
         assert self._obs is not None and self._states is not None
         for n_step in range(n_steps):
             sampled = [m.act(self._obs[a]) for a, m in self.models.items()]
-            actions = [
-                self.joint_env.executed_action(i, m.executed_actions(act))
-                for i, (m, (act, _)) in enumerate(zip(models, sampled, strict=True))
-            ]
-            step = self.joint_env.step(actions)
+            own = {a: m.executed_actions(act) for (a, m), (act, _) in zip(self.models.items(), sampled, strict=True)}
+            step = self.joint_env.step(self._env_actions(own, self._obs))
             dones = step.dones
             agent_infos = self._track_episodes(step)
             keep_going = True
@@ -435,7 +459,7 @@ class DecoTeam:
                         "n_steps": n_step,
                         "actions": sampled[i][0],
                         "new_obs": step.obs[self.agents[i]],
-                        "rewards": step.rewards[:, i],
+                        "rewards": step.rewards[:, self._env_index[self.agents[i]]],
                         "dones": dones,
                         "infos": agent_infos[i],
                         "rollout_buffer": model.rollout_buffer,
@@ -453,7 +477,7 @@ class DecoTeam:
                 model.rollout_buffer.add_transition(
                     self._obs[agent],
                     sampled[i][0],
-                    step.rewards[:, i],
+                    step.rewards[:, self._env_index[agent]],
                     step.team_rewards,
                     self._episode_starts,
                     sampled[i][1],
@@ -471,19 +495,34 @@ class DecoTeam:
             cb.on_rollout_end()
         return True
 
+    def _env_actions(self, own: dict[str, np.ndarray], obs: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """
+        :param own: learner -> executed ``(n, ...)`` actions
+        :param obs: env agent -> ``(n, *obs_shape)`` observations (the fixed agents act on theirs)
+        :return: every env agent's executed actions, in ``possible_agents`` order
+        """
+        out = []
+        for i, agent in enumerate(self.env_agents):
+            action = own[agent] if agent in own else self._fixed_action(agent, obs[agent])
+            out.append(self.joint_env.executed_action(i, action))
+        return out
+
+    def _fixed_action(self, agent: str, obs: np.ndarray) -> np.ndarray:
+        policy = self.fixed_policies[agent]
+        if hasattr(policy, "predict"):
+            return np.asarray(policy.predict(obs, deterministic=True)[0])
+        return np.asarray(policy(obs))
+
     def _sample_joint_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """:return: ``(n_envs, joint_action_dim)`` a joint action drawn from the current policies at ``obs``"""
-        actions = [
-            self.joint_env.executed_action(i, self.models[a].executed_actions(self.models[a].act(obs[a])[0]))
-            for i, a in enumerate(self.agents)
-        ]
-        return joint_action_vector(self.joint_env.action_spaces, actions)
+        own = {a: m.executed_actions(m.act(obs[a])[0]) for a, m in self.models.items()}
+        return joint_action_vector(self.joint_env.action_spaces, self._env_actions(own, obs))
 
     def _track_episodes(self, step: Any) -> list[list[dict[str, Any]]]:
         """Per-agent SB3-style infos (``episode``, ``TimeLimit.truncated``, ``terminal_observation``); the monitor."""
         self._ep_team_return += step.team_rewards
         self._ep_score += step.scores
-        self._ep_agent_return += step.rewards
+        self._ep_agent_return += step.rewards[:, self.joint_env.team_indices]
         self._ep_length += 1
         per_agent: list[list[dict[str, Any]]] = [[] for _ in self.agents]
         elapsed = round(time.time() - self._t_start, 6)
@@ -610,26 +649,38 @@ class DecoTeam:
         """
         Every agent acts on its own observation (decentralised execution).
 
-        :param observation: agent -> observation, for one env or batched ``(n, *obs_shape)``
+        :param observation: agent -> observation as the env gives it, for one env or batched ``(n, *obs_shape)``;
+            agents with a fixed policy act too
         :param state: unused (no recurrent policies), returned as is
         :param episode_start: unused
         :param deterministic: take each policy's mode instead of sampling
         :return: agent -> action (or batch of actions), and ``state``
         """
-        unknown = set(observation) - set(self.agents)
+        unknown = set(observation) - set(self.env_agents)
         if unknown:
-            raise ValueError(f"observation has keys {sorted(unknown)} that are not agents of this team {self.agents}")
+            raise ValueError(
+                f"observation has keys {sorted(unknown)} that are not agents of this env {self.env_agents}"
+            )
+        return self._act({a: self._encode(a, o) for a, o in observation.items()}, deterministic), state
+
+    def _act(self, observation: dict[str, Any], deterministic: bool) -> dict[str, np.ndarray]:
+        # On observations as the models see them (JointVecEnv's, or predict's after _encode).
         actions = {}
-        for agent in observation:
-            obs = self._encode(agent, observation[agent])
-            action, _ = self.models[agent].predict(obs, deterministic=deterministic)
-            actions[agent] = action
-        return actions, state
+        for agent, obs in observation.items():
+            if agent in self.models:
+                actions[agent] = self.models[agent].predict(obs, deterministic=deterministic)[0]
+                continue
+            space = self.joint_env.observation_spaces[self._env_index[agent]]
+            single = np.asarray(obs).shape == space.shape
+            batch = np.asarray(obs)[None] if single else np.asarray(obs)
+            action = self._fixed_action(agent, batch)
+            actions[agent] = action[0] if single else action
+        return actions
 
     def _encode(self, agent: str, obs: Any) -> Any:
         # Observations as the model sees them: Dict / Tuple flattened (a list is a batch of them), channel-last
         # images transposed.
-        space = self.joint_env.raw_observation_spaces[self.agents.index(agent)]
+        space = self.joint_env.raw_observation_spaces[self._env_index[agent]]
         if is_channel_last_image(space):
             return encode_observation(space, obs)
         if not isinstance(space, STRUCTURED_SPACES):
@@ -683,7 +734,8 @@ class DecoTeam:
         :return: the statistics (:class:`~sb3_deco.common.evaluation.EpisodeStats`)
         """
         env = self._eval_env()
-        stats = run_episodes(env, lambda obs: self.predict(obs, deterministic=deterministic)[0], n_episodes, seed)
+        act = lambda obs: self.predict(obs, deterministic=deterministic)[0]  # noqa: E731
+        stats = run_episodes(env, act, n_episodes, seed, team_agents=self.agents)
         if self._factory is None:
             # The training env itself was used: the next learn() must start a fresh episode.
             self._obs = None
@@ -703,12 +755,13 @@ class DecoTeam:
         if not self.algo_class.uses_reward_estimator:
             raise ValueError(f"{self.algo_class.__name__} has no reward estimator")
         joint = JointVecEnv([self._factory or (lambda: self._instance)])  # type: ignore[list-item]
+        joint.team_indices = self.joint_env.team_indices
         joint.seed(seed)
         obs, states = joint.reset()
         rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         for _ in range(n_steps):
-            actions, _ = self.predict(obs, deterministic=deterministic)
-            step = joint.step([joint.executed_action(i, actions[a]) for i, a in enumerate(self.agents)])
+            actions = self._act(obs, deterministic)  # the joint env's observations are encoded already
+            step = joint.step([joint.executed_action(i, actions[a]) for i, a in enumerate(self.env_agents)])
             rows.append((states, step.joint_actions, step.team_rewards))
             obs, states = step.obs, step.states
         if self._factory is None:
@@ -736,6 +789,7 @@ class DecoTeam:
             "algorithm": self.algo_class.__name__,
             "algorithm_class": f"{self.algo_class.__module__}:{self.algo_class.__qualname__}",
             "agents": self.agents,
+            "fixed_agents": sorted(self.fixed_policies),
             "graph_edges": [list(e) for e in self.consensus.edges()],
             "consensus": self.consensus.config(),
             "n_envs": self.n_envs,
@@ -759,6 +813,7 @@ class DecoTeam:
         tensorboard_log: str | None = None,
         monitor_dir: str | None = None,
         torch_threads: int | None = 1,
+        fixed_policies: dict[str, Any] | None = None,
     ) -> DecoTeam:
         """
         Rebuild a saved team on ``env``, checking agents and spaces against it.
@@ -771,6 +826,7 @@ class DecoTeam:
         :param tensorboard_log: TensorBoard folder of further training
         :param monitor_dir: folder of the team monitor CSV
         :param torch_threads: torch's thread count during further :meth:`learn` calls (None: torch's own)
+        :param fixed_policies: the policies of the agents outside the team, as for the constructor (not saved)
         :return: the team
         :raises ValueError: on a corrupted or mismatched save
         """
@@ -801,13 +857,29 @@ class DecoTeam:
                 n = 1
         else:
             n = n_envs
+        fixed = sorted(meta.get("fixed_agents", []))
+        if sorted(fixed_policies or {}) != fixed:
+            raise ValueError(
+                f"the team was saved with fixed policies for {fixed}; pass fixed_policies for exactly those agents "
+                f"(got {sorted(fixed_policies or {})})"
+            )
         team._init_runtime(
-            algo_class, env, graph, n, seed, consensus, verbose, tensorboard_log, monitor_dir, expected_agents=agents
+            algo_class,
+            env,
+            graph,
+            n,
+            seed,
+            consensus,
+            verbose,
+            tensorboard_log,
+            monitor_dir,
+            expected_agents=agents,
+            fixed_policies=fixed_policies,
         )
         team.seed = meta.get("seed")
         team.models = {}
-        for i, agent in enumerate(team.agents):
-            view = AgentVecEnv(team.joint_env, i)
+        for agent in team.agents:
+            view = AgentVecEnv(team.joint_env, team._env_index[agent])
             file = os.path.join(path, f"{agent}.zip")
             if not os.path.exists(file):
                 raise FileNotFoundError(f"missing model file {file!r} of the saved team")

@@ -180,6 +180,8 @@ class JointVecEnv:
             dim = sum(flat_dim(sp) for sp in self.observation_spaces)
             self.raw_state_space = self.state_space = spaces.Box(-np.inf, np.inf, (dim,), np.float32)
         self._seeds: list[int | None] = [None] * self.num_envs
+        #: the agents (indices) whose mean reward is the team reward ``r̄``: all, unless some act with fixed policies
+        self.team_indices: list[int] = list(range(len(self.agents)))
         self.obs: dict[str, np.ndarray] | None = None
         self.states: np.ndarray | None = None
 
@@ -252,7 +254,7 @@ class JointVecEnv:
                 bad = [a for i, a in enumerate(self.agents) if not np.isfinite(rewards[k, i])]
                 raise ValueError(f"non-finite reward from agent(s) {bad} in env copy {k}: {rewards[k].tolist()}")
             first_info = info.get(self.agents[0], {}) if info else {}
-            team[k] = float(rewards[k].mean())
+            team[k] = float(rewards[k, self.team_indices].mean())
             scores[k] = float(first_info["team_reward"]) if "team_reward" in first_info else team[k]
             done_flags = [bool(term[a]) or bool(trunc[a]) for a in self.agents]
             if any(done_flags) and not all(done_flags):
