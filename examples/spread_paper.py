@@ -52,11 +52,13 @@ VARIANTS = {
 #: The eight variants of the paper's comparison (the default); others are ablations to ask for by name.
 PAPER_VARIANTS = [v for v in VARIANTS if v != "qcentral_peragent"]
 PRESETS = ("tuned", "paper", "defaults")
-#: Deco against its counterparts, paired on the same training and evaluation seeds.
-COUNTERPARTS = {
-    "qdeco": ("qcentral", "qdecentral", "qindependent"),
-    "vdeco": ("vcentral", "vdecentral", "vindependent"),
-}
+#: Deco against its counterparts (and the shared Q-Central critic against per-agent ones), paired on the same
+#: training and evaluation seeds.
+COMPARISONS = [
+    *(("qdeco", other) for other in ("qcentral", "qdecentral", "qindependent")),
+    *(("vdeco", other) for other in ("vcentral", "vdecentral", "vindependent")),
+    ("qcentral", "qcentral_peragent"),
+]
 N_BINS = 20
 
 
@@ -166,35 +168,34 @@ def aggregate(records: list[dict]) -> list[dict]:
 
 
 def compare(records: list[dict]) -> list[dict]:
-    """Deco against each counterpart: per training seed, the paired mean difference over the shared eval seeds."""
+    """:data:`COMPARISONS`: per training seed, the paired mean difference over the shared evaluation seeds."""
     out = []
     by_key = {(r["algo"], r["preset"], r["seed"]): r for r in records}
-    for deco, others in COUNTERPARTS.items():
-        for other in others:
-            for preset in PRESETS:
-                seeds = sorted(s for (a, p, s) in by_key if a == deco and p == preset and (other, p, s) in by_key)
-                if not seeds:
-                    continue
-                per_seed, se = [], []
-                for seed in seeds:
-                    diff = np.array(by_key[(deco, preset, seed)]["episode_returns"]) - np.array(
-                        by_key[(other, preset, seed)]["episode_returns"]
-                    )
-                    per_seed.append(float(diff.mean()))
-                    se.append(float(diff.std(ddof=1) / np.sqrt(len(diff))))
-                spread = float(np.std(per_seed, ddof=1) / np.sqrt(len(per_seed))) if len(per_seed) > 1 else float("nan")
-                out.append(
-                    {
-                        "deco": VARIANTS[deco],
-                        "other": VARIANTS[other],
-                        "preset": preset,
-                        "seeds": seeds,
-                        "diff_per_seed": per_seed,
-                        "se_per_seed": se,
-                        "diff_mean": float(np.mean(per_seed)),
-                        "se_over_seeds": spread,
-                    }
+    for deco, other in COMPARISONS:
+        for preset in PRESETS:
+            seeds = sorted(s for (a, p, s) in by_key if a == deco and p == preset and (other, p, s) in by_key)
+            if not seeds:
+                continue
+            per_seed, se = [], []
+            for seed in seeds:
+                diff = np.array(by_key[(deco, preset, seed)]["episode_returns"]) - np.array(
+                    by_key[(other, preset, seed)]["episode_returns"]
                 )
+                per_seed.append(float(diff.mean()))
+                se.append(float(diff.std(ddof=1) / np.sqrt(len(diff))))
+            spread = float(np.std(per_seed, ddof=1) / np.sqrt(len(per_seed))) if len(per_seed) > 1 else float("nan")
+            out.append(
+                {
+                    "deco": VARIANTS[deco],
+                    "other": VARIANTS[other],
+                    "preset": preset,
+                    "seeds": seeds,
+                    "diff_per_seed": per_seed,
+                    "se_per_seed": se,
+                    "diff_mean": float(np.mean(per_seed)),
+                    "se_over_seeds": spread,
+                }
+            )
     return out
 
 
@@ -315,7 +316,7 @@ def main() -> None:
             f"{row['score_mean']:>8.2f}{row['occupied_final_mean']:>10.2f}{r2:>7}"
         )
     print()
-    print("Deco minus counterpart, paired on the same eval seeds (per training seed ± SE; mean ± SE over seeds)")
+    print("A minus B, paired on the same eval seeds (per training seed ± SE; mean ± SE over seeds)")
     for c in comparisons:
         seeds = ", ".join(f"{d:+.2f}±{e:.2f}" for d, e in zip(c["diff_per_seed"], c["se_per_seed"], strict=True))
         print(
@@ -355,7 +356,7 @@ def markdown_tables(rows: list[dict], comparisons: list[dict], continuous: bool)
         )
     lines += [
         "",
-        "| Deco − counterpart | preset | per training seed (± SE over 100 paired episodes) | mean ± SE over seeds |",
+        "| A − B (paired) | preset | per training seed (± SE over 100 paired episodes) | mean ± SE over seeds |",
     ]
     lines.append("|---|---|---|---|")
     for c in comparisons:
