@@ -45,7 +45,7 @@ def test_v_central_shares_one_critic_trained_on_the_team_reward(tmp_path):
 
 
 def test_q_central_advantage_is_coma_counterfactual_on_the_joint_critic():
-    team = make(QCentral, n_epochs=0).learn(16)
+    team = make(QCentral, n_epochs=0, q_advantage="critic").learn(16)
     model = team.models["agent_1"]
     buf = model.rollout_buffer
     states, joint = buf.flat("states"), buf.flat("joint_actions")
@@ -153,3 +153,15 @@ def test_central_trains_on_the_mean_of_the_private_rewards_in_nearest_mode(algo)
         _, rewards, _, _, infos = env.step({a: int(rng.integers(5)) for a in env.agents})
         gaps.append(abs(np.mean(list(rewards.values())) - infos["agent_0"]["team_reward"]))
     assert max(gaps) > 0.05
+
+
+@pytest.mark.parametrize("algo", [QCentral, QDecentral])
+def test_joint_critics_default_to_the_return_advantage(algo):
+    # Under q_advantage="auto" a critic that reads the own action as an input uses its TD(λ) target for Q(s, a^i).
+    team = make(algo, n_epochs=0).learn(16)
+    model = team.models["agent_1"]
+    buf = model.rollout_buffer
+    _, baseline = model._q_and_baseline(
+        buf.flat("states"), buf.flat("observations"), buf.flat("joint_actions"), th.as_tensor(buf.flat("actions"))
+    )
+    np.testing.assert_allclose(buf.advantages.reshape(-1), buf.returns.reshape(-1) - baseline.numpy(), atol=1e-5)

@@ -108,8 +108,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param n_baseline_samples: Q critics with Box actions: actions sampled from ``π^i`` for the Monte-Carlo
         counterfactual baseline ``mean_m Q(s, b_m)`` (and for expected-value bootstraps)
     :param q_advantage: Q variants: the first term of Eq. 5's advantage, ``"critic"`` (``Q(s, a^i)``),
-        ``"return"`` (its TD(λ) target) or ``"auto"`` (``"critic"`` for Discrete actions, ``"return"`` for actions
-        the critic reads as an input: Box, MultiDiscrete, MultiBinary; see :class:`~sb3_deco.QDeco`)
+        ``"return"`` (its TD(λ) target) or ``"auto"`` (``"critic"`` for a critic with one output per Discrete own
+        action, ``"return"`` where the critic reads the own action as an input: Box, MultiDiscrete, MultiBinary
+        actions and joint critics; see :class:`~sb3_deco.QDeco`)
     :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
     :param state_space: the global state's space (taken from the team's view when None)
     :param joint_action_spaces: every agent's action space, in agent order (from the view when None)

@@ -86,6 +86,8 @@ def online_linear_kwargs(
         objective="average",
         clip_range=None,
         normalize_advantage=False,
+        # Eq. 5 as written (Q of the taken action from the critic), which the batched path implements.
+        q_advantage="critic",
         ent_coef=0.0,
         vf_coef=0.5,
         max_grad_norm=float("inf"),

@@ -49,11 +49,12 @@ class QDeco(DecoOnPolicyAlgorithm):
 
     ``q_advantage`` chooses the first term of Eq. 5: ``"critic"`` uses ``Q̃^i(s, a^i)`` itself (the paper's
     form), ``"return"`` its TD(λ) target (the SARSA λ-return of ``r̂``), and ``"auto"`` (default) takes
-    ``"critic"`` for Discrete actions and ``"return"`` where the critic reads the action as an input (Box,
-    MultiDiscrete, MultiBinary; those use the Monte-Carlo baseline). With Box actions the critic's slope in
-    ``a^i`` is small and partly spurious early on; normalised advantages amplify it, and on continuous Spread
-    every action component drifted into the squashing's saturation (stand-still) under ``"critic"``, while
-    ``"return"`` learned (NOTES.md has the numbers).
+    ``"critic"`` where the critic has one output per own Discrete action and ``"return"`` where it reads the own
+    action as an input: Box, MultiDiscrete and MultiBinary actions (with the Monte-Carlo baseline), and the joint
+    critics of the Central and Decentral baselines. Such a critic's slope in ``a^i`` is small and partly spurious
+    early on, and normalised advantages amplify it: on continuous Spread every action component drifted into the
+    squashing's saturation (stand-still) under ``"critic"``, and on discrete Spread the joint critics' teams
+    ended below the random policy; ``"return"`` learned in both (NOTES.md has the numbers).
 
     Paper: Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms, Sec. 4, Alg. 1.
     Train it through :class:`~sb3_deco.common.team.DecoTeam`; the parameters are those of
@@ -67,7 +68,8 @@ class QDeco(DecoOnPolicyAlgorithm):
     @property
     def _advantage_source(self) -> str:
         if self.q_advantage == "auto":
-            return "return" if self._q_takes_action else "critic"
+            # Wherever the critic reads the own action as an input (Box, multi-discrete, and joint critics).
+            return "return" if self._q_takes_action or self.joint_critic else "critic"
         return self.q_advantage
 
     def _q_and_baseline(
