@@ -92,6 +92,7 @@ def one_run(job: dict) -> dict:
         seed=job["seed"],
         continuous=job["continuous"],
         reward_mode=job["reward_mode"],
+        q_advantage=job["q_advantage"],
         eval_episodes=job["eval_episodes"],
         out=out,
     )
@@ -106,6 +107,7 @@ def one_run(job: dict) -> dict:
         "budget": job["budget"],
         "continuous": job["continuous"],
         "reward_mode": job["reward_mode"],
+        "q_advantage": job["q_advantage"],
         "cpu_seconds": time.process_time() - cpu,
         "wall_seconds": time.time() - wall,
         "curve": curve(os.path.join(out, f"monitor_{tag}", "team.monitor.csv"), job["budget"]),
@@ -247,6 +249,12 @@ def main() -> None:
     parser.add_argument("--setting", choices=["paper"], help="paper: --continuous --reward-mode nearest (Sec. 5.2)")
     parser.add_argument("--continuous", action="store_true", help="Box(0, 1, (5,)) actions")
     parser.add_argument("--reward-mode", choices=["private", "nearest", "shared"], default="private")
+    parser.add_argument(
+        "--q-advantage",
+        choices=["auto", "critic", "return"],
+        default="auto",
+        help="Q variants' advantage (use its own --out)",
+    )
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one torch thread each)")
     parser.add_argument("--out", default="results/spread_paper")
@@ -259,6 +267,7 @@ def main() -> None:
         "budget": args.budget,
         "continuous": args.continuous,
         "reward_mode": args.reward_mode,
+        "q_advantage": args.q_advantage,
         "eval_episodes": args.eval_episodes,
     }
     jobs = [{**j, **common, "out": args.out} for j in jobs]

@@ -103,6 +103,8 @@ class Args:
     deterministic: bool = False
     """evaluate the trained team with its policies' modes instead of sampling"""
     no_consensus: bool = False
+    q_advantage: str = "auto"
+    """Q variants: auto, critic (Eq. 5 as written) or return (the critic's TD(λ) target for Q(s, a^i))"""
     progress_bar: bool = False
     tensorboard_log: str | None = None
     threads: int = 1
@@ -116,6 +118,7 @@ CHOICES = {
     "preset": list(PRESETS),
     "reward_mode": list(spread.REWARD_MODES),
     "env_backend": ["vector", "mpe2"],
+    "q_advantage": ["auto", "critic", "return"],
 }
 
 
@@ -171,6 +174,7 @@ def run_tag(args: Args) -> str:
         args.algo
         + ("" if args.preset == "tuned" else f"_{args.preset}")
         + ("_noconsensus" if args.no_consensus else "")
+        + ("" if args.q_advantage == "auto" else f"_qadv-{args.q_advantage}")
         + ("_continuous" if args.continuous else "")
         + ("" if args.reward_mode == "private" else f"_{args.reward_mode}")
     )
@@ -193,6 +197,8 @@ def main(args: Args) -> dict:
     tag = run_tag(args)
     hyper = copy.deepcopy(PRESETS[args.preset])
     consensus_kwargs = hyper.pop("consensus_kwargs")
+    if args.q_advantage != "auto":
+        hyper["q_advantage"] = args.q_advantage
     if args.no_consensus:
         consensus_kwargs["rounds"] = 0
 
