@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from sb3_deco.common.utils import executed_box_action, flat_dim, flatten_batch, joint_action_vector
-from sb3_deco.common.vec_env import JointStep, encoded_observation_space, raise_early_exit
+from sb3_deco.common.utils import executed_box_action, flat_dim, joint_action_vector
+from sb3_deco.common.vec_env import JointStep, encoded_observation_space, flat_state_part, raise_early_exit
 
 # Keys of a batched env's infos that are not per-copy scalars for the per-agent info dicts.
 _NON_SCALAR_INFOS = ("final_obs", "done")
@@ -81,7 +81,7 @@ class BatchedJointEnv:
 
     def _state_rows(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate(
-            [flatten_batch(sp, obs[a]) for a, sp in zip(self.agents, self.observation_spaces, strict=True)], axis=1
+            [flat_state_part(sp, obs[a]) for a, sp in zip(self.agents, self.observation_spaces, strict=True)], axis=1
         )
 
     def reset(self) -> tuple[dict[str, np.ndarray], np.ndarray]:
