@@ -62,7 +62,11 @@ from typing import Any
 import gymnasium
 import numpy as np
 from gymnasium.utils import EzPickle
-from mpe2 import simple_spread_v3
+
+try:
+    from mpe2 import simple_spread_v3 as mpe_spread
+except ImportError:  # mpe2 >= 1.2 renamed it; the world and rewards are unchanged (see NOTES.md)
+    from mpe2 import simple_spread_v4 as mpe_spread  # type: ignore[no-redef]
 from pettingzoo import ParallelEnv
 
 REWARD_MODES: tuple[str, ...] = ("shared", "private", "nearest")
@@ -107,7 +111,7 @@ class PrivateSpread(ParallelEnv, EzPickle):
         )
         self.reward_mode = reward_mode
         self.local_ratio = float(local_ratio)
-        self._env = simple_spread_v3.parallel_env(
+        self._env = mpe_spread.parallel_env(
             N=N,
             local_ratio=local_ratio,
             max_cycles=max_cycles,

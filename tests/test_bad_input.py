@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from mpe2 import simple_spread_v3
 
+from envs.spread import mpe_spread as simple_spread_v3
 from sb3_deco import DecoTeam, QDecentral, QDeco, VDeco
 from sb3_deco.common.base_algorithm import TrainingDivergedError
 from tests.conftest import TinyTeamEnv

@@ -6,10 +6,10 @@ import pickle
 
 import numpy as np
 import pytest
-from mpe2 import simple_spread_v3
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from envs.spread import REWARD_MODES, PrivateSpread, parallel_env
+from envs.spread import mpe_spread as simple_spread_v3
 
 MODES = list(REWARD_MODES)
 
