@@ -79,8 +79,18 @@ def test_load_errors_name_the_real_problem(tmp_path):
 
 
 @pytest.mark.parametrize("algo", [QDeco, VDeco])
-def test_a_diverging_estimator_stops_with_a_named_error(algo):
-    team = DecoTeam(algo, lambda: TinyTeamEnv(), nx.path_graph(3), n_envs=2, estimator_learning_rate=1e8, **SMALL)
+@pytest.mark.parametrize(("rate", "clip"), [(1e8, None), (1e38, 10.0)])
+def test_a_diverging_estimator_stops_with_a_named_error(algo, rate, clip):
+    # Unclipped, a large step diverges; clipped (the default), only an absurd one does.
+    team = DecoTeam(
+        algo,
+        lambda: TinyTeamEnv(),
+        nx.path_graph(3),
+        n_envs=2,
+        estimator_learning_rate=rate,
+        estimator_max_grad_norm=clip,
+        **SMALL,
+    )
     with pytest.raises(
         TrainingDivergedError, match=r"agent_\d's reward estimator diverged.*estimator_learning_rate.*torch.optim.Adam"
     ):

@@ -35,6 +35,7 @@ from torch import nn
 from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.linear_features import FeatureTableRegressor
 from sb3_deco.common.losses import critic_loss, policy_gradient_loss, track_average
+from sb3_deco.common.normalization import AgentNormalizer, normalize_config
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
 from sb3_deco.common.schedules import StepDecay, rate_at
@@ -52,11 +53,11 @@ DIVERGENCE_ADVICE = {
     "reward estimator": (
         "its SGD step is too large for this reward and input scale: lower estimator_learning_rate, or fit it with "
         "Adam (estimator_kwargs={'optimizer_class': torch.optim.Adam}, with a rate around 1e-3), or scale the "
-        "rewards and observations"
+        "rewards and observations (normalize=True), or lower estimator_max_grad_norm"
     ),
     "policy": (
         "lower learning_rate or critic_learning_rate, keep max_grad_norm finite, or scale the rewards and "
-        "observations (rewards of magnitude ~1 per step suit the defaults)"
+        "observations (normalize=True; rewards of magnitude ~1 per step suit the defaults)"
     ),
 }
 
@@ -98,6 +99,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param estimator_buffer_size: how many recent ``(s, a, r^i)`` samples the fit draws from. The reward
         function does not change with the policy, so older samples remain valid regression targets and
         keep the estimator from over-fitting each rollout. ``0`` fits on the current rollout only.
+    :param estimator_max_grad_norm: gradient-norm clip of each estimator step (``None``: plain SGD, as the paper's
+        listing). The default 10 is never reached on Spread (largest norm seen: 3.9), so it changes nothing there,
+        but rewards or observations tens of times larger than ~1 slow the fit instead of making it diverge
     :param estimator_kwargs: ``net_arch`` (hidden sizes, ``[]`` for linear), ``activation_fn``,
         ``optimizer_class`` (default SGD) and ``optimizer_kwargs`` of the reward estimators, and
         ``architecture``: ``"mlp"`` (default), ``"pooled"`` (:class:`AgentPooledEstimator`, for teams of
@@ -105,6 +109,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         ``"features"`` (:class:`~sb3_deco.common.linear_features.FeatureTableRegressor`, linear on the tables
         ``joint_features`` ``(S, A^N, K)`` for ``λ`` and ``own_features`` ``(N, S, A, L)`` for ``ζ``)
     :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ`` (constant or ``StepDecay``)
+    :param normalize: running normalisation of the actor's observation, the global state and the rewards (off by
+        default): ``True``, or a dict of some of ``obs``, ``reward``, ``clip_obs``, ``clip_reward``, ``epsilon``
+        (:mod:`~sb3_deco.common.normalization`); the statistics are saved with the agent and used by ``predict``
     :param n_baseline_samples: Q critics with Box actions: actions sampled from ``π^i`` for the Monte-Carlo
         counterfactual baseline ``mean_m Q(s, b_m)`` (and for expected-value bootstraps)
     :param q_advantage: Q variants: the first term of Eq. 5's advantage, ``"critic"`` (``Q(s, a^i)``),
@@ -166,8 +173,10 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         estimator_epochs: int = 4,
         estimator_batch_size: int = 256,
         estimator_buffer_size: int = 100_000,
+        estimator_max_grad_norm: float | None = 10.0,
         estimator_kwargs: dict[str, Any] | None = None,
         mu_learning_rate: float | StepDecay = 0.1,
+        normalize: bool | dict[str, Any] | None = False,
         n_baseline_samples: int = 16,
         q_advantage: str = "auto",
         estimator_seed: int = 0,
@@ -222,8 +231,12 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.estimator_epochs = estimator_epochs
         self.estimator_batch_size = estimator_batch_size
         self.estimator_buffer_size = estimator_buffer_size
+        self.estimator_max_grad_norm = estimator_max_grad_norm
         self.estimator_kwargs = dict(estimator_kwargs or {})
         self.mu_learning_rate = mu_learning_rate
+        self.normalize = normalize_config(normalize)
+        #: Running statistics of the inputs and rewards (None unless ``normalize``); kept by a reload.
+        self.normalizer: AgentNormalizer | None = None
         self.n_baseline_samples = n_baseline_samples
         if q_advantage not in Q_ADVANTAGES:
             raise ValueError(f"q_advantage must be one of {Q_ADVANTAGES}, got {q_advantage!r}")
@@ -353,6 +366,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         ).to(self.device)
         self.clip_range_schedule = None if self.clip_range is None else FloatSchedule(self.clip_range)
         self._setup_estimators()
+        if self.normalize is not None and self.normalizer is None:
+            self.normalizer = AgentNormalizer(self.observation_space, self.state_dim, self.gamma, self.normalize)
 
     def _make_estimator(
         self, input_dim: int, seed: int, joint: bool = False
@@ -458,13 +473,40 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     def predict_team_reward(self, states: np.ndarray, joint_actions: np.ndarray) -> np.ndarray:
         """
-        :param states: ``(n, state_dim)`` flat global states
+        :param states: ``(n, state_dim)`` flat global states, as the env gives them
         :param joint_actions: ``(n, joint_action_dim)`` joint actions
-        :return: ``R(s, a; λ^i)``, this agent's estimate of the team reward
+        :return: ``R(s, a; λ^i)``, this agent's estimate of the team reward, in the env's reward units
         """
+        estimate = self._estimate_team_reward(self.model_states(states), joint_actions)
+        if self.normalizer is not None and self.normalizer.ret_rms is not None:
+            estimate = estimate * self.normalizer.reward_scale
+        return estimate
+
+    def _estimate_team_reward(self, states: np.ndarray, joint_actions: np.ndarray) -> np.ndarray:
+        """``R(s, a; λ^i)`` on states as the networks read them, in training reward units."""
         with th.no_grad():
             x = self._tensor(np.concatenate([states, joint_actions], axis=1).astype(np.float32))
             return self.reward_estimator(x).cpu().numpy()
+
+    def model_obs(self, obs: np.ndarray) -> np.ndarray:
+        """:return: this agent's observation (one or a batch) as its actor reads it (normalised if asked)"""
+        return obs if self.normalizer is None else self.normalizer.obs(obs)
+
+    def model_states(self, states: np.ndarray) -> np.ndarray:
+        """:return: global states ``(n, state_dim)`` as the critics and estimators read them"""
+        return states if self.normalizer is None else self.normalizer.state(states)
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``, on the observation normalised with the saved statistics when ``normalize`` is on."""
+        if self.normalizer is not None and not isinstance(observation, dict):
+            observation = self.model_obs(observation)
+        return super().predict(observation, state, episode_start, deterministic)
 
     def local_update(self, block: int = 0, n_blocks: int = 1) -> None:
         """
@@ -491,7 +533,12 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         if self.uses_reward_estimator:
             share = max(1, round(self.estimator_epochs * len(rewards) / n_blocks))
             loss = fit_regression(
-                self.reward_estimator, self.estimator_optimizer, *self._fit_data, share, self.estimator_batch_size
+                self.reward_estimator,
+                self.estimator_optimizer,
+                *self._fit_data,
+                share,
+                self.estimator_batch_size,
+                self.estimator_max_grad_norm,
             )
             self.logger.record("deco/estimator_loss", loss)
             self.check_finite(self.reward_estimator, "reward estimator", "R(s, a; λ) after its local fit")

@@ -98,6 +98,7 @@ def online_linear_kwargs(
         estimator_epochs=1,
         estimator_batch_size=1,
         estimator_buffer_size=0,
+        estimator_max_grad_norm=None,  # plain SGD, as the listing (and the batched path)
         estimator_kwargs=dict(architecture="features", joint_features=phi_estimator, own_features=env.policy_features),
     )
 

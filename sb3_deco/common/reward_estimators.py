@@ -106,6 +106,7 @@ def fit_regression(
     targets: th.Tensor,
     n_samples: int,
     batch_size: int,
+    max_grad_norm: float | None = None,
 ) -> float:
     """
     Minibatch MSE regression (lines 7–8 of Alg. 1 and 2, batched over a rollout).
@@ -117,6 +118,9 @@ def fit_regression(
     :param n_samples: how many samples to draw in all, in shuffled passes over the data (``epochs * n``
         for whole epochs)
     :param batch_size: minibatch size
+    :param max_grad_norm: clip each step's gradient to this norm (``None``: plain SGD). It bounds every step, so
+        rewards or inputs far larger than the rate was chosen for slow the fit down instead of blowing it up
+        (issue 12)
     :return: the mean squared error over the samples drawn
     """
     n = inputs.shape[0]
@@ -128,6 +132,8 @@ def fit_regression(
         loss = nn.functional.mse_loss(model(inputs[idx]), targets[idx])
         optimizer.zero_grad()
         loss.backward()
+        if max_grad_norm is not None:
+            nn.utils.clip_grad_norm_(model.parameters(), max_grad_norm)
         optimizer.step()
         total += loss.item() * len(idx)
     return total / max(n_samples, 1)

@@ -39,6 +39,7 @@ from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import BatchedJointEnv, is_batched_env
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.evaluation import EpisodeStats, run_episodes
+from sb3_deco.common.normalization import set_team_reward_scale
 from sb3_deco.common.utils import joint_action_vector
 from sb3_deco.common.vec_env import (
     STRUCTURED_SPACES,
@@ -402,6 +403,7 @@ class DecoTeam:
             if self._obs is None:
                 self.joint_env.seed(self.seed)
             self._obs, self._states = self.joint_env.reset()
+            self._observe_inputs(self._obs, self._states)
             self._episode_starts = np.ones(self.n_envs, dtype=bool)
             self._reset_episode_stats()
         callbacks: list[BaseCallback] = list(self._agent_callbacks(callback, progress_bar))
@@ -444,11 +446,16 @@ class DecoTeam:
             cb.on_rollout_start()
         assert self._obs is not None and self._states is not None
         for n_step in range(n_steps):
-            sampled = [m.act(self._obs[a]) for a, m in self.models.items()]
+            # What the networks read (the raw arrays unless `normalize` is on).
+            obs = {a: m.model_obs(self._obs[a]) for a, m in self.models.items()}
+            states = {a: m.model_states(self._states) for a, m in self.models.items()}
+            sampled = [m.act(obs[a]) for a, m in self.models.items()]
             own = {a: m.executed_actions(act) for (a, m), (act, _) in zip(self.models.items(), sampled, strict=True)}
             step = self.joint_env.step(self._env_actions(own, self._obs))
             dones = step.dones
             agent_infos = self._track_episodes(step)
+            self._observe_inputs(step.obs, step.states)
+            rewards, team_rewards = self._training_rewards(step)
             keep_going = True
             for i, (model, cb) in enumerate(zip(models, callbacks, strict=True)):
                 model.num_timesteps += self.n_envs
@@ -475,17 +482,17 @@ class DecoTeam:
             for i, (agent, model) in enumerate(self.models.items()):
                 model._update_info_buffer(agent_infos[i], dones)
                 model.rollout_buffer.add_transition(
-                    self._obs[agent],
+                    obs[agent],
                     sampled[i][0],
-                    step.rewards[:, self._env_index[agent]],
-                    step.team_rewards,
+                    rewards[:, i],
+                    team_rewards,
                     self._episode_starts,
                     sampled[i][1],
-                    self._states,
+                    states[agent],
                     step.joint_actions,
                     step.truncated,
-                    step.terminal_states,
-                    step.terminal_obs[agent],
+                    model.model_states(step.terminal_states),
+                    model.model_obs(step.terminal_obs[agent]),
                     terminal_joint,
                 )
             self._obs, self._states, self._episode_starts = step.obs, step.states, dones
@@ -494,6 +501,26 @@ class DecoTeam:
             cb.update_locals({"team": self})
             cb.on_rollout_end()
         return True
+
+    def _observe_inputs(self, obs: dict[str, np.ndarray], states: np.ndarray) -> None:
+        """Fold new observations and states into each agent's running statistics (``normalize``)."""
+        for agent, model in self.models.items():
+            if model.normalizer is not None:
+                model.normalizer.update_inputs(obs[agent], states)
+
+    def _training_rewards(self, step: Any) -> tuple[np.ndarray, np.ndarray]:
+        """
+        :return: the learners' private rewards ``(n_envs, n_learners)`` and ``r̄`` as they train on them: divided by
+            the team's reward scale when ``normalize`` asks for it (:mod:`~sb3_deco.common.normalization`)
+        """
+        private = step.rewards[:, self.joint_env.team_indices]
+        normalizers = [m.normalizer for m in self.models.values() if m.normalizer is not None]
+        if not normalizers or normalizers[0].ret_rms is None:
+            return private, step.team_rewards
+        for i, norm in enumerate(normalizers):
+            norm.update_returns(private[:, i], step.dones)
+        set_team_reward_scale(normalizers)
+        return normalizers[0].scale_rewards(private), normalizers[0].scale_rewards(step.team_rewards)
 
     def _env_actions(self, own: dict[str, np.ndarray], obs: dict[str, np.ndarray]) -> list[np.ndarray]:
         """
@@ -515,7 +542,7 @@ class DecoTeam:
 
     def _sample_joint_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """:return: ``(n_envs, joint_action_dim)`` a joint action drawn from the current policies at ``obs``"""
-        own = {a: m.executed_actions(m.act(obs[a])[0]) for a, m in self.models.items()}
+        own = {a: m.executed_actions(m.act(m.model_obs(obs[a]))[0]) for a, m in self.models.items()}
         return joint_action_vector(self.joint_env.action_spaces, self._env_actions(own, obs))
 
     def _track_episodes(self, step: Any) -> list[list[dict[str, Any]]]:
@@ -560,11 +587,12 @@ class DecoTeam:
 
     def _end_rollout(self) -> None:
         """Local fits, consensus, then ``r̂`` and the advantages from the mixed parameters (DESIGN.md §2, 2–5)."""
-        assert self._obs is not None
+        assert self._obs is not None and self._states is not None
         models = list(self.models.values())
         for agent, model in self.models.items():
             buf = model.rollout_buffer
-            buf.last_obs, buf.last_states, buf.last_dones = self._obs[agent], self._states, self._episode_starts
+            buf.last_obs, buf.last_dones = model.model_obs(self._obs[agent]), self._episode_starts
+            buf.last_states = model.model_states(self._states)
         if self.algo_class.joint_critic:
             # The next joint action is not sampled yet: draw one, for the critics' bootstrap.
             last_joint = self._sample_joint_action(self._obs)
@@ -602,7 +630,7 @@ class DecoTeam:
         variance = float(np.var(target))
         r2s, mses = [], []
         for agent, model in self.models.items():
-            pred = model.predict_team_reward(states, joint)
+            pred = model._estimate_team_reward(states, joint)  # the buffer holds inputs as the networks read them
             mse = float(np.mean((pred - target) ** 2))
             r2 = 1.0 - mse / variance if variance > 0 else float("nan")
             self.logger.record(f"team/estimator_r2/{agent}", r2)

@@ -97,6 +97,7 @@ class VDeco(DecoOnPolicyAlgorithm):
             self._tensor(r_hat.reshape(-1).astype(np.float32)),
             self.estimator_epochs * len(x),
             self.estimator_batch_size,
+            self.estimator_max_grad_norm,
         )
         self.logger.record("deco/truncated_estimator_loss", loss)
         self.check_finite(self.truncated_estimator, "reward estimator", "the truncated R(s, a^i; ζ) after its fit")

@@ -1,0 +1,168 @@
+"""Does training survive observations ×50 and rewards ×100, and what does ``normalize=True`` do? (issue 12)
+
+Spread (N=4, private rewards, Discrete actions) on the vectorised env, the tuned preset of
+``examples/train_spread.py``, four settings per seed:
+
+- ``plain``: the env as shipped, library defaults (no normalisation);
+- ``plain+normalize``: the same with ``normalize=True``;
+- ``scaled``: every observation ×50 and every reward ×100, library defaults (the estimator's clipped SGD step);
+- ``scaled+normalize``: the scaled env with ``normalize=True``.
+
+Each trained team is evaluated on mpe2's unscaled Spread (its observations scaled on the way in for the scaled
+runs) over 100 reset seeds, paired against the uniform random policy on the same seeds; returns are in the
+shipped env's units. Writes ``scale_study.json`` and ``scale_study.png`` to ``--out``::
+
+    python examples/scale_study.py --budget 100000 --seeds 0 1 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import networkx as nx  # noqa: E402
+import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import train_spread  # noqa: E402
+
+from envs.spread import PrivateSpread  # noqa: E402
+from envs.spread_vec import VectorSpread  # noqa: E402
+from sb3_deco import DecoTeam  # noqa: E402
+from sb3_deco.common.evaluation import random_policy, run_episodes  # noqa: E402
+
+SETTINGS = {
+    "plain": (1.0, 1.0, False),
+    "plain+normalize": (1.0, 1.0, True),
+    "scaled": (50.0, 100.0, False),
+    "scaled+normalize": (50.0, 100.0, True),
+}
+EVAL_SEED = 10_000
+
+
+class ScaledVectorSpread(VectorSpread):
+    """VectorSpread with observations ×``obs_scale`` and rewards ×``reward_scale`` (infos keep the raw score)."""
+
+    def __init__(self, obs_scale: float, reward_scale: float, **kwargs: Any):
+        super().__init__(**kwargs)
+        self.obs_scale, self.reward_scale = obs_scale, reward_scale
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        obs, infos = super().reset(seed=seed, options=options)
+        return {a: o * self.obs_scale for a, o in obs.items()}, infos
+
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
+        obs, rewards, terms, truncs, infos = super().step(actions)
+        obs = {a: o * self.obs_scale for a, o in obs.items()}
+        return obs, {a: r * self.reward_scale for a, r in rewards.items()}, terms, truncs, infos
+
+
+def one_run(job: dict) -> dict:
+    th.set_num_threads(1)
+    obs_scale, reward_scale, normalize = SETTINGS[job["setting"]]
+    env = ScaledVectorSpread(obs_scale, reward_scale, num_envs=8, N=4, max_cycles=30)
+    kwargs = dict(train_spread.PRESETS["tuned"], normalize=normalize)
+    team = DecoTeam(train_spread.ALGOS[job["algo"]], env, nx.cycle_graph(4), seed=job["seed"], **kwargs)
+    cpu = time.process_time()
+    outcome = "finished"
+    try:
+        team.learn(job["budget"])
+    except FloatingPointError as exc:  # TrainingDivergedError
+        outcome = f"diverged: {str(exc)[:160]}"
+    cpu = time.process_time() - cpu
+    record: dict[str, Any] = {**job, "outcome": outcome, "cpu_seconds": cpu}
+    if outcome == "finished":
+        eval_env = PrivateSpread(N=4, max_cycles=30)
+
+        def act(obs: dict) -> dict:
+            return team.predict({a: o * obs_scale for a, o in obs.items()}, deterministic=False)[0]
+
+        trained = run_episodes(eval_env, act, job["episodes"], EVAL_SEED, team_agents=team.agents).returns
+        random_act = random_policy(eval_env, seed=0)
+        random = run_episodes(eval_env, random_act, job["episodes"], EVAL_SEED, team_agents=team.agents).returns
+        diff = np.asarray(trained) - np.asarray(random)
+        record.update(
+            trained_mean=float(np.mean(trained)),
+            gain=float(diff.mean()),
+            gain_se=float(diff.std(ddof=1) / np.sqrt(len(diff))),
+            # On the last rollout, in training units (the estimators fit normalised rewards under normalize).
+            estimator_r2=float(team.last_metrics["team/estimator_r2"]),
+        )
+    print(json.dumps({k: v for k, v in record.items() if k != "episodes"}), flush=True)
+    return record
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algo", default="qdeco", choices=["qdeco", "vdeco"])
+    parser.add_argument("--budget", type=int, default=100_000)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--settings", nargs="+", choices=list(SETTINGS), default=list(SETTINGS))
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--out", default="results/scale_study")
+    args = parser.parse_args()
+    os.makedirs(args.out, exist_ok=True)
+    jobs = [
+        dict(algo=args.algo, setting=s, seed=seed, budget=args.budget, episodes=args.episodes)
+        for seed in args.seeds
+        for s in args.settings
+    ]
+    with ProcessPoolExecutor(args.jobs) as pool:
+        records = list(pool.map(one_run, jobs))
+    rows = []
+    print(f"\n{args.algo}, {args.budget} joint steps, seeds {args.seeds}; returns in the shipped env's units")
+    print(f"{'setting':<18} {'finished':>8} {'return':>8} {'gain vs random (mean ± SE over seeds)':>40} {'R²':>6}")
+    for s in args.settings:
+        runs = [r for r in records if r["setting"] == s]
+        done = [r for r in runs if r["outcome"] == "finished"]
+        gains = np.array([r["gain"] for r in done])
+        row = {
+            "setting": s,
+            "finished": f"{len(done)}/{len(runs)}",
+            "return": float(np.mean([r["trained_mean"] for r in done])) if done else None,
+            "gain": float(gains.mean()) if done else None,
+            "gain_se": float(gains.std(ddof=1) / np.sqrt(len(gains))) if len(done) > 1 else None,
+            "estimator_r2": float(np.mean([r["estimator_r2"] for r in done])) if done else None,
+            "cpu_seconds": float(np.sum([r["cpu_seconds"] for r in runs])),
+        }
+        rows.append(row)
+        if done:
+            se = f"± {row['gain_se']:.2f}" if row["gain_se"] is not None else ""
+            print(
+                f"{s:<18} {row['finished']:>8} {row['return']:>8.2f} {row['gain']:>+32.2f} {se:<7} "
+                f"{row['estimator_r2']:>6.3f}"
+            )
+        else:
+            print(f"{s:<18} {row['finished']:>8}  diverged: {runs[0]['outcome']}")
+    with open(os.path.join(args.out, "scale_study.json"), "w") as f:
+        json.dump({"args": vars(args), "rows": rows, "runs": records}, f, indent=2)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for i, s in enumerate(args.settings):
+        gains = [r["gain"] for r in records if r["setting"] == s and r["outcome"] == "finished"]
+        ax.scatter([i] * len(gains), gains, color="C0")
+        if gains:
+            ax.hlines(np.mean(gains), i - 0.25, i + 0.25, color="C1")
+    ax.axhline(0, color="grey", lw=0.8)
+    ax.set_xticks(range(len(args.settings)), args.settings)
+    ax.set_ylabel("team return gain vs random")
+    ax.set_title(f"{args.algo}, {args.budget // 1000}k steps: obs ×50, rewards ×100")
+    fig.tight_layout()
+    fig.savefig(os.path.join(args.out, "scale_study.png"), dpi=120)
+    print(f"wrote {args.out}/scale_study.json and .png")
+
+
+if __name__ == "__main__":
+    main()
