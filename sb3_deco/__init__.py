@@ -6,6 +6,7 @@ Implements Q-Deco and V-Deco of "Decentralized Counterfactual Multi-Agent Actor-
 
 from sb3_deco.baselines import QCentral, QDecentral, QIndependent, VCentral, VDecentral, VIndependent
 from sb3_deco.common.base_algorithm import TrainingDivergedError
+from sb3_deco.common.callbacks import TeamCallback, TeamCheckpointCallback, TeamEvalCallback
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.team import DecoTeam
 from sb3_deco.qdeco import QDeco
@@ -19,6 +20,9 @@ __all__ = [
     "QDeco",
     "QDecentral",
     "QIndependent",
+    "TeamCallback",
+    "TeamCheckpointCallback",
+    "TeamEvalCallback",
     "TrainingDivergedError",
     "VCentral",
     "VDeco",

@@ -253,6 +253,14 @@ class ConsensusManager:
             "allow_disconnected": self.allow_disconnected,
         }
 
+    def rng_state(self) -> dict:
+        """:return: the state of the generator that draws the dropped edges (JSON data, for checkpoints)"""
+        return dict(self._rng.bit_generator.state)
+
+    def set_rng_state(self, state: dict) -> None:
+        """Continue the edge-drop draws from a state returned by :meth:`rng_state`."""
+        self._rng.bit_generator.state = state
+
     def edges(self) -> list[tuple[str, str]]:
         """:return: the graph's edges as agent-name pairs"""
         return [(self.agents[u], self.agents[v]) for u, v in self.graph.edges()]

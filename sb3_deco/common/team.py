@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import copy
 import csv
-import importlib
 import json
 import os
 import time
-import zipfile
 from collections import deque
 from collections.abc import Callable
-from typing import Any, TypeAlias, TypeVar
+from typing import Any, TypeVar
 
 import networkx as nx
 import numpy as np
@@ -37,9 +35,12 @@ from stable_baselines3.common.utils import get_latest_run_id
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import BatchedJointEnv, is_batched_env
+from sb3_deco.common.callbacks import TeamCallback
 from sb3_deco.common.consensus import ConsensusManager
+from sb3_deco.common.env_resolution import EnvSpec, check_graph, check_n_envs, env_factory
 from sb3_deco.common.evaluation import EpisodeStats, run_episodes
 from sb3_deco.common.normalization import set_team_reward_scale
+from sb3_deco.common.persistence import load_team, save_team
 from sb3_deco.common.utils import joint_action_vector
 from sb3_deco.common.vec_env import (
     STRUCTURED_SPACES,
@@ -48,85 +49,8 @@ from sb3_deco.common.vec_env import (
     encode_observation,
     is_channel_last_image,
 )
-from sb3_deco.version import __version__
 
 SelfDecoTeam = TypeVar("SelfDecoTeam", bound="DecoTeam")
-EnvSpec: TypeAlias = Callable[[], ParallelEnv] | ParallelEnv
-
-TEAM_FILE = "team.json"
-TEAM_FORMAT = "sb3_deco.team/1"
-
-
-def _is_parallel_env(env: Any) -> bool:
-    return hasattr(env, "possible_agents") and callable(getattr(env, "step", None))
-
-
-def check_n_envs(n_envs: Any) -> int:
-    """
-    :param n_envs: the number of env copies the user asked for
-    :return: it as an int
-    :raises ValueError: unless it is an integer >= 1 (``1.5``, ``"2"`` or ``True`` are refused, not rounded)
-    """
-    if isinstance(n_envs, bool) or not isinstance(n_envs, (int, np.integer)) or int(n_envs) < 1:
-        raise ValueError(f"n_envs must be an integer >= 1 (the number of env copies), got {n_envs!r}")
-    return int(n_envs)
-
-
-def check_graph(graph: Any, n_agents: int) -> None:
-    """:raises ValueError: if ``graph`` is not a networkx graph (the consensus manager checks its nodes and edges)"""
-    if not isinstance(graph, nx.Graph):
-        raise ValueError(
-            f"graph must be a networkx.Graph whose nodes are the agents (names, or 0..{n_agents - 1}), e.g. "
-            f"networkx.cycle_graph({n_agents}); got {type(graph).__name__}"
-        )
-
-
-def env_factory(env: EnvSpec, n_envs: int) -> tuple[Callable[[], ParallelEnv] | None, ParallelEnv | None]:
-    """
-    Resolve what the user passed as ``env``.
-
-    :param env: a zero-argument factory, or a ParallelEnv instance
-    :param n_envs: number of copies that will be needed
-    :return: a factory (None when only the instance can be used) and the instance (None for a factory)
-    :raises ValueError: if copies are needed but cannot be made
-    """
-    if _is_parallel_env(env):
-        kwargs = getattr(env, "_ezpickle_kwargs", None)
-        args = getattr(env, "_ezpickle_args", None)
-        if kwargs is not None or args is not None:
-            cls = type(env)
-            return (lambda: cls(*(args or ()), **(kwargs or {}))), env  # type: ignore[return-value, misc]
-        if n_envs > 1:
-            raise ValueError(
-                f"n_envs={n_envs} needs copies of the env, but this {type(env).__name__} instance has no EzPickle "
-                "arguments to rebuild it from; pass a zero-argument factory (e.g. lambda: make_env()) instead"
-            )
-        return None, env
-    if callable(env):
-        return env, None
-    raise ValueError(f"env must be a PettingZoo ParallelEnv or a zero-argument factory, got {type(env).__name__}")
-
-
-def _zip_problem(path: str) -> str | None:
-    """:return: why ``path`` is not a readable SB3 model zip, or None"""
-    if not zipfile.is_zipfile(path):
-        return "not a zip archive"
-    try:
-        with zipfile.ZipFile(path) as archive:
-            if "data" not in archive.namelist():
-                return "no 'data' entry (truncated or not an SB3 model)"
-            bad = archive.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
-        return f"unreadable zip ({exc})"
-    return f"damaged entry {bad!r}" if bad else None
-
-
-def _resolve_class(path: str) -> type[DecoOnPolicyAlgorithm]:
-    module, _, name = path.partition(":")
-    cls = getattr(importlib.import_module(module), name)
-    if not (isinstance(cls, type) and issubclass(cls, DecoOnPolicyAlgorithm)):
-        raise ValueError(f"{path} is not a Deco algorithm class")
-    return cls
 
 
 class DecoTeam:
@@ -301,8 +225,7 @@ class DecoTeam:
         for child in getattr(callback, "callbacks", []):
             self._prefix_checkpoints(child, agent)
 
-    def _agent_callbacks(self, callback: MaybeCallback, progress_bar: bool) -> list[CallbackList]:
-        items = [] if callback is None else (list(callback) if isinstance(callback, list) else [callback])
+    def _agent_callbacks(self, items: list[Any], progress_bar: bool) -> list[CallbackList]:
         # Agent 0 gets the user's objects, the others deep copies (taken before any is modified);
         # plain functions are shared, SB3 wraps them per model.
         per_agent = [
@@ -371,10 +294,13 @@ class DecoTeam:
 
         :param total_timesteps: joint env steps (one step of one env copy, all agents acting)
         :param callback: an SB3 callback, a function, or a list; each agent gets its own copy
-            (agent 0 the original). One that returns False stops the whole team at the same step.
+            (agent 0 the original). One that returns False stops the whole team at the same step. Team-level
+            callbacks (:mod:`~sb3_deco.common.callbacks`: ``TeamCheckpointCallback``, ``TeamEvalCallback``) in the
+            list run once for the team, after every rollout's update.
         :param log_interval: rollouts between two log dumps
         :param tb_log_name: name of the TensorBoard run (the algorithm's name by default)
-        :param reset_num_timesteps: start the step counters (and episodes) afresh
+        :param reset_num_timesteps: start the step counters (and episodes) afresh; False after ``load`` continues
+            them, with the schedules, as SB3 does (``total_timesteps`` then counts the steps still to run)
         :param progress_bar: show one progress bar for the team (needs tqdm and rich)
         :return: the team
         """
@@ -402,11 +328,11 @@ class DecoTeam:
         if reset_num_timesteps or self._obs is None:
             if self._obs is None:
                 self.joint_env.seed(self.seed)
-            self._obs, self._states = self.joint_env.reset()
-            self._observe_inputs(self._obs, self._states)
-            self._episode_starts = np.ones(self.n_envs, dtype=bool)
-            self._reset_episode_stats()
-        callbacks: list[BaseCallback] = list(self._agent_callbacks(callback, progress_bar))
+            self._restart_episodes()
+        items: list[Any] = [] if callback is None else (list(callback) if isinstance(callback, list) else [callback])
+        team_callbacks: list[TeamCallback] = [cb for cb in items if isinstance(cb, TeamCallback)]
+        agent_items = [cb for cb in items if not isinstance(cb, TeamCallback)]
+        callbacks: list[BaseCallback] = list(self._agent_callbacks(agent_items, progress_bar))
         total = total_timesteps
         for i, model in enumerate(self.models.values()):
             # Every agent has the same step count, so each returns the same total.
@@ -417,7 +343,10 @@ class DecoTeam:
         self._steps_at_start = self.num_timesteps
         for model, cb in zip(self.models.values(), callbacks, strict=True):
             cb.on_training_start({"total_timesteps": total, "self": model, "team": self}, {})
+        for team_cb in team_callbacks:
+            team_cb.init_callback(self)
         iteration = 0
+        interrupted = True
         try:
             while self.num_timesteps < total:
                 if not self._collect_rollout(callbacks):
@@ -429,13 +358,28 @@ class DecoTeam:
                     self._dump_logs(iteration)
                 for model in self.models.values():
                     model.train()
+                # Team callbacks see every agent updated (and may evaluate on the training env itself).
+                keep_going = all([team_cb.on_update() for team_cb in team_callbacks])
+                if self._obs is None:
+                    self._restart_episodes()
+                if not keep_going:
+                    break
+            interrupted = False
         finally:
             # Also on Ctrl-C or an error: close progress bars and files; then the exception propagates.
             for cb in callbacks:
                 cb.on_training_end()
+            for team_cb in team_callbacks:
+                team_cb.on_training_end(interrupted)
             if self._monitor_file is not None:
                 self._monitor_file.flush()
         return self
+
+    def _restart_episodes(self) -> None:
+        self._obs, self._states = self.joint_env.reset()
+        self._observe_inputs(self._obs, self._states)
+        self._episode_starts = np.ones(self.n_envs, dtype=bool)
+        self._reset_episode_stats()
 
     def _collect_rollout(self, callbacks: list[BaseCallback]) -> bool:
         models = list(self.models.values())
@@ -801,34 +745,16 @@ class DecoTeam:
             for agent, model in self.models.items()
         }
 
-    # ------------------------------------------------------------------ persistence
-    def save(self, path: str) -> None:
+    # ------------------------------------------------------------------ persistence (sb3_deco.common.persistence)
+    def save(self, path: str, include_replay: bool = False) -> None:
         """
         Write ``<agent>.zip`` (a plain SB3 model file) for each agent and ``team.json`` in folder ``path``.
 
-        :param path: the folder (created if needed)
+        :param path: the folder (created if needed); a path ending in ``.zip`` or naming a file is refused
+        :param include_replay: also write each agent's reward replay (``<agent>.replay.pt``), so that a reloaded
+            team's estimators fit on the same samples as an uninterrupted run
         """
-        os.makedirs(path, exist_ok=True)
-        for agent, model in self.models.items():
-            model.save(os.path.join(path, f"{agent}.zip"))
-        meta = {
-            "format": TEAM_FORMAT,
-            "sb3_deco_version": __version__,
-            "algorithm": self.algo_class.__name__,
-            "algorithm_class": f"{self.algo_class.__module__}:{self.algo_class.__qualname__}",
-            "agents": self.agents,
-            "fixed_agents": sorted(self.fixed_policies),
-            "graph_edges": [list(e) for e in self.consensus.edges()],
-            "consensus": self.consensus.config(),
-            "n_envs": self.n_envs,
-            "seed": self.seed,
-            "num_timesteps": self.num_timesteps,
-            "observation_spaces": [repr(sp) for sp in self.joint_env.observation_spaces],
-            "action_spaces": [repr(sp) for sp in self.joint_env.action_spaces],
-            "state_dim": self.joint_env.state_dim,
-        }
-        with open(os.path.join(path, TEAM_FILE), "w") as f:
-            json.dump(meta, f, indent=2)
+        save_team(self, path, include_replay)
 
     @classmethod
     def load(
@@ -842,11 +768,13 @@ class DecoTeam:
         monitor_dir: str | None = None,
         torch_threads: int | None = 1,
         fixed_policies: dict[str, Any] | None = None,
+        algo_class: type[DecoOnPolicyAlgorithm] | None = None,
     ) -> DecoTeam:
         """
         Rebuild a saved team on ``env``, checking agents and spaces against it.
 
-        :param path: the folder written by :meth:`save`
+        :param path: the folder written by :meth:`save`, or a checkpoint folder of
+            :class:`~sb3_deco.common.callbacks.TeamCheckpointCallback` (its latest complete version is loaded)
         :param env: a zero-argument factory or a ParallelEnv instance, as for the constructor
         :param n_envs: number of env copies (the saved number when None)
         :param device: torch device
@@ -855,75 +783,21 @@ class DecoTeam:
         :param monitor_dir: folder of the team monitor CSV
         :param torch_threads: torch's thread count during further :meth:`learn` calls (None: torch's own)
         :param fixed_policies: the policies of the agents outside the team, as for the constructor (not saved)
+        :param algo_class: the algorithm class, for a subclass defined outside ``sb3_deco`` (``team.json`` only
+            names it, and only sb3_deco's own classes are imported from that name)
         :return: the team
         :raises ValueError: on a corrupted or mismatched save
         """
-        meta_path = os.path.join(path, TEAM_FILE)
-        if not os.path.exists(meta_path):
-            raise FileNotFoundError(f"no {TEAM_FILE} in {path!r}: not a saved DecoTeam")
-        try:
-            with open(meta_path) as f:
-                meta = json.load(f)
-            if meta.get("format") != TEAM_FORMAT:
-                raise ValueError(f"unknown format {meta.get('format')!r}")
-            algo_class = _resolve_class(meta["algorithm_class"])
-            agents, edges, consensus = meta["agents"], meta["graph_edges"], dict(meta["consensus"])
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError, ImportError, AttributeError) as exc:
-            raise ValueError(f"corrupted {meta_path}: {exc}") from exc
-        graph = nx.Graph()
-        graph.add_nodes_from(agents)
-        graph.add_edges_from(tuple(e) for e in edges)
-        seed = consensus.pop("seed", None)
-        team = cls.__new__(cls)
-        team.torch_threads = torch_threads
-        if is_batched_env(env):
-            n = int(env.num_envs)  # type: ignore[union-attr]
-        elif n_envs is None:
-            # The saved number of copies, unless the env is an instance that cannot be copied.
-            n = int(meta.get("n_envs", 1))
-            if _is_parallel_env(env) and env_factory(env, 1)[0] is None:
-                n = 1
-        else:
-            n = n_envs
-        fixed = sorted(meta.get("fixed_agents", []))
-        if sorted(fixed_policies or {}) != fixed:
-            raise ValueError(
-                f"the team was saved with fixed policies for {fixed}; pass fixed_policies for exactly those agents "
-                f"(got {sorted(fixed_policies or {})})"
-            )
-        team._init_runtime(
-            algo_class,
+        return load_team(
+            cls,
+            path,
             env,
-            graph,
-            n,
-            seed,
-            consensus,
-            verbose,
-            tensorboard_log,
-            monitor_dir,
-            expected_agents=agents,
+            n_envs=n_envs,
+            device=device,
+            verbose=verbose,
+            tensorboard_log=tensorboard_log,
+            monitor_dir=monitor_dir,
+            torch_threads=torch_threads,
             fixed_policies=fixed_policies,
+            algo_class=algo_class,
         )
-        team.seed = meta.get("seed")
-        team.models = {}
-        for agent in team.agents:
-            view = AgentVecEnv(team.joint_env, team._env_index[agent])
-            file = os.path.join(path, f"{agent}.zip")
-            if not os.path.exists(file):
-                raise FileNotFoundError(f"missing model file {file!r} of the saved team")
-            problem = _zip_problem(file)
-            if problem:
-                raise ValueError(f"corrupted model file {file!r}: {problem}; re-save the team or restore the file")
-            try:
-                model = algo_class.load(file, env=view, device=device)
-            except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError) as exc:
-                raise ValueError(f"corrupted model file {file!r}: {exc}") from exc
-            except (ValueError, AssertionError) as exc:
-                raise ValueError(f"{agent}'s saved model does not match the env: {exc}") from exc
-            if model.state_dim != team.joint_env.state_dim or [repr(s) for s in model.joint_action_spaces or []] != [
-                repr(s) for s in team.joint_env.action_spaces
-            ]:
-                raise ValueError(f"{agent}'s saved global state or joint action spaces do not match the env")
-            team.models[agent] = model
-        team._tie_critics()
-        return team

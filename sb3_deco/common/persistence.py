@@ -1,0 +1,288 @@
+"""Saving and loading teams, and crash-safe checkpoints (issue 11).
+
+A saved team is a folder: ``<agent>.zip`` per agent (a plain SB3 model file, which ``QDeco.load`` reads on its own),
+``team.json`` (agents, graph, consensus settings and random state, step count, spaces) and, when asked for,
+``<agent>.replay.pt`` (the reward replay of the agent's estimator, which the zip leaves out).
+
+A **checkpoint folder** holds versions ``v<num_timesteps>/`` (each a saved team) and a pointer file ``LATEST`` naming
+the newest complete one. A version is written under a temporary name and renamed into place, and only then is the
+pointer replaced (``os.replace``, atomic): a process killed at any moment leaves ``LATEST`` naming a complete
+version, the old one or the new one. :func:`load_team` accepts either kind of folder.
+
+What loading executes: ``team.json`` is read as JSON data; the algorithm class it names is imported only if it is one
+of sb3_deco's own (pass ``algo_class`` for others). The agent zips are SB3 model files, whose ``data`` entry holds
+cloudpickled objects (spaces, schedules, policy classes, normalisation statistics) that SB3 unpickles: load only
+files you trust, as with any SB3 model.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import zipfile
+from typing import TYPE_CHECKING, Any
+
+import networkx as nx
+import torch as th
+
+from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.batched_env import is_batched_env
+from sb3_deco.common.env_resolution import EnvSpec, env_factory, is_parallel_env
+from sb3_deco.common.vec_env import AgentVecEnv
+from sb3_deco.version import __version__
+
+if TYPE_CHECKING:
+    from sb3_deco.common.team import DecoTeam
+
+TEAM_FILE = "team.json"
+TEAM_FORMAT = "sb3_deco.team/1"
+LATEST_FILE = "LATEST"
+REPLAY_SUFFIX = ".replay.pt"
+
+
+def check_save_path(path: str) -> None:
+    """:raises ValueError: for a path that names a file or ends in ``.zip`` (a team is a folder, never one zip)"""
+    if str(path).lower().endswith(".zip"):
+        raise ValueError(
+            f"a team is saved as a folder (one SB3 zip per agent plus {TEAM_FILE}), not as one zip: got {path!r}; "
+            f"pass a folder name such as {str(path)[:-4]!r}"
+        )
+    if os.path.isfile(path):
+        raise ValueError(f"{path!r} is a file; a team is saved as a folder: pass a new or existing folder name")
+
+
+def team_folder(path: str) -> str:
+    """
+    :param path: a saved team's folder, or a checkpoint folder
+    :return: the folder holding ``team.json``: ``path`` itself, or the version ``LATEST`` names
+    :raises FileNotFoundError: if ``path`` is neither
+    """
+    if os.path.exists(os.path.join(path, TEAM_FILE)):
+        return path
+    pointer = os.path.join(path, LATEST_FILE)
+    if os.path.exists(pointer):
+        with open(pointer) as f:
+            version = f.read().strip()
+        folder = os.path.join(path, version)
+        if os.path.exists(os.path.join(folder, TEAM_FILE)):
+            return folder
+        raise FileNotFoundError(f"{pointer} names {version!r}, which holds no {TEAM_FILE}")
+    raise FileNotFoundError(f"no {TEAM_FILE} in {path!r}: not a saved DecoTeam or a team checkpoint folder")
+
+
+def save_team(team: DecoTeam, path: str, include_replay: bool = False) -> None:
+    """Write ``team`` into folder ``path`` (see the module doc); :meth:`DecoTeam.save` calls this."""
+    check_save_path(path)
+    os.makedirs(path, exist_ok=True)
+    for agent, model in team.models.items():
+        model.save(os.path.join(path, f"{agent}.zip"))
+        replay = getattr(model, "_reward_replay", None)
+        if include_replay and replay is not None:
+            th.save(replay, os.path.join(path, agent + REPLAY_SUFFIX))
+    meta = {
+        "format": TEAM_FORMAT,
+        "sb3_deco_version": __version__,
+        "algorithm": team.algo_class.__name__,
+        "algorithm_class": f"{team.algo_class.__module__}:{team.algo_class.__qualname__}",
+        "agents": team.agents,
+        "fixed_agents": sorted(team.fixed_policies),
+        "graph_edges": [list(e) for e in team.consensus.edges()],
+        "consensus": team.consensus.config(),
+        # The edge-drop draws go on where they stopped after a reload.
+        "consensus_rng_state": team.consensus.rng_state(),
+        "n_envs": team.n_envs,
+        "seed": team.seed,
+        "num_timesteps": team.num_timesteps,
+        "observation_spaces": [repr(sp) for sp in team.joint_env.observation_spaces],
+        "action_spaces": [repr(sp) for sp in team.joint_env.action_spaces],
+        "state_dim": team.joint_env.state_dim,
+    }
+    with open(os.path.join(path, TEAM_FILE), "w") as f:
+        json.dump(meta, f, indent=2)
+
+
+def _fsync_tree(folder: str) -> None:
+    for name in os.listdir(folder):
+        with open(os.path.join(folder, name), "rb") as f:
+            os.fsync(f.fileno())
+
+
+def save_checkpoint(team: DecoTeam, root: str, include_replay: bool = True, keep: int | None = 2) -> str:
+    """
+    Add a version of ``team`` to checkpoint folder ``root`` and point ``LATEST`` at it (atomic; module doc).
+
+    :param team: the team
+    :param root: the checkpoint folder (created if needed)
+    :param include_replay: also save the estimators' reward replays, so that training resumes exactly
+    :param keep: how many versions to keep (the oldest are removed after the pointer moved); None keeps all
+    :return: the new version's folder
+    """
+    check_save_path(root)
+    os.makedirs(root, exist_ok=True)
+    version = f"v{team.num_timesteps:012d}"
+    final = os.path.join(root, version)
+    tmp = tempfile.mkdtemp(prefix=f".tmp-{version}-", dir=root)
+    save_team(team, tmp, include_replay)
+    _fsync_tree(tmp)
+    if os.path.exists(final):  # the same step saved again (e.g. at the end after a periodic save)
+        shutil.rmtree(final)
+    os.rename(tmp, final)
+    pointer_tmp = os.path.join(root, f".{LATEST_FILE}.{os.getpid()}")
+    with open(pointer_tmp, "w") as f:
+        f.write(version)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(pointer_tmp, os.path.join(root, LATEST_FILE))
+    # Leftovers of killed saves, and versions beyond `keep`; never the one LATEST names.
+    for name in os.listdir(root):
+        if name.startswith(".tmp-"):
+            shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+    if keep is not None:
+        versions = sorted(n for n in os.listdir(root) if n.startswith("v") and n != version)
+        for old in versions[: max(0, len(versions) - (keep - 1))]:
+            shutil.rmtree(os.path.join(root, old), ignore_errors=True)
+    return final
+
+
+def zip_problem(path: str) -> str | None:
+    """:return: why ``path`` is not a readable SB3 model zip, or None"""
+    if not zipfile.is_zipfile(path):
+        return "not a zip archive"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            if "data" not in archive.namelist():
+                return "no 'data' entry (truncated or not an SB3 model)"
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as exc:
+        return f"unreadable zip ({exc})"
+    return f"damaged entry {bad!r}" if bad else None
+
+
+def known_algorithm_classes() -> dict[str, type[DecoOnPolicyAlgorithm]]:
+    """:return: ``"module:Name"`` -> class, for every Deco algorithm class sb3_deco defines"""
+    import sb3_deco  # noqa: F401  (imports every algorithm module)
+
+    found: dict[str, type[DecoOnPolicyAlgorithm]] = {}
+    stack: list[type] = [DecoOnPolicyAlgorithm]
+    while stack:
+        cls = stack.pop()
+        stack.extend(cls.__subclasses__())
+        if cls.__module__.startswith("sb3_deco."):
+            found[f"{cls.__module__}:{cls.__qualname__}"] = cls
+    return found
+
+
+def resolve_algorithm_class(name: str, algo_class: type[DecoOnPolicyAlgorithm] | None) -> type[DecoOnPolicyAlgorithm]:
+    """
+    :param name: ``team.json``'s ``algorithm_class`` (``"module:Name"``)
+    :param algo_class: the class the caller passed, if any (it must carry that name)
+    :return: the class; nothing outside sb3_deco is imported from a name read in a file
+    """
+    if algo_class is not None:
+        if f"{algo_class.__module__}:{algo_class.__qualname__}" != name:
+            raise ValueError(f"the team was saved by {name}, not by the algo_class {algo_class.__qualname__}")
+        return algo_class
+    known = known_algorithm_classes()
+    if name not in known:
+        raise ValueError(
+            f"{name} is not one of sb3_deco's algorithm classes; pass algo_class=<that class> to load a team of a "
+            "class defined elsewhere"
+        )
+    return known[name]
+
+
+def load_team(
+    cls: type[DecoTeam],
+    path: str,
+    env: EnvSpec,
+    n_envs: int | None = None,
+    device: th.device | str = "auto",
+    verbose: int = 0,
+    tensorboard_log: str | None = None,
+    monitor_dir: str | None = None,
+    torch_threads: int | None = 1,
+    fixed_policies: dict[str, Any] | None = None,
+    algo_class: type[DecoOnPolicyAlgorithm] | None = None,
+) -> DecoTeam:
+    """Rebuild a saved team on ``env``; the parameters are :meth:`DecoTeam.load`'s."""
+    path = team_folder(path)
+    meta_path = os.path.join(path, TEAM_FILE)
+    try:
+        with open(meta_path) as f:
+            meta = json.load(f)
+        if meta.get("format") != TEAM_FORMAT:
+            raise ValueError(f"unknown format {meta.get('format')!r}")
+        algo = resolve_algorithm_class(meta["algorithm_class"], algo_class)
+        agents, edges, consensus = meta["agents"], meta["graph_edges"], dict(meta["consensus"])
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"corrupted {meta_path}: {exc}") from exc
+    graph = nx.Graph()
+    graph.add_nodes_from(agents)
+    graph.add_edges_from(tuple(e) for e in edges)
+    seed = consensus.pop("seed", None)
+    team = cls.__new__(cls)
+    team.torch_threads = torch_threads
+    if is_batched_env(env):
+        n = int(env.num_envs)  # type: ignore[union-attr]
+    elif n_envs is None:
+        # The saved number of copies, unless the env is an instance that cannot be copied.
+        n = int(meta.get("n_envs", 1))
+        if is_parallel_env(env) and env_factory(env, 1)[0] is None:
+            n = 1
+    else:
+        n = n_envs
+    fixed = sorted(meta.get("fixed_agents", []))
+    if sorted(fixed_policies or {}) != fixed:
+        raise ValueError(
+            f"the team was saved with fixed policies for {fixed}; pass fixed_policies for exactly those agents "
+            f"(got {sorted(fixed_policies or {})})"
+        )
+    team._init_runtime(
+        algo,
+        env,
+        graph,
+        n,
+        seed,
+        consensus,
+        verbose,
+        tensorboard_log,
+        monitor_dir,
+        expected_agents=agents,
+        fixed_policies=fixed_policies,
+    )
+    if meta.get("consensus_rng_state") is not None:
+        team.consensus.set_rng_state(meta["consensus_rng_state"])
+    team.seed = meta.get("seed")
+    team.models = {}
+    for agent in team.agents:
+        team.models[agent] = _load_agent(team, algo, path, agent, device)
+    team._tie_critics()
+    return team
+
+
+def _load_agent(
+    team: DecoTeam, algo: type[DecoOnPolicyAlgorithm], path: str, agent: str, device: th.device | str
+) -> DecoOnPolicyAlgorithm:
+    view = AgentVecEnv(team.joint_env, team._env_index[agent])
+    file = os.path.join(path, f"{agent}.zip")
+    if not os.path.exists(file):
+        raise FileNotFoundError(f"missing model file {file!r} of the saved team")
+    problem = zip_problem(file)
+    if problem:
+        raise ValueError(f"corrupted model file {file!r}: {problem}; re-save the team or restore the file")
+    try:
+        model = algo.load(file, env=view, device=device)
+    except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError) as exc:
+        raise ValueError(f"corrupted model file {file!r}: {exc}") from exc
+    except (ValueError, AssertionError) as exc:
+        raise ValueError(f"{agent}'s saved model does not match the env: {exc}") from exc
+    if model.state_dim != team.joint_env.state_dim or [repr(s) for s in model.joint_action_spaces or []] != [
+        repr(s) for s in team.joint_env.action_spaces
+    ]:
+        raise ValueError(f"{agent}'s saved global state or joint action spaces do not match the env")
+    replay_file = os.path.join(path, agent + REPLAY_SUFFIX)
+    if os.path.exists(replay_file):
+        model._reward_replay = th.load(replay_file, map_location=model.device, weights_only=True)
+    return model

@@ -1,0 +1,193 @@
+"""Team checkpoints that survive crashes, exact resume, the team evaluation callback, save paths (issue 11)."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import networkx as nx
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_deco import DecoTeam, QDeco, TeamCallback, TeamCheckpointCallback, TeamEvalCallback, VDeco
+from sb3_deco.common.persistence import LATEST_FILE, team_folder
+from sb3_deco.common.schedules import StepDecay
+from tests.conftest import TinyTeamEnv
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROLLOUT = 2 * 8  # n_envs * n_steps joint steps per update
+KWARGS = dict(
+    n_envs=2,
+    n_steps=8,
+    batch_size=16,
+    n_epochs=1,
+    estimator_batch_size=16,
+    learning_rate=lambda progress: 1e-3 * progress,
+    estimator_learning_rate=StepDecay(0.1, 0.5),
+    consensus_kwargs={"edge_drop_prob": 0.3},
+    seed=0,
+)
+
+
+def make_team(algo=QDeco):
+    return DecoTeam(algo, lambda: TinyTeamEnv(n_agents=4), nx.cycle_graph(4), **KWARGS)
+
+
+class Snapshot(TeamCallback):
+    """Records the state a resumed run must reproduce, after the update at ``at`` joint steps."""
+
+    def __init__(self, at):
+        super().__init__()
+        self.at, self.state = at, None
+
+    def _on_update(self):
+        if self.num_timesteps == self.at:
+            self.state = team_state(self.team)
+        return True
+
+
+def team_state(team):
+    state = {"num_timesteps": team.num_timesteps, "rng": team.consensus.rng_state()}
+    for agent, model in team.models.items():
+        replay = model._reward_replay
+        state[agent] = {
+            "num_timesteps": model.num_timesteps,
+            "progress": model._current_progress_remaining,
+            "mu": model.mu,
+            "replay": (replay["inputs"].clone(), replay["targets"].clone(), replay["pos"], replay["size"]),
+            "params": th.nn.utils.parameters_to_vector(model.policy.parameters()).detach().clone(),
+        }
+    return state
+
+
+def test_resume_continues_counters_schedules_consensus_draws_and_replay(tmp_path):
+    snapshot = Snapshot(at=2 * ROLLOUT)
+    ckpt = TeamCheckpointCallback(save_freq=2 * ROLLOUT, save_path=str(tmp_path / "ckpt"), keep=None)
+    make_team().learn(4 * ROLLOUT, callback=[ckpt, snapshot])
+    assert sorted(os.listdir(tmp_path / "ckpt")) == [LATEST_FILE, "v000000000032", "v000000000064"]
+    want = snapshot.state
+
+    resumed = DecoTeam.load(str(tmp_path / "ckpt" / "v000000000032"), env=lambda: TinyTeamEnv(n_agents=4))
+    assert resumed.num_timesteps == want["num_timesteps"] == 2 * ROLLOUT
+    assert resumed.consensus.rng_state() == want["rng"]
+    for agent, model in resumed.models.items():
+        w = want[agent]
+        assert model.num_timesteps == w["num_timesteps"] and model.mu == w["mu"]
+        inputs, targets, pos, size = w["replay"]
+        assert (model._reward_replay["pos"], model._reward_replay["size"]) == (pos, size)
+        assert th.equal(model._reward_replay["inputs"], inputs) and th.equal(model._reward_replay["targets"], targets)
+        assert th.equal(th.nn.utils.parameters_to_vector(model.policy.parameters()), w["params"])
+    # The schedules go on where they were: one update later, progress and rates match the uninterrupted run's
+    # (learn gets the steps still to run of the original budget, as in SB3).
+    later, resumed_later = Snapshot(at=3 * ROLLOUT), Snapshot(at=3 * ROLLOUT)
+    make_team().learn(4 * ROLLOUT, callback=[later])
+    resumed.learn(2 * ROLLOUT, reset_num_timesteps=False, callback=[resumed_later])
+    for agent, model in resumed.models.items():
+        assert resumed_later.state[agent]["progress"] == pytest.approx(later.state[agent]["progress"]) == 0.25
+        assert model.num_timesteps == 4 * ROLLOUT
+    rate = resumed.models["agent_0"].estimator_optimizer.param_groups[0]["lr"]
+    assert rate == pytest.approx(StepDecay(0.1, 0.5).at(4 * ROLLOUT // 2))
+
+
+def test_a_checkpoint_folder_loads_its_latest_version(tmp_path):
+    ckpt = TeamCheckpointCallback(save_freq=ROLLOUT, save_path=str(tmp_path / "ckpt"))
+    team = make_team(VDeco).learn(3 * ROLLOUT, callback=ckpt)
+    assert len([n for n in os.listdir(tmp_path / "ckpt") if n.startswith("v")]) == 2  # keep=2
+    loaded = DecoTeam.load(str(tmp_path / "ckpt"), env=lambda: TinyTeamEnv(n_agents=4))
+    assert loaded.num_timesteps == team.num_timesteps == 3 * ROLLOUT
+
+
+class Interrupt(TeamCallback):
+    def _on_update(self):
+        if self.num_timesteps >= 2 * ROLLOUT:
+            raise KeyboardInterrupt
+        return True
+
+
+def test_ctrl_c_leaves_a_loadable_checkpoint(tmp_path):
+    ckpt = TeamCheckpointCallback(save_freq=100 * ROLLOUT, save_path=str(tmp_path / "ckpt"))
+    with pytest.raises(KeyboardInterrupt):
+        make_team().learn(10 * ROLLOUT, callback=[ckpt, Interrupt()])
+    loaded = DecoTeam.load(str(tmp_path / "ckpt"), env=lambda: TinyTeamEnv(n_agents=4))
+    assert loaded.num_timesteps == 2 * ROLLOUT
+
+
+SAVER = textwrap.dedent(
+    """
+    import sys
+    sys.path.insert(0, {root!r})
+    import networkx as nx
+    from sb3_deco import DecoTeam, QDeco
+    from sb3_deco.common.persistence import save_checkpoint
+    from tests.conftest import TinyTeamEnv
+    team = DecoTeam(QDeco, lambda: TinyTeamEnv(n_agents=4), nx.cycle_graph(4), n_envs=2, n_steps=8, batch_size=16,
+                    n_epochs=1, estimator_batch_size=16, seed=0)
+    team.learn(16)
+    print("ready", flush=True)
+    while True:  # saves back to back, so that a kill lands inside one
+        team.num_timesteps_offset = getattr(team, "num_timesteps_offset", 0) + 1
+        for model in team.models.values():
+            model.num_timesteps += 1
+        save_checkpoint(team, sys.argv[1], include_replay=True, keep=2)
+    """
+)
+
+
+def test_sigkill_during_a_checkpoint_save_leaves_a_complete_version(tmp_path):
+    script = tmp_path / "saver.py"
+    script.write_text(SAVER.format(root=ROOT))
+    rng = np.random.default_rng(0)
+    for trial in range(4):
+        root = tmp_path / f"ckpt{trial}"
+        proc = subprocess.Popen([sys.executable, str(script), str(root)], stdout=subprocess.PIPE, cwd=ROOT)
+        assert proc.stdout.readline().strip() == b"ready"
+        while not (root / LATEST_FILE).exists():
+            time.sleep(0.01)
+        time.sleep(float(rng.uniform(0.05, 0.6)))
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        folder = team_folder(str(root))
+        loaded = DecoTeam.load(str(root), env=lambda: TinyTeamEnv(n_agents=4))
+        # One version, whole: every agent's zip carries the step count the version is named after.
+        steps = int(os.path.basename(folder)[1:])
+        assert {m.num_timesteps for m in loaded.models.values()} == {steps}
+        assert loaded.num_timesteps == steps
+
+
+def test_eval_callback_keeps_a_best_team_that_reproduces_its_score(tmp_path):
+    evaluator = TeamEvalCallback(
+        eval_freq=ROLLOUT,
+        n_eval_episodes=5,
+        eval_seed=123,
+        best_model_save_path=str(tmp_path / "best"),
+        log_path=str(tmp_path / "eval"),
+    )
+    make_team().learn(3 * ROLLOUT, callback=evaluator)
+    logged = np.load(tmp_path / "eval" / "evaluations.npz")
+    assert list(logged["timesteps"]) == [ROLLOUT, 2 * ROLLOUT, 3 * ROLLOUT]
+    assert logged["results"].shape == (3, 5)
+    best = DecoTeam.load(str(tmp_path / "best"), env=lambda: TinyTeamEnv(n_agents=4))
+    stats = best.evaluate_episodes(5, deterministic=True, seed=123)
+    assert np.mean(stats.returns) == pytest.approx(evaluator.best_mean_return)
+    assert evaluator.best_mean_return == pytest.approx(logged["results"].mean(axis=1).max())
+
+
+@pytest.mark.parametrize("path", ["team.zip", "file"])
+def test_save_refuses_a_zip_or_file_path(tmp_path, path):
+    team = make_team()
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ValueError, match="saved as a folder|is a file"):
+        team.save(str(tmp_path / path))
+    assert not (tmp_path / "team.zip").exists()
+
+
+def test_load_imports_only_sb3_deco_classes(tmp_path):
+    team = make_team()
+    team.save(str(tmp_path / "t"))
+    meta = (tmp_path / "t" / "team.json").read_text().replace("sb3_deco.qdeco.qdeco:QDeco", "os:system")
+    (tmp_path / "t" / "team.json").write_text(meta)
+    with pytest.raises(ValueError, match=r"os:system is not one of sb3_deco's algorithm classes"):
+        DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(n_agents=4))
