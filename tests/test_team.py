@@ -21,6 +21,7 @@ from sb3_deco import (
     VDeco,
     VIndependent,
 )
+from sb3_deco.common.vec_env import flat_state_part, state_part_dim
 from sb3_deco.qdeco.qdeco import counterfactual_advantage
 from tests.conftest import TinyTeamEnv
 
@@ -461,8 +462,9 @@ def test_channel_last_images_train_with_cnn_policy_predict_save_and_load(algo, t
     assert model.observation_space.shape == (3, 12, 12), "transposed to channel-first, as SB3 does"
     assert type(model.policy.features_extractor).__name__ == "SmallCNN"
     team.learn(32)
-    # The global state holds the pixels scaled to [0, 1].
-    assert model.rollout_buffer.states.max() == 1.0 and model.state_dim == 2 * 3 * 12 * 12
+    # The global state holds each view average-pooled to 8x8 per channel, scaled to [0, 1].
+    states = model.rollout_buffer.states
+    assert 0 < states.max() <= 1.0 and states.min() >= 0 and model.state_dim == 2 * 3 * 8 * 8
     env = ImageObsEnv()
     obs, _ = env.reset(seed=0)
     single, _ = team.predict(obs, deterministic=True)
@@ -523,3 +525,16 @@ def test_fixed_policies_must_name_env_agents_and_leave_a_learner():
     everyone = {a: (lambda o: np.zeros(len(o), np.int64)) for a in ["agent_0", "agent_1", "agent_2"]}
     with pytest.raises(ValueError, match="at least one learner"):
         DecoTeam(QDeco, RecordingEnv, nx.path_graph(3), fixed_policies=everyone)
+
+
+def test_image_state_parts_are_block_means_scaled_to_one():
+    space = spaces.Box(0, 255, (3, 16, 16), np.uint8)  # channel-first, as encoded
+    images = np.random.default_rng(0).integers(0, 256, (5, 3, 16, 16)).astype(np.uint8)
+    part = flat_state_part(space, images)
+    want = images.reshape(5, 3, 8, 2, 8, 2).mean(axis=(3, 5)).reshape(5, -1) / 255.0
+    assert part.shape == (5, state_part_dim(space)) == (5, 192)
+    np.testing.assert_allclose(part, want, atol=1e-6)
+    small = spaces.Box(0, 255, (1, 4, 4), np.uint8)  # below 8 px: kept as is
+    np.testing.assert_allclose(
+        flat_state_part(small, images[:, :1, :4, :4]), images[:, :1, :4, :4].reshape(5, -1) / 255.0, atol=1e-6
+    )

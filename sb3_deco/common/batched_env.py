@@ -22,7 +22,13 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_deco.common.utils import executed_box_action, flat_dim, joint_action_vector
-from sb3_deco.common.vec_env import JointStep, encoded_observation_space, flat_state_part, raise_early_exit
+from sb3_deco.common.vec_env import (
+    JointStep,
+    encoded_observation_space,
+    flat_state_part,
+    raise_early_exit,
+    state_part_dim,
+)
 
 # Keys of a batched env's infos that are not per-copy scalars for the per-agent info dicts.
 _NON_SCALAR_INFOS = ("final_obs", "done")
@@ -62,7 +68,7 @@ class BatchedJointEnv:
         #: the agents (indices) whose mean reward is ``r̄`` (see :class:`~sb3_deco.common.vec_env.JointVecEnv`)
         self.team_indices: list[int] = list(range(len(self.agents)))
         self.action_spaces = [env.action_space(a) for a in self.agents]
-        dim = sum(flat_dim(sp) for sp in self.observation_spaces)
+        dim = sum(state_part_dim(sp) for sp in self.observation_spaces)
         self.raw_state_space: spaces.Space = spaces.Box(-np.inf, np.inf, (dim,), np.float32)
         self.state_space: spaces.Space = self.raw_state_space
         self._seed: int | None = None

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from gymnasium import spaces
 from pettingzoo import AECEnv, ParallelEnv
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
@@ -120,14 +121,41 @@ def encode_observation(space: spaces.Space, obs: Any) -> np.ndarray:
     return np.asarray(obs)
 
 
+#: Image observations enter the global state average-pooled to at most this many pixels per side (per channel).
+IMAGE_STATE_SIDE = 8
+
+
+def _pooled_side(size: int) -> int:
+    return min(size, IMAGE_STATE_SIDE)
+
+
+def state_part_dim(space: spaces.Space) -> int:
+    """:return: the size of an agent's part of the global state (see :func:`flat_state_part`)"""
+    if is_image_space(space):
+        channels, height, width = tuple(space.shape or ())  # encoded images are channel-first
+        return int(channels * _pooled_side(height) * _pooled_side(width))
+    return flat_dim(space)
+
+
 def flat_state_part(space: spaces.Space, obs: np.ndarray) -> np.ndarray:
     """
+    An agent's part of the global state that the critics and estimators read when the env has no ``state()``.
+
+    Images are average-pooled to at most ``IMAGE_STATE_SIDE`` pixels per side and scaled to ``[0, 1]`` (a 36×36×3
+    view gives 192 floats instead of 3,888), a fixed encoding that every agent computes alike, so critics and
+    estimators that consensus mixes read the same input; for more detail, give the env a compact ``state()``.
+
     :param space: an agent's (encoded) observation space
     :param obs: ``(n, *shape)`` its observations
-    :return: their part of the global state: flat floats, with uint8 image pixels scaled to ``[0, 1]``
+    :return: their part of the global state, flat floats
     """
-    flat = flatten_batch(space, obs)
-    return flat / np.float32(255.0) if is_image_space(space) else flat
+    if is_image_space(space):
+        channels, height, width = tuple(space.shape or ())
+        pooled = th.nn.functional.adaptive_avg_pool2d(
+            th.as_tensor(np.asarray(obs), dtype=th.float32), (_pooled_side(height), _pooled_side(width))
+        )
+        return (pooled.reshape(len(obs), -1) / 255.0).numpy()
+    return flatten_batch(space, obs)
 
 
 def raise_early_exit(ended: Sequence[str], agents: Sequence[str], copy: int) -> None:
@@ -177,7 +205,7 @@ class JointVecEnv:
             self.raw_state_space: spaces.Space = first.state_space
             self.state_space: spaces.Space = spaces.Box(-np.inf, np.inf, (flat_dim(first.state_space),), np.float32)
         else:
-            dim = sum(flat_dim(sp) for sp in self.observation_spaces)
+            dim = sum(state_part_dim(sp) for sp in self.observation_spaces)
             self.raw_state_space = self.state_space = spaces.Box(-np.inf, np.inf, (dim,), np.float32)
         self._seeds: list[int | None] = [None] * self.num_envs
         #: the agents (indices) whose mean reward is the team reward ``r̄``: all, unless some act with fixed policies
