@@ -191,3 +191,48 @@ def test_load_imports_only_sb3_deco_classes(tmp_path):
     (tmp_path / "t" / "team.json").write_text(meta)
     with pytest.raises(ValueError, match=r"os:system is not one of sb3_deco's algorithm classes"):
         DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(n_agents=4))
+
+
+def test_safe_load_unpickles_nothing(tmp_path):
+    import base64
+    import json as json_
+    import zipfile
+
+    import cloudpickle
+
+    team = DecoTeam(QDeco, lambda: TinyTeamEnv(n_agents=4), nx.cycle_graph(4), n_envs=2, n_steps=8, seed=0)
+    team.learn(32)
+    team.save(str(tmp_path / "t"))
+    loaded = DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(n_agents=4), safe=True)
+    obs = {a: np.array([0.3, -0.2], dtype=np.float32) for a in team.agents}
+    assert team.predict(obs, deterministic=True)[0] == loaded.predict(obs, deterministic=True)[0]
+    loaded.learn(32, reset_num_timesteps=False)  # and it trains on
+    assert loaded.num_timesteps == 64
+
+    # A zip carrying a pickle that would run code: the safe load refuses it by name and runs nothing.
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    file = tmp_path / "t" / "agent_2.zip"
+    with zipfile.ZipFile(file) as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json_.loads(entries["data"])
+    data["evil"] = {":type:": "x", ":serialized:": base64.b64encode(cloudpickle.dumps(Evil())).decode()}
+    data["ep_info_buffer"] = data["evil"]  # rebuilt on load, so never unpickled either
+    entries["data"] = json_.dumps(data).encode()
+    with zipfile.ZipFile(file, "w") as archive:
+        for name, blob in entries.items():
+            archive.writestr(name, blob)
+    with pytest.raises(ValueError, match=r"agent_2.zip holds pickled objects \['evil'\] that a safe load cannot"):
+        DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(n_agents=4), safe=True)
+    assert not marker.exists()
+
+
+def test_safe_load_refuses_what_it_cannot_rebuild(tmp_path):
+    team = make_team()  # a callable learning rate and a StepDecay are pickled objects
+    team.save(str(tmp_path / "t"))
+    with pytest.raises(ValueError, match=r"holds pickled objects \[.*'learning_rate'.*\].*safe=False"):
+        DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(n_agents=4), safe=True)

@@ -336,6 +336,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         )
         self.set_random_seed(self.seed)
         self.rollout_buffer_class = DecoRolloutBuffer
+        # Saved as plain text, so that a safe load (which unpickles nothing) can find the policy class by name.
+        self.policy_class_path = f"{self.policy_class.__module__}:{self.policy_class.__qualname__}"
         self.rollout_buffer = DecoRolloutBuffer(
             self.n_steps,
             self.observation_space,

@@ -12,7 +12,11 @@ version, the old one or the new one. :func:`load_team` accepts either kind of fo
 What loading executes: ``team.json`` is read as JSON data; the algorithm class it names is imported only if it is one
 of sb3_deco's own (pass ``algo_class`` for others). The agent zips are SB3 model files, whose ``data`` entry holds
 cloudpickled objects (spaces, schedules, policy classes, normalisation statistics) that SB3 unpickles: load only
-files you trust, as with any SB3 model.
+files you trust, as with any SB3 model. ``safe=True`` unpickles nothing: it rebuilds the spaces from the env, the
+policy and buffer classes by name among sb3_deco's, and the schedules and rollout state as a fresh model does
+(the tensors are read with ``torch.load(weights_only=True)``, as always), and refuses a zip that holds any other
+pickled object (a callable learning rate, ``StepDecay``, ``normalize`` statistics, classes in ``policy_kwargs``),
+naming it.
 """
 
 from __future__ import annotations
@@ -146,6 +150,62 @@ def save_checkpoint(team: DecoTeam, root: str, include_replay: bool = True, keep
     return final
 
 
+class UnsafeModelFileError(ValueError):
+    """A ``safe=True`` load met a pickled object it cannot rebuild without unpickling."""
+
+
+#: Serialized entries of an SB3 zip that a fresh model rebuilds (``_setup_model``, ``learn``): never unpickled.
+REBUILT_ON_LOAD = ("lr_schedule", "critic_lr_schedule", "clip_range_schedule", "ep_info_buffer", "ep_success_buffer")
+
+
+def _subclasses(base: type) -> dict[str, type]:
+    found, stack = {}, [base]
+    while stack:
+        cls = stack.pop()
+        stack.extend(cls.__subclasses__())
+        found[f"{cls.__module__}:{cls.__qualname__}"] = cls
+    return found
+
+
+def safe_custom_objects(file: str, view: AgentVecEnv) -> dict[str, Any]:
+    """
+    :param file: an agent's zip
+    :param view: the agent's view of the env (its spaces)
+    :return: replacements for every pickled entry of the zip's ``data``, so that SB3 unpickles none
+    :raises UnsafeModelFileError: naming the entries that cannot be rebuilt
+    """
+    import numpy as np
+
+    from sb3_deco.common.buffers import DecoRolloutBuffer
+    from sb3_deco.common.policies import DecoPolicy
+
+    with zipfile.ZipFile(file) as archive:
+        data = json.loads(archive.read("data"))
+    pickled = [k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v]
+    obs_shape = view.observation_space.shape or ()
+    rebuilt: dict[str, Any] = {
+        "observation_space": view.observation_space,
+        "action_space": view.action_space,
+        "state_space": view.state_space,
+        "joint_action_spaces": list(view.joint_action_spaces),
+        "rollout_buffer_class": DecoRolloutBuffer,
+        "_last_obs": np.zeros((view.num_envs, *obs_shape), dtype=view.observation_space.dtype),
+        "_last_episode_starts": np.ones(view.num_envs, dtype=bool),
+        **dict.fromkeys(REBUILT_ON_LOAD),
+    }
+    policies = _subclasses(DecoPolicy)
+    if data.get("policy_class_path") in policies:
+        rebuilt["policy_class"] = policies[data["policy_class_path"]]
+    refused = [k for k in pickled if k not in rebuilt]
+    if refused:
+        raise UnsafeModelFileError(
+            f"{file} holds pickled objects {refused} that a safe load cannot rebuild; load it with safe=False if "
+            "you trust the file"
+            + (" (it was saved before policy_class_path was recorded: re-save it)" if "policy_class" in refused else "")
+        )
+    return {k: rebuilt[k] for k in pickled}
+
+
 def zip_problem(path: str) -> str | None:
     """:return: why ``path`` is not a readable SB3 model zip, or None"""
     if not zipfile.is_zipfile(path):
@@ -205,6 +265,7 @@ def load_team(
     torch_threads: int | None = 1,
     fixed_policies: dict[str, Any] | None = None,
     algo_class: type[DecoOnPolicyAlgorithm] | None = None,
+    safe: bool = False,
 ) -> DecoTeam:
     """Rebuild a saved team on ``env``; the parameters are :meth:`DecoTeam.load`'s."""
     path = team_folder(path)
@@ -257,13 +318,13 @@ def load_team(
     team.seed = meta.get("seed")
     team.models = {}
     for agent in team.agents:
-        team.models[agent] = _load_agent(team, algo, path, agent, device)
+        team.models[agent] = _load_agent(team, algo, path, agent, device, safe)
     team._tie_critics()
     return team
 
 
 def _load_agent(
-    team: DecoTeam, algo: type[DecoOnPolicyAlgorithm], path: str, agent: str, device: th.device | str
+    team: DecoTeam, algo: type[DecoOnPolicyAlgorithm], path: str, agent: str, device: th.device | str, safe: bool
 ) -> DecoOnPolicyAlgorithm:
     view = AgentVecEnv(team.joint_env, team._env_index[agent])
     file = os.path.join(path, f"{agent}.zip")
@@ -272,8 +333,9 @@ def _load_agent(
     problem = zip_problem(file)
     if problem:
         raise ValueError(f"corrupted model file {file!r}: {problem}; re-save the team or restore the file")
+    custom_objects = safe_custom_objects(file, view) if safe else None
     try:
-        model = algo.load(file, env=view, device=device)
+        model = algo.load(file, env=view, device=device, custom_objects=custom_objects)
     except (zipfile.BadZipFile, EOFError, RuntimeError, KeyError) as exc:
         raise ValueError(f"corrupted model file {file!r}: {exc}") from exc
     except (ValueError, AssertionError) as exc:

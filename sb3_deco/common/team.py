@@ -769,6 +769,7 @@ class DecoTeam:
         torch_threads: int | None = 1,
         fixed_policies: dict[str, Any] | None = None,
         algo_class: type[DecoOnPolicyAlgorithm] | None = None,
+        safe: bool = False,
     ) -> DecoTeam:
         """
         Rebuild a saved team on ``env``, checking agents and spaces against it.
@@ -785,6 +786,8 @@ class DecoTeam:
         :param fixed_policies: the policies of the agents outside the team, as for the constructor (not saved)
         :param algo_class: the algorithm class, for a subclass defined outside ``sb3_deco`` (``team.json`` only
             names it, and only sb3_deco's own classes are imported from that name)
+        :param safe: unpickle nothing from the agent zips (:mod:`~sb3_deco.common.persistence`); files holding
+            pickled objects that cannot be rebuilt are refused with ``UnsafeModelFileError``
         :return: the team
         :raises ValueError: on a corrupted or mismatched save
         """
@@ -800,4 +803,5 @@ class DecoTeam:
             torch_threads=torch_threads,
             fixed_policies=fixed_policies,
             algo_class=algo_class,
+            safe=safe,
         )
