@@ -18,6 +18,36 @@ import torch as th
 from sb3_deco.common.communicators import Communicator, InProcessCommunicator
 
 WEIGHT_RULES = ("metropolis", "laplacian")
+AGGREGATIONS = ("mean", "wmsr")
+
+
+def wmsr_aggregate(own: th.Tensor, received: th.Tensor, trim: int) -> th.Tensor:
+    """
+    One W-MSR step, coordinate by coordinate (LeBlanc, Zhang, Koutsoukos and Sundaram, "Resilient asymptotic
+    consensus in robust networks", IEEE JSAC 2013): of the neighbours' values, drop the ``trim`` largest among
+    those above the agent's own value (all of them if fewer) and the ``trim`` smallest among those below it, then
+    average the rest with the own value, equal weights.
+
+    If at most ``trim`` neighbours of every honest agent are faulty and the graph is ``(2 trim + 1)``-robust (e.g. a
+    complete graph on ``3 trim + 1`` or more agents), the honest agents' values stay within the range of their
+    initial values and reach agreement, whatever the faulty agents send. Unlike the weighted mean, it does not
+    preserve the network average.
+
+    :param own: ``(p,)`` the agent's vector
+    :param received: ``(d, p)`` its neighbours' vectors
+    :param trim: ``F``, the number of extreme values dropped on each side
+    :return: ``(p,)`` the new vector
+    """
+    if received.shape[0] == 0:
+        return own.clone()
+    d = received.shape[0]
+    ordered = th.sort(received, dim=0).values
+    above = th.clamp((received > own).sum(dim=0), max=trim)
+    below = th.clamp((received < own).sum(dim=0), max=trim)
+    position = th.arange(d, device=own.device)[:, None]
+    keep = (position >= below[None]) & (position < (d - above)[None])
+    total = own + (ordered * keep).sum(dim=0)
+    return total / (1 + keep.sum(dim=0))
 
 
 def _adjacency(graph: nx.Graph, n: int) -> np.ndarray:
@@ -99,6 +129,10 @@ class ConsensusManager:
     :param seed: seed of the edge-drop random stream
     :param allow_disconnected: accept a disconnected graph (consensus then only holds per component)
     :param communicator: how vectors move between agents; in-process by default
+    :param aggregation: ``"mean"`` (``Σ_j c(i, j) x^j``, the paper's step) or ``"wmsr"``, a resilient rule for
+        neighbours that may be faulty or adversarial (:func:`wmsr_aggregate`; it does not preserve the network
+        average, so use it only where faults are expected)
+    :param trim: ``F`` of ``"wmsr"``, the number of extreme neighbour values dropped on each side
     """
 
     def __init__(
@@ -112,6 +146,8 @@ class ConsensusManager:
         seed: int | None = None,
         allow_disconnected: bool = False,
         communicator: Communicator | None = None,
+        aggregation: str = "mean",
+        trim: int = 1,
     ) -> None:
         self.agents = list(agents)
         n = len(self.agents)
@@ -127,6 +163,11 @@ class ConsensusManager:
             raise ValueError(f"edge_drop_prob must be in [0, 1), got {edge_drop_prob}")
         if int(rounds) > 0 and not 1 <= int(fit_blocks) <= int(rounds):
             raise ValueError(f"fit_blocks must be between 1 and rounds ({rounds}), got {fit_blocks}")
+        if aggregation not in AGGREGATIONS:
+            raise ValueError(f"unknown aggregation {aggregation!r}; choose one of {AGGREGATIONS}")
+        if int(trim) < 0:
+            raise ValueError(f"trim must be >= 0, got {trim}")
+        self.aggregation, self.trim = aggregation, int(trim)
         self.rounds = int(rounds)
         # Without mixing there is nothing to interleave the local fit with.
         self.fit_blocks = int(fit_blocks) if self.rounds > 0 else 1
@@ -208,6 +249,11 @@ class ConsensusManager:
                     self.communicator.send(i, j, vectors[i])
         mixed = []
         for i in range(n):
+            if self.aggregation == "wmsr":
+                received = [self.communicator.recv(i, j) for j in range(n) if i != j and weights[i, j] > 0.0]
+                stacked = th.stack(received) if received else vectors[i].new_zeros((0, vectors[i].numel()))
+                mixed.append(wmsr_aggregate(vectors[i], stacked, self.trim))
+                continue
             acc = vectors[i] * float(weights[i, i])
             for j in range(n):
                 if i != j and weights[i, j] > 0.0:
@@ -251,6 +297,8 @@ class ConsensusManager:
             "edge_drop_prob": self.edge_drop_prob,
             "seed": self.seed,
             "allow_disconnected": self.allow_disconnected,
+            "aggregation": self.aggregation,
+            "trim": self.trim,
         }
 
     def rng_state(self) -> dict:
