@@ -215,6 +215,18 @@ class ConsensusManager:
             return laplacian_weights(adjacency)
         return metropolis_weights(adjacency)
 
+    def live_edges(self) -> np.ndarray:
+        """
+        Draw which edges are up in the next round (all of them without ``edge_drop_prob``). Every process that
+        builds the manager with the same seed draws the same edges, round after round.
+
+        :return: ``(N, N)`` symmetric boolean adjacency of the edges that are up
+        """
+        if self.edge_drop_prob == 0.0:
+            return self.adjacency.copy()
+        upper = np.triu(self.adjacency, 1) & (self._rng.random(self.adjacency.shape) >= self.edge_drop_prob)
+        return upper | upper.T
+
     def weight_matrix(self) -> np.ndarray:
         """
         Draw the matrix ``C_t`` for the next round.
@@ -223,8 +235,7 @@ class ConsensusManager:
         """
         if self.edge_drop_prob == 0.0:
             return self.base_weights
-        upper = np.triu(self.adjacency, 1) & (self._rng.random(self.adjacency.shape) >= self.edge_drop_prob)
-        alive = upper | upper.T
+        alive = self.live_edges()
         if self.weight_rule is not None:
             return self._rule_weights(alive)
         # A dropped edge's weight returns to both endpoints' diagonals, which keeps a symmetric matrix

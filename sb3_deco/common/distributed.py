@@ -1,0 +1,196 @@
+"""Consensus between processes on ``torch.distributed``: messages cross graph edges only (issue 10).
+
+Each rank owns some agents (agent ``i`` on rank ``i % world_size`` by default). A mixing round is one batch of
+point-to-point messages (``isend``/``irecv``, gloo on CPU; nccl on GPU is the same code but untested here): every
+agent sends its vector to each neighbour whose edge is up this round, to the neighbour's rank, in a fixed order
+(sorted by sender, then receiver; the tag encodes the pair). Vectors of agents on the same rank never leave it.
+What crosses the network per round is one vector (plus one float) per live edge and direction: parameters only,
+never rewards.
+
+Weights are Metropolis weights, ``c(i, j) = 1 / (1 + max(d_i, d_j))``, built from the degrees in the messages:
+each message carries its sender's live degree this round, so both ends of an edge compute the same weight and the
+matrix stays symmetric and doubly stochastic on the live graph, with no global view. Time-varying ``C_t``
+(``edge_drop_prob``) is drawn on every rank from the shared seed, identically.
+
+**Faults.** A neighbour that dies (its connection resets) or does not answer within ``timeout`` seconds is
+detected, never waited for. ``on_peer_failure="raise"`` stops with :class:`PeerFailureError` naming the rank and
+its agents. ``"drop"`` removes that rank's agents from the graph: the survivors put the weight of the lost edges
+on their own vector this round (so the matrix on the live agents stays doubly stochastic) and leave them out from
+then on; the event is logged, and if the live graph splits, each component goes on alone (also logged). A rank
+learns of a failure when it talks to the dead rank; ranks that are not its neighbours never need to.
+"""
+
+from __future__ import annotations
+
+import datetime
+import logging
+from collections.abc import Sequence
+
+import networkx as nx
+import numpy as np
+import torch as th
+import torch.distributed as dist
+
+from sb3_deco.common.consensus import AGGREGATIONS, ConsensusManager, wmsr_aggregate
+
+logger = logging.getLogger(__name__)
+FAILURE_MODES = ("raise", "drop")
+
+
+class PeerFailureError(RuntimeError):
+    """A neighbouring rank died or did not answer within the timeout (``on_peer_failure="raise"``)."""
+
+
+class DistributedConsensus:
+    """
+    The consensus step of a team whose agents live in several processes.
+
+    :param graph: the communication graph (agent names or ``0..N-1``), the same on every rank
+    :param agents: all agents' names, in ``possible_agents`` order
+    :param owners: agent index -> the rank that holds it (default ``i % world_size``)
+    :param rounds: mixing rounds per :meth:`mix`
+    :param edge_drop_prob: probability that an edge is down in a round (drawn from ``seed`` on every rank alike)
+    :param seed: seed of the edge-drop draws; must be equal on all ranks
+    :param aggregation: ``"mean"`` (Metropolis weights) or ``"wmsr"`` (resilient, see
+        :func:`~sb3_deco.common.consensus.wmsr_aggregate`)
+    :param trim: ``F`` of ``"wmsr"``
+    :param timeout: seconds to wait for a neighbour's message before treating its rank as failed
+    :param on_peer_failure: ``"raise"`` or ``"drop"`` (see the module doc)
+    :param group: the process group (the default group when None)
+    """
+
+    def __init__(
+        self,
+        graph: nx.Graph,
+        agents: Sequence[str],
+        owners: Sequence[int] | None = None,
+        rounds: int = 1,
+        edge_drop_prob: float = 0.0,
+        seed: int | None = None,
+        aggregation: str = "mean",
+        trim: int = 1,
+        timeout: float = 30.0,
+        on_peer_failure: str = "raise",
+        group: dist.ProcessGroup | None = None,
+    ):
+        if on_peer_failure not in FAILURE_MODES:
+            raise ValueError(f"on_peer_failure must be one of {FAILURE_MODES}, got {on_peer_failure!r}")
+        if aggregation not in AGGREGATIONS:
+            raise ValueError(f"unknown aggregation {aggregation!r}; choose one of {AGGREGATIONS}")
+        if not dist.is_initialized():
+            raise RuntimeError("torch.distributed is not initialised: call init_process_group first (or use torchrun)")
+        # The in-process manager checks the graph and draws the live edges, identically on every rank.
+        self.manager = ConsensusManager(graph, agents, rounds=rounds, edge_drop_prob=edge_drop_prob, seed=seed)
+        self.agents = list(agents)
+        self.group = group
+        self.rank = dist.get_rank(group)
+        world = dist.get_world_size(group)
+        self.owners = list(owners) if owners is not None else [i % world for i in range(len(self.agents))]
+        if len(self.owners) != len(self.agents) or not all(0 <= r < world for r in self.owners):
+            raise ValueError(f"owners must give a rank in 0..{world - 1} for each of the {len(self.agents)} agents")
+        self.local = [i for i, r in enumerate(self.owners) if r == self.rank]
+        self.rounds, self.aggregation, self.trim = int(rounds), aggregation, int(trim)
+        self.timeout = datetime.timedelta(seconds=float(timeout))
+        self.on_peer_failure = on_peer_failure
+        #: Agents whose rank failed (``"drop"``); they are out of the graph from then on.
+        self.dead: set[int] = set()
+        #: What happened, for logs and tests: (round, message).
+        self.events: list[tuple[int, str]] = []
+        self.num_rounds = 0
+        self._components = 1
+
+    def _tag(self, src: int, dst: int) -> int:
+        return src * len(self.agents) + dst
+
+    def mix(self, vectors: dict[str, th.Tensor], rounds: int | None = None) -> dict[str, th.Tensor]:
+        """
+        :param vectors: this rank's agents -> 1-D tensor (all agents' vectors have the same size)
+        :param rounds: override of ``rounds``
+        :return: this rank's agents -> mixed vector
+        """
+        expected = {self.agents[i] for i in self.local}
+        if set(vectors) != expected:
+            raise ValueError(f"rank {self.rank} holds agents {sorted(expected)}, got vectors for {sorted(vectors)}")
+        current = {i: vectors[self.agents[i]].detach().double() for i in self.local}
+        for _ in range(self.rounds if rounds is None else int(rounds)):
+            current = self._round(current)
+        return {self.agents[i]: current[i].to(vectors[self.agents[i]].dtype) for i in self.local}
+
+    def _round(self, current: dict[int, th.Tensor]) -> dict[int, th.Tensor]:
+        live = self.manager.live_edges()  # drawn on every rank, so the streams stay in step
+        for k in self.dead:
+            live[k, :] = live[:, k] = False
+        degree = live.sum(axis=1)
+        # Every message: [vector, sender's live degree]; receive buffers likewise.
+        size = next(iter(current.values())).numel() + 1
+        outgoing: dict[tuple[int, int], th.Tensor] = {}
+        incoming: dict[tuple[int, int], th.Tensor] = {}
+        works: list[tuple[int, dist.Work | None]] = []
+        pairs = sorted((i, int(j)) for i in self.local for j in np.flatnonzero(live[i]))
+        for i, j in pairs:
+            outgoing[(i, j)] = th.cat([current[i], th.tensor([float(degree[i])], dtype=th.float64)])
+        failed_ranks: set[int] = set()
+        for i, j in pairs:  # sends first, then receives, each in (sender, receiver) order
+            if self.owners[j] != self.rank:
+                works.append((self.owners[j], self._start(dist.isend, outgoing[(i, j)], i, j, failed_ranks)))
+        for i, j in pairs:
+            if self.owners[j] == self.rank:
+                incoming[(j, i)] = outgoing[(j, i)]  # j is local too, so (j, i) is one of this rank's pairs
+            else:
+                buffer = th.zeros(size, dtype=th.float64)
+                incoming[(j, i)] = buffer
+                works.append((self.owners[j], self._start(dist.irecv, buffer, j, i, failed_ranks)))
+        for peer, work in works:
+            if work is None or peer in failed_ranks:
+                continue
+            try:
+                work.wait(self.timeout)
+            except RuntimeError:
+                failed_ranks.add(peer)
+        if failed_ranks:
+            self._on_failure(failed_ranks)
+        mixed = {}
+        for i in self.local:
+            neighbours = [int(j) for j in np.flatnonzero(live[i]) if self.owners[j] not in failed_ranks]
+            messages = [incoming[(j, i)] for j in neighbours]
+            if self.aggregation == "wmsr":
+                received = th.stack([m[:-1] for m in messages]) if messages else current[i].new_zeros((0, size - 1))
+                mixed[i] = wmsr_aggregate(current[i], received, self.trim)
+                continue
+            # Metropolis weights from both ends' degrees as sent; a lost edge's weight stays on the diagonal.
+            acc, total = th.zeros_like(current[i]), 0.0
+            for m in messages:
+                c = 1.0 / (1.0 + max(float(degree[i]), float(m[-1])))
+                acc, total = acc + c * m[:-1], total + c
+            mixed[i] = acc + (1.0 - total) * current[i]
+        self.num_rounds += 1
+        return mixed
+
+    def _start(self, op, tensor: th.Tensor, src: int, dst: int, failed: set[int]) -> dist.Work | None:  # type: ignore[no-untyped-def]
+        peer = self.owners[dst if op is dist.isend else src]
+        if peer in failed:
+            return None
+        try:
+            return op(tensor, peer, group=self.group, tag=self._tag(src, dst))
+        except RuntimeError:  # the connection to a dead rank is already known to be gone
+            failed.add(peer)
+            return None
+
+    def _on_failure(self, ranks: set[int]) -> None:
+        lost = sorted(i for i, r in enumerate(self.owners) if r in ranks)
+        names = [self.agents[i] for i in lost]
+        message = f"rank(s) {sorted(ranks)} holding agent(s) {names} died or did not answer within {self.timeout}"
+        if self.on_peer_failure == "raise":
+            raise PeerFailureError(f"rank {self.rank}: {message} (on_peer_failure='raise')")
+        self.dead.update(lost)
+        self.events.append((self.num_rounds, f"dropped {names}: {message}"))
+        logger.warning("rank %d: %s; their edges are dropped and training goes on", self.rank, message)
+        live = nx.Graph()
+        live.add_nodes_from(i for i in range(len(self.agents)) if i not in self.dead)
+        live.add_edges_from((u, v) for u, v in self.manager.graph.edges() if u not in self.dead and v not in self.dead)
+        components = nx.number_connected_components(live)
+        if components > self._components:
+            self._components = components
+            note = f"the live graph split into {components} components: each goes on alone"
+            self.events.append((self.num_rounds, note))
+            logger.warning("rank %d: %s", self.rank, note)
