@@ -8,8 +8,11 @@ used by its ``predict``:
   state statistics from the same states, so all hold the same ones, and the critics and ``λ`` that consensus mixes
   read the same normalised input in every agent. Only non-image ``Box`` observations are standardised; images are
   scaled by the policy (``/255``) and discrete observations are one-hot.
-- ``reward``: rewards divided by one **team-wide** scale, ``sqrt`` of the mean over agents of the variance of each
-  agent's discounted private return, then clipped to ``±clip_reward``. A per-agent scale would break the estimator:
+- ``reward``: rewards divided by one **team-wide** scale, ``sqrt`` of the mean over agents of the running variance
+  of each agent's per-step private reward (``reward_statistic="step"``, the default) or of its discounted return
+  (``"return"``, what ``VecNormalize`` uses), then clipped to ``±clip_reward``. On Spread the return statistic
+  shrank the rewards about 15× and the team learned worse than random at 100k steps (NOTES.md); the per-step one
+  keeps rewards near unit size and learned as without normalisation. A per-agent scale would break the estimator:
   consensus averages what the agents fit, so ``R(s, a; λ)`` would converge to ``mean_i r^i / σ_i``, which is not
   a multiple of ``r̄``. With one scale it converges to ``r̄ / σ``. In a decentralised deployment the agents agree on
   that scalar the way they agree on ``λ``, by averaging it with their neighbours; in one process the team takes the
@@ -32,7 +35,9 @@ NORMALIZE_DEFAULTS: dict[str, Any] = {
     "clip_obs": 10.0,
     "clip_reward": 10.0,
     "epsilon": 1e-8,
+    "reward_statistic": "step",
 }
+REWARD_STATISTICS = ("step", "return")
 
 
 def normalize_config(normalize: bool | dict[str, Any] | None) -> dict[str, Any] | None:
@@ -51,6 +56,8 @@ def normalize_config(normalize: bool | dict[str, Any] | None) -> dict[str, Any] 
     if unknown:
         raise ValueError(f"unknown normalize keys {sorted(unknown)}; the keys are {sorted(NORMALIZE_DEFAULTS)}")
     config = {**NORMALIZE_DEFAULTS, **normalize}
+    if config["reward_statistic"] not in REWARD_STATISTICS:
+        raise ValueError(f"normalize['reward_statistic'] must be one of {REWARD_STATISTICS}")
     for key in ("clip_obs", "clip_reward", "epsilon"):
         if not float(config[key]) > 0:
             raise ValueError(f"normalize[{key!r}] must be positive, got {config[key]!r}")
@@ -59,11 +66,11 @@ def normalize_config(normalize: bool | dict[str, Any] | None) -> dict[str, Any] 
 
 class AgentNormalizer:
     """
-    One agent's running statistics: its own observation, the global state and its discounted private return.
+    One agent's running statistics: its own observation, the global state and its private reward (or return).
 
     :param observation_space: the agent's (encoded) observation space; only a non-image ``Box`` is standardised
     :param state_dim: size of the flat global state
-    :param gamma: discount of the return whose variance sets the reward scale
+    :param gamma: discount of the return (``reward_statistic="return"``)
     :param config: from :func:`normalize_config`
     """
 
@@ -102,13 +109,13 @@ class AgentNormalizer:
             self.state_rms.update(np.asarray(states, dtype=np.float64))
 
     def update_returns(self, rewards: np.ndarray, dones: np.ndarray) -> None:
-        """Fold one step's private rewards ``(n_envs,)`` into the discounted return and its variance."""
+        """Fold one step's private rewards ``(n_envs,)`` into the statistic that sets the reward scale."""
         if self.ret_rms is None:
             return
         if self.returns.shape != rewards.shape:  # first step, or a reloaded agent with another n_envs
             self.returns = np.zeros(rewards.shape)
         self.returns = self.returns * self.gamma + rewards
-        self.ret_rms.update(self.returns)
+        self.ret_rms.update(self.returns if self.config.get("reward_statistic") == "return" else rewards)
         self.returns[np.asarray(dones, dtype=bool)] = 0.0
 
     def scale_rewards(self, rewards: np.ndarray) -> np.ndarray:
@@ -125,7 +132,7 @@ class AgentNormalizer:
 
 def set_team_reward_scale(normalizers: list[AgentNormalizer]) -> float:
     """
-    Give every agent the team's reward scale ``sqrt(mean_i Var(return^i) + ε)`` (see the module doc).
+    Give every agent the team's reward scale ``sqrt(mean_i Var^i + ε)`` (see the module doc).
 
     :param normalizers: the team's agents' normalisers
     :return: the scale
