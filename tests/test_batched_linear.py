@@ -9,8 +9,8 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 
 from envs import random_mdp
+from envs.linear_experiment import BatchedLinearTeam, online_linear_kwargs
 from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, VCentral, VDecentral, VDeco
-from sb3_deco.common.batched_linear import BatchedLinearTeam, online_linear_kwargs
 from sb3_deco.common.linear_features import FeatureTableRegressor, JointFeatureCritic
 from sb3_deco.common.schedules import StepDecay
 from sb3_deco.common.utils import flatten_batch

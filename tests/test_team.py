@@ -21,8 +21,8 @@ from sb3_deco import (
     VDeco,
     VIndependent,
 )
+from sb3_deco.common.losses import counterfactual_advantage
 from sb3_deco.common.vec_env import flat_state_part, state_part_dim
-from sb3_deco.qdeco.qdeco import counterfactual_advantage
 from tests.conftest import TinyTeamEnv
 
 ALGOS = [QDeco, VDeco, QCentral, VCentral, QDecentral, VDecentral, QIndependent, VIndependent]

@@ -1,7 +1,7 @@
 """The update maths of one agent, written once for the per-agent learners and the batched linear path.
 
 Each function returns per-sample terms. A per-agent learner averages them over its minibatch; the batched
-path (:mod:`sb3_deco.common.batched_linear`, one sample per agent per step) sums them over agents, which gives
+path (:mod:`envs.linear_experiment`, one sample per agent per step) sums them over agents, which gives
 every agent the gradient of its own loss because the agents' parameters are disjoint.
 """
 
@@ -50,3 +50,26 @@ def track_average(mu: float | th.Tensor, target: float | th.Tensor, rate: float)
     :param rate: ``α_μ``
     """
     return mu + rate * (target - mu)
+
+
+def counterfactual_baseline(q_values: th.Tensor, probs: th.Tensor) -> th.Tensor:
+    """
+    :param q_values: ``(batch, n_actions)`` ``Q̃(s, b)`` for every own action ``b``
+    :param probs: ``(batch, n_actions)`` ``π(b | o)``
+    :return: ``(batch,)`` the baseline of Eq. 5, ``Σ_b π(b | o) Q̃(s, b)``
+    """
+    return (probs * q_values).sum(dim=1)
+
+
+def counterfactual_advantage(q_values: th.Tensor, probs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    """
+    The truncated counterfactual advantage of Eq. 5: ``Ã(s, a^i) = Q̃(s, a^i) − Σ_b π(b | o) Q̃(s, b)``.
+
+    By construction ``Σ_b π(b | o) Ã(s, b) = 0``.
+
+    :param q_values: ``(batch, n_actions)`` ``Q̃(s, b)`` for every own action ``b``
+    :param probs: ``(batch, n_actions)`` ``π(b | o)``
+    :param actions: ``(batch,)`` the actions taken
+    :return: ``(batch,)`` the advantages of the actions taken
+    """
+    return q_values.gather(1, actions.long().view(-1, 1)).squeeze(1) - counterfactual_baseline(q_values, probs)

@@ -9,30 +9,8 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.losses import counterfactual_baseline
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
-
-
-def counterfactual_baseline(q_values: th.Tensor, probs: th.Tensor) -> th.Tensor:
-    """
-    :param q_values: ``(batch, n_actions)`` ``Q̃(s, b)`` for every own action ``b``
-    :param probs: ``(batch, n_actions)`` ``π(b | o)``
-    :return: ``(batch,)`` the baseline of Eq. 5, ``Σ_b π(b | o) Q̃(s, b)``
-    """
-    return (probs * q_values).sum(dim=1)
-
-
-def counterfactual_advantage(q_values: th.Tensor, probs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-    """
-    The truncated counterfactual advantage of Eq. 5: ``Ã(s, a^i) = Q̃(s, a^i) − Σ_b π(b | o) Q̃(s, b)``.
-
-    By construction ``Σ_b π(b | o) Ã(s, b) = 0``.
-
-    :param q_values: ``(batch, n_actions)`` ``Q̃(s, b)`` for every own action ``b``
-    :param probs: ``(batch, n_actions)`` ``π(b | o)``
-    :param actions: ``(batch,)`` the actions taken
-    :return: ``(batch,)`` the advantages of the actions taken
-    """
-    return q_values.gather(1, actions.long().view(-1, 1)).squeeze(1) - counterfactual_baseline(q_values, probs)
 
 
 class QDeco(DecoOnPolicyAlgorithm):

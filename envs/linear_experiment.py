@@ -33,9 +33,8 @@ import torch as th
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.linear_features import LinearFeaturePolicy, feature_logits
-from sb3_deco.common.losses import critic_loss, policy_gradient_loss, track_average
+from sb3_deco.common.losses import counterfactual_advantage, critic_loss, policy_gradient_loss, track_average
 from sb3_deco.common.schedules import StepDecay, rate_at
-from sb3_deco.qdeco.qdeco import counterfactual_advantage
 
 if TYPE_CHECKING:
     from envs.random_mdp import RandomNetworkedMDP
