@@ -120,6 +120,8 @@ class BatchedLinearTeam:
     :param consensus_kwargs: passed to :class:`ConsensusManager` (``rounds``, ``fit_blocks``, ``edge_drop_prob``...)
     :param ent_coef: entropy bonus coefficient
     :param vf_coef: critic loss weight (0.5 gives the paper's critic step)
+    :param mu_source: ``"reward"`` or ``"estimate"`` (``μ`` on ``r̂``), as the per-agent path's option
+    :param actor_warmup_steps: the actor's rate is 0 for the first this many iterations
     :param seed: seeds the env's trajectory, the consensus draws and the action sampler
     :param sampler: overrides the action sampler (tests replay another run's actions through it)
     """
@@ -140,6 +142,8 @@ class BatchedLinearTeam:
         vf_coef: float = 0.5,
         seed: int = 0,
         sampler: Sampler | None = None,
+        mu_source: str = "reward",
+        actor_warmup_steps: int = 0,
     ):
         self.algo_class, self.env = algo_class, env
         self.n_agents, self.n_actions = env.n_agents, env.n_actions
@@ -150,6 +154,7 @@ class BatchedLinearTeam:
             "mu": mu_learning_rate,
         }
         self.ent_coef, self.vf_coef = ent_coef, vf_coef
+        self.mu_source, self.actor_warmup_steps = mu_source, int(actor_warmup_steps)
         self.agents = list(env.possible_agents)
         self.consensus = ConsensusManager(graph, self.agents, seed=seed, **(consensus_kwargs or {}))
         self._rng = np.random.default_rng(seed)
@@ -252,6 +257,8 @@ class BatchedLinearTeam:
         self.t += 1
         self.reward_sum += float(rewards_64.mean())
         rate = {name: rate_at(r, self.t) for name, r in self.rates.items()}
+        if self.t <= self.actor_warmup_steps:
+            rate["actor"] = 0.0
         phi_sa = self.estimator_features[s, (actions * self._place).sum()]  # (K',)
 
         # 2–3. Local fits interleaved with the consensus rounds, as DecoTeam._end_rollout does them.
@@ -260,6 +267,8 @@ class BatchedLinearTeam:
         for r in range(max(rounds, 1)):
             if r == 0:
                 source = team if algo.reward_source == "team" else rewards
+                if self.mu_source == "estimate" and self.lam is not None:
+                    source = (self.lam @ phi_sa).detach()  # r̂ before this step's fit
                 self.mu = th.as_tensor(track_average(self.mu, source, rate["mu"]))
             if r < blocks and self.lam is not None:
                 self._sgd(critic_loss(rewards, self.lam @ phi_sa).sum(), [(self.lam, rate["estimator"])])

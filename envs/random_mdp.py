@@ -93,6 +93,11 @@ class RandomNetworkedMDP(ParallelEnv, EzPickle):
     :param reward_feature_dim: K, size of the joint features ``φ(s, a)``
     :param state_feature_dim: D, size of the state features ``ϕ(s)``
     :param render_mode: ``None``, ``"ansi"`` (``render()`` returns a string) or ``"human"`` (prints)
+    :param realisable: make the team reward linear in the joint features (issue 13): after the paper's draws,
+        ``r̄`` is replaced by its least-squares projection ``φ(s, a)·w*`` onto the span of ``φ`` and every agent's
+        ``R^i`` is shifted by the same ``(φ·w* − r̄)``, so the agents' rewards still differ (by exactly what they
+        differed before) while their mean is realisable by a linear estimator, ``w*`` (``reward_weights``) being a
+        perfect consensus point. The rewards may leave ``[0, 4]``. ``False`` (default) is the paper's instance
     """
 
     metadata: dict[str, Any] = {
@@ -112,6 +117,7 @@ class RandomNetworkedMDP(ParallelEnv, EzPickle):
         reward_feature_dim: int = 12,
         state_feature_dim: int = 5,
         render_mode: str | None = None,
+        realisable: bool = False,
     ) -> None:
         EzPickle.__init__(
             self,
@@ -124,6 +130,7 @@ class RandomNetworkedMDP(ParallelEnv, EzPickle):
             reward_feature_dim=reward_feature_dim,
             state_feature_dim=state_feature_dim,
             render_mode=render_mode,
+            realisable=realisable,
         )
         for name, value in [
             ("n_agents", n_agents),
@@ -168,6 +175,16 @@ class RandomNetworkedMDP(ParallelEnv, EzPickle):
         self.policy_features: np.ndarray = rng.uniform(0.0, 1.0, size=(N, S, A, self.policy_feature_dim))
         self.reward_features: np.ndarray = rng.uniform(0.0, 1.0, size=(S, *self.joint_shape, self.reward_feature_dim))
         self.state_features: np.ndarray = rng.uniform(0.0, 1.0, size=(S, self.state_feature_dim))
+        self.realisable = bool(realisable)
+        #: ``w*`` with ``r̄(s, a) = φ(s, a)·w*`` exactly (``realisable=True``), else None.
+        self.reward_weights: np.ndarray | None = None
+        if self.realisable:
+            phi = self.reward_features.reshape(S * J, self.reward_feature_dim)
+            team = self.mean_reward.reshape(N, S * J).mean(axis=0)
+            weights = np.linalg.lstsq(phi, team, rcond=None)[0]
+            shift = (phi @ weights - team).reshape(S, *self.joint_shape)
+            self.mean_reward = self.mean_reward + shift[None]
+            self.reward_weights = weights
 
         # Flat views (joint action as one index, C order: agent_0 is the most significant digit).
         self.transition_flat: np.ndarray = transition

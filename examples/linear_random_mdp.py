@@ -76,6 +76,12 @@ class Run:
     record_every: int = 100
     edge_drop_prob: float = 0.3
     connectivity: float = 0.4
+    realisable: bool = False
+    """the instance whose r̄ lies in the span of φ (issue 13); False is the paper's"""
+    mu_source: str = "reward"
+    """"estimate": μ tracked on r̂ instead of r^i (issue 13)"""
+    actor_warmup_steps: int = 0
+    """iterations before the actor moves (issue 13)"""
     extra: dict = field(default_factory=dict)
 
 
@@ -153,9 +159,26 @@ def value_report(team: BatchedLinearTeam, env: random_mdp.RandomNetworkedMDP) ->
     return report
 
 
+def env_kwargs(run: Run) -> dict:
+    out: dict = {"n_agents": run.n_agents, "n_states": run.n_states}
+    if run.realisable:
+        out["realisable"] = True
+    return out
+
+
+def options(run: Run) -> dict:
+    """The issue-13 options that differ from the paper's listing."""
+    out: dict = {}
+    if run.mu_source != "reward":
+        out["mu_source"] = run.mu_source
+    if run.actor_warmup_steps:
+        out["actor_warmup_steps"] = run.actor_warmup_steps
+    return out
+
+
 def one_run(run: Run) -> dict:
     th.set_num_threads(1)
-    env = random_mdp.parallel_env(n_agents=run.n_agents, n_states=run.n_states, seed=run.seed)
+    env = random_mdp.parallel_env(seed=run.seed, **env_kwargs(run))
     graph = random_mdp.random_connected_graph(run.n_agents, run.connectivity, seed=run.seed)
     ca, cb = run.alpha_scale, run.beta_scale
     team = BatchedLinearTeam(
@@ -169,6 +192,7 @@ def one_run(run: Run) -> dict:
         estimator_features=estimator_table(env, run.reward_features, run.seed),
         consensus_kwargs={"rounds": 1, "edge_drop_prob": run.edge_drop_prob},
         seed=run.seed,
+        **options(run),
     )
     curve: dict[str, list] = {"t": [], "running_average": [], "J": [], "saturated": []}
     values: dict = {}
@@ -188,6 +212,9 @@ def one_run(run: Run) -> dict:
     policies = team.policies()
     return {
         **asdict(run),
+        # random_mdp.parallel_env(seed=seed, **env_kwargs) rebuilds the instance.
+        "env_kwargs": env_kwargs(run),
+        "options": options(run),
         "J": random_mdp.average_reward(env, policies),
         "policies": policies.tolist(),
         "mu": team.mu.tolist(),
@@ -201,17 +228,19 @@ def one_run(run: Run) -> dict:
 REFERENCE_CACHE = "results/linear_references.json"
 
 
-def references(seeds: list[int], n_agents: int, n_states: int, jobs: int) -> dict[int, dict]:
+def references(seeds: list[int], n_agents: int, n_states: int, jobs: int, realisable: bool = False) -> dict[int, dict]:
     """J*, J(uniform) and the linear-class ceiling per seed; cached on disk, since the ceiling takes ~30 s."""
     cache = {}
     if os.path.exists(REFERENCE_CACHE):
         with open(REFERENCE_CACHE) as f:
             cache = json.load(f)
-    keys = {seed: f"N={n_agents},S={n_states},seed={seed}" for seed in seeds}
+    keys = {seed: f"N={n_agents},S={n_states},seed={seed}" + (",realisable" if realisable else "") for seed in seeds}
     todo = [seed for seed in seeds if keys[seed] not in cache]
     if todo:
         with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as pool:
-            computed = list(pool.map(_reference, todo, [n_agents] * len(todo), [n_states] * len(todo)))
+            computed = list(
+                pool.map(_reference, todo, [n_agents] * len(todo), [n_states] * len(todo), [realisable] * len(todo))
+            )
         for seed, ref in zip(todo, computed, strict=True):
             cache[keys[seed]] = ref
         os.makedirs(os.path.dirname(REFERENCE_CACHE), exist_ok=True)
@@ -220,9 +249,9 @@ def references(seeds: list[int], n_agents: int, n_states: int, jobs: int) -> dic
     return {seed: cache[keys[seed]] for seed in seeds}
 
 
-def _reference(seed: int, n_agents: int, n_states: int) -> dict:
+def _reference(seed: int, n_agents: int, n_states: int, realisable: bool = False) -> dict:
     th.set_num_threads(1)
-    env = random_mdp.parallel_env(n_agents=n_agents, n_states=n_states, seed=seed)
+    env = random_mdp.parallel_env(n_agents=n_agents, n_states=n_states, seed=seed, realisable=realisable)
     ceiling, _ = random_mdp.boltzmann_policy_ceiling(env, steps=1500, lr=0.1, restarts=3, seed=seed)
     return {
         "J_star": random_mdp.optimal_average_reward(env),
@@ -391,6 +420,9 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--record-every", type=int, default=100, help="iterations between two exact J records")
     parser.add_argument("--plot-only", action="store_true", help="redraw the figures from DIR/results.json")
+    parser.add_argument("--realisable", action="store_true", help="the instance whose r̄ is linear in φ (issue 13)")
+    parser.add_argument("--mu-source", choices=["reward", "estimate"], default="reward", help="μ on r^i or on r̂")
+    parser.add_argument("--actor-warmup", type=int, default=0, help="iterations before the actor moves")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
     setting = dict(SETTINGS[args.setting])
@@ -412,6 +444,9 @@ def study(args: argparse.Namespace, setting: dict) -> None:
         f"{args.setting}: {setting['iterations']} iterations, "
         f"cα={setting['alpha_scale']:g}, cβ={setting['beta_scale']:g}"
         + (f", β offset {args.beta_offset:g}" if args.beta_offset else "")
+        + (", realisable r̄" if args.realisable else "")
+        + (f", μ on {args.mu_source}" if args.mu_source != "reward" else "")
+        + (f", actor warm-up {args.actor_warmup}" if args.actor_warmup else "")
     )
     if args.plot_only:
         with open(os.path.join(args.out, "results.json")) as f:
@@ -419,7 +454,7 @@ def study(args: argparse.Namespace, setting: dict) -> None:
         refs = {int(k): v for k, v in saved["references"].items()}
         records, rows = saved["runs"], saved["summary"]
     else:
-        refs = references(args.seeds, 10, 10, args.jobs)
+        refs = references(args.seeds, 10, 10, args.jobs, args.realisable)
         runs = [
             Run(
                 name,
@@ -427,6 +462,9 @@ def study(args: argparse.Namespace, setting: dict) -> None:
                 reward_features=args.reward_features,
                 record_every=args.record_every,
                 beta_offset=args.beta_offset,
+                realisable=args.realisable,
+                mu_source=args.mu_source,
+                actor_warmup_steps=args.actor_warmup,
                 **setting,
             )
             for name in args.variants
@@ -437,10 +475,13 @@ def study(args: argparse.Namespace, setting: dict) -> None:
         with open(os.path.join(args.out, "results.json"), "w") as f:
             json.dump({"setting": args.setting, **setting, "references": refs, "summary": rows, "runs": records}, f)
     print_table(rows, refs, label)
+    families = {r["variant"][0] for r in records}  # "Q-..." or "V-..."; plot only the families that ran
     for family, fig in (("Q", "fig1_q_returns"), ("V", "fig2_v_returns")):
-        plot_curves(records, refs, family, os.path.join(args.out, f"{fig}.png"), f"{family}-variants, {label}")
+        if family in families:
+            plot_curves(records, refs, family, os.path.join(args.out, f"{fig}.png"), f"{family}-variants, {label}")
     for family, fig in (("Q", "fig3_q_values"), ("V", "fig4_v_values")):
-        plot_values(records, family, os.path.join(args.out, f"{fig}.png"), f"{family}-values, {label}")
+        if family in families:
+            plot_values(records, family, os.path.join(args.out, f"{fig}.png"), f"{family}-values, {label}")
     print(f"wrote {'' if args.plot_only else 'results.json and '}fig1-fig4 PNGs to {args.out}")
 
 

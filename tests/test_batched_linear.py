@@ -85,15 +85,32 @@ def _per_agent_parameters(team):
 
 @pytest.mark.parametrize("algo", VARIANTS)
 def test_batched_path_matches_the_per_agent_path_over_200_iterations(algo):
+    compare_paths(algo, {})
+
+
+@pytest.mark.parametrize(
+    ("algo", "options"),
+    [
+        (QDeco, {"mu_source": "estimate"}),
+        (VDeco, {"mu_source": "estimate"}),
+        (QDeco, {"actor_warmup_steps": 50}),
+        (VCentral, {"actor_warmup_steps": 50}),
+        (VDeco, {"mu_source": "estimate", "actor_warmup_steps": 50}),
+    ],
+)
+def test_batched_path_matches_the_per_agent_path_with_each_option(algo, options):
+    compare_paths(algo, options)
+
+
+def compare_paths(algo, options):
     env = make_env()
     graph = random_mdp.random_connected_graph(env.n_agents, 0.5, seed=1)
     # Large rates, so that the policies move well away from uniform in 200 iterations.
     actor, critic = StepDecay(2.0, 0.5), StepDecay(1.0, 0.6)
     consensus = {"rounds": 2, "edge_drop_prob": 0.3}
     log = {"act": [], "bootstrap": []}
-    team = DecoTeam(
-        algo, make_env, graph, n_envs=1, seed=7, consensus_kwargs=consensus, **online_linear_kwargs(env, actor, critic)
-    )
+    kwargs = {**online_linear_kwargs(env, actor, critic), **options}
+    team = DecoTeam(algo, make_env, graph, n_envs=1, seed=7, consensus_kwargs=consensus, **kwargs)
     team.learn(200, callback=_Recorder(log))
     replay = {kind: iter(draws) for kind, draws in log.items()}
 
@@ -111,6 +128,7 @@ def test_batched_path_matches_the_per_agent_path_over_200_iterations(algo):
         consensus_kwargs=consensus,
         seed=7,
         sampler=sampler,
+        **options,
     )
     batched.learn(200)
     assert batched.t == 200 and len(log["act"]) == 200

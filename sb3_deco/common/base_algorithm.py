@@ -42,6 +42,7 @@ from sb3_deco.common.schedules import StepDecay, rate_at
 from sb3_deco.common.utils import encode_policy_actions, flat_dim, flatten_batch
 
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
+MU_SOURCES = ("reward", "estimate")
 
 
 class TrainingDivergedError(FloatingPointError):
@@ -109,6 +110,11 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         ``"features"`` (:class:`~sb3_deco.common.linear_features.FeatureTableRegressor`, linear on the tables
         ``joint_features`` ``(S, A^N, K)`` for ``λ`` and ``own_features`` ``(N, S, A, L)`` for ``ζ``)
     :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ`` (constant or ``StepDecay``)
+    :param mu_source: what ``μ`` tracks: ``"reward"`` (the agent's own ``r^i``, Alg. 1 line 7 as written; ``r̄``
+        for the Central baselines) or ``"estimate"`` (``r̂ = R(s, a; λ^i)`` on the same samples, before the local
+        fit: the estimate the critic's TD error pairs ``μ`` with, issue 13; Deco and Decentral only)
+    :param actor_warmup_steps: the actor's rate is 0 for the first this many steps per env copy, while critics,
+        estimators and ``μ`` learn (issue 13; 0 is the paper's listing)
     :param normalize: running normalisation of the actor's observation, the global state and the rewards (off by
         default): ``True``, or a dict of some of ``obs``, ``reward``, ``clip_obs``, ``clip_reward``, ``epsilon``
         (:mod:`~sb3_deco.common.normalization`); the statistics are saved with the agent and used by ``predict``
@@ -177,6 +183,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         estimator_kwargs: dict[str, Any] | None = None,
         mu_learning_rate: float | StepDecay = 0.1,
         normalize: bool | dict[str, Any] | None = False,
+        mu_source: str = "reward",
+        actor_warmup_steps: int = 0,
         n_baseline_samples: int = 16,
         q_advantage: str = "auto",
         estimator_seed: int = 0,
@@ -235,6 +243,18 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.estimator_kwargs = dict(estimator_kwargs or {})
         self.mu_learning_rate = mu_learning_rate
         self.normalize = normalize_config(normalize)
+        if mu_source not in MU_SOURCES:
+            raise ValueError(f"mu_source must be one of {MU_SOURCES}, got {mu_source!r}")
+        if mu_source == "estimate" and not (self.uses_reward_estimator and self.reward_source == "estimate"):
+            has = (
+                "no reward estimator" if not self.uses_reward_estimator else f"a critic on {self.reward_source} rewards"
+            )
+            raise ValueError(
+                f"mu_source='estimate' needs a critic trained on R(s, a; λ); {type(self).__name__} has {has}"
+            )
+        if int(actor_warmup_steps) != actor_warmup_steps or actor_warmup_steps < 0:
+            raise ValueError(f"actor_warmup_steps must be an integer >= 0, got {actor_warmup_steps!r}")
+        self.mu_source, self.actor_warmup_steps = mu_source, int(actor_warmup_steps)
         #: Running statistics of the inputs and rewards (None unless ``normalize``); kept by a reload.
         self.normalizer: AgentNormalizer | None = None
         self.n_baseline_samples = n_baseline_samples
@@ -528,6 +548,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         if block == 0:
             # Only the Central baselines see the team reward; everyone else tracks its own.
             source = buf.flat("team_rewards") if self.reward_source == "team" else rewards
+            if getattr(self, "mu_source", "reward") == "estimate":
+                with th.no_grad():
+                    source = self.reward_estimator(self._estimator_inputs()).cpu().numpy()
             self.mu = float(track_average(self.mu, float(source.mean()), rate_at(self.mu_learning_rate, self._step)))
             if self.uses_reward_estimator:
                 self._fit_data = self._replay_samples(self._estimator_inputs(), self._tensor(rewards))
@@ -660,6 +683,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                 (self.critic_learning_rate, self.critic_lr_schedule),
             )
         )
+        if self._step <= getattr(self, "actor_warmup_steps", 0):
+            actor_lr = 0.0  # warm-up: critics and estimators learn first (issue 13)
         self.logger.record("train/learning_rate", actor_lr)
         self.logger.record("train/critic_learning_rate", critic_lr)
         actor_group, critic_group = self.policy.optimizer.param_groups

@@ -1,0 +1,63 @@
+"""Issue 13: the realisable random MDP, and the options the paper leaves open change only what they name."""
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from envs import random_mdp
+from envs.linear_experiment import online_linear_kwargs
+from sb3_deco import DecoTeam, QDeco, QIndependent, VDeco
+from sb3_deco.common.schedules import StepDecay
+
+KW = dict(n_agents=5, n_states=6, seed=3)
+
+
+def test_the_realisable_instance_puts_the_team_reward_in_the_span_of_phi():
+    env = random_mdp.parallel_env(realisable=True, **KW)
+    paper = random_mdp.parallel_env(**KW)
+    phi = env.reward_features_flat.reshape(-1, env.reward_feature_dim)
+    assert np.abs(phi @ env.reward_weights - env.team_mean_reward_flat.reshape(-1)).max() < 1e-9
+    residual = np.linalg.lstsq(phi, paper.team_mean_reward_flat.reshape(-1), rcond=None)[1]
+    assert residual[0] > 1.0, "the paper's r̄ is not in the span: the option changes the instance"
+    # Each agent's reward moved by the same shift, so the agents still differ exactly as before.
+    np.testing.assert_allclose(np.diff(env.mean_reward, axis=0), np.diff(paper.mean_reward, axis=0), atol=1e-12)
+    np.testing.assert_array_equal(env.transition, paper.transition)
+    assert paper.reward_weights is None and not paper.realisable
+
+
+def run(algo, **options):
+    env = random_mdp.parallel_env(**KW)
+    kwargs = {**online_linear_kwargs(env, StepDecay(2.0, 0.5), StepDecay(1.0, 0.6)), **options}
+    team = DecoTeam(algo, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), n_envs=1, seed=7, **kwargs)
+    team.learn(150)
+    out = {"theta": [], "critic": [], "mu": [], "lambda": []}
+    for model in team.models.values():
+        out["theta"].append(model.policy.theta.detach().numpy().copy())
+        out["critic"].append(model.policy.critic.weight.detach().numpy().copy())
+        out["mu"].append(model.mu)
+        out["lambda"].append(model.reward_estimator.weight.detach().numpy().copy())
+    return {k: np.array(v, dtype=np.float64) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("algo", [QDeco, VDeco])
+def test_mu_on_the_estimate_changes_only_mu_and_the_critic(algo):
+    frozen = {"actor_warmup_steps": 10_000}  # the same trajectory in both runs
+    plain, option = run(algo, **frozen), run(algo, mu_source="estimate", **frozen)
+    np.testing.assert_array_equal(plain["lambda"], option["lambda"])
+    np.testing.assert_array_equal(plain["theta"], option["theta"])
+    assert np.abs(plain["theta"]).max() == 0.0
+    assert np.abs(plain["mu"] - option["mu"]).max() > 1e-4
+    assert np.abs(plain["critic"] - option["critic"]).max() > 1e-4
+
+
+def test_the_actor_warmup_changes_only_the_actor():
+    warm, no_actor = run(QDeco, actor_warmup_steps=10_000), run(QDeco, learning_rate=0.0)
+    for name in warm:
+        np.testing.assert_array_equal(warm[name], no_actor[name], err_msg=name)
+    moved = run(QDeco, actor_warmup_steps=100)  # frozen for 100 of the 150 steps, then it moves
+    assert np.abs(moved["theta"]).max() > 0
+
+
+def test_mu_on_the_estimate_is_refused_without_an_estimator():
+    with pytest.raises(ValueError, match=r"mu_source='estimate' needs a critic trained on R\(s, a; λ\); QIndependent"):
+        DecoTeam(QIndependent, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), mu_source="estimate")
