@@ -69,7 +69,15 @@ class ScaledVectorSpread(VectorSpread):
         return obs, {a: r * self.reward_scale for a, r in rewards.items()}, terms, truncs, infos
 
 
+def record_path(job: dict) -> str:
+    return os.path.join(job["out"], "runs", f"{job['algo']}_{job['setting']}_seed{job['seed']}_{job['budget']}.json")
+
+
 def one_run(job: dict) -> dict:
+    """Train and evaluate one (setting, seed); a run whose record exists is read back, so a study resumes."""
+    if os.path.exists(record_path(job)):
+        with open(record_path(job)) as f:
+            return json.load(f)
     th.set_num_threads(1)
     obs_scale, reward_scale, normalize = SETTINGS[job["setting"]]
     env = ScaledVectorSpread(obs_scale, reward_scale, num_envs=8, N=4, max_cycles=30)
@@ -100,7 +108,10 @@ def one_run(job: dict) -> dict:
             # On the last rollout, in training units (the estimators fit normalised rewards under normalize).
             estimator_r2=float(team.last_metrics["team/estimator_r2"]),
         )
-    print(json.dumps({k: v for k, v in record.items() if k != "episodes"}), flush=True)
+    print(json.dumps(record), flush=True)
+    os.makedirs(os.path.dirname(record_path(job)), exist_ok=True)
+    with open(record_path(job), "w") as f:
+        json.dump(record, f, indent=2)
     return record
 
 
@@ -116,7 +127,7 @@ def main() -> None:
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
     jobs = [
-        dict(algo=args.algo, setting=s, seed=seed, budget=args.budget, episodes=args.episodes)
+        dict(algo=args.algo, setting=s, seed=seed, budget=args.budget, episodes=args.episodes, out=args.out)
         for seed in args.seeds
         for s in args.settings
     ]
