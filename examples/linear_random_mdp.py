@@ -482,7 +482,8 @@ def study(args: argparse.Namespace, setting: dict) -> None:
     for family, fig in (("Q", "fig3_q_values"), ("V", "fig4_v_values")):
         if family in families:
             plot_values(records, family, os.path.join(args.out, f"{fig}.png"), f"{family}-values, {label}")
-    print(f"wrote {'' if args.plot_only else 'results.json and '}fig1-fig4 PNGs to {args.out}")
+    figures = "fig1-fig4" if families == {"Q", "V"} else ("fig1, fig3" if "Q" in families else "fig2, fig4")
+    print(f"wrote {'' if args.plot_only else 'results.json and '}{figures} PNGs to {args.out}")
 
 
 def sweep(args: argparse.Namespace, setting: dict) -> None:
