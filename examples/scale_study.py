@@ -169,7 +169,7 @@ def main() -> None:
     ax.axhline(0, color="grey", lw=0.8)
     ax.set_xticks(range(len(args.settings)), args.settings)
     ax.set_ylabel("team return gain vs random")
-    ax.set_title(f"{args.algo}, {args.budget // 1000}k steps: obs ×50, rewards ×100")
+    ax.set_title(f"{args.algo}, {args.budget // 1000}k steps (scaled: observations ×50, rewards ×100)")
     fig.tight_layout()
     fig.savefig(os.path.join(args.out, "scale_study.png"), dpi=120)
     print(f"wrote {args.out}/scale_study.json and .png")
