@@ -375,7 +375,9 @@ def cmd_plot(args: argparse.Namespace) -> str:
 
 # ------------------------------------------------------------------ entry point
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sb3-deco", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="sb3-deco", description="Train, evaluate, render and plot networked sb3_deco teams (RL-Zoo-like)."
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     train = sub.add_parser("train", help="train a team and save it in a new run folder")
