@@ -548,7 +548,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         if block == 0:
             # Only the Central baselines see the team reward; everyone else tracks its own.
             source = buf.flat("team_rewards") if self.reward_source == "team" else rewards
-            if getattr(self, "mu_source", "reward") == "estimate":
+            if self.mu_source == "estimate":
                 with th.no_grad():
                     source = self.reward_estimator(self._estimator_inputs()).cpu().numpy()
             self.mu = float(track_average(self.mu, float(source.mean()), rate_at(self.mu_learning_rate, self._step)))
@@ -683,7 +683,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                 (self.critic_learning_rate, self.critic_lr_schedule),
             )
         )
-        if self._step <= getattr(self, "actor_warmup_steps", 0):
+        if self._step <= self.actor_warmup_steps:
             actor_lr = 0.0  # warm-up: critics and estimators learn first (issue 13)
         self.logger.record("train/learning_rate", actor_lr)
         self.logger.record("train/critic_learning_rate", critic_lr)

@@ -29,11 +29,14 @@ import zipfile
 from typing import TYPE_CHECKING, Any
 
 import networkx as nx
+import numpy as np
 import torch as th
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import is_batched_env
+from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.env_resolution import EnvSpec, env_factory, is_parallel_env
+from sb3_deco.common.policies import DecoPolicy
 from sb3_deco.common.vec_env import AgentVecEnv
 from sb3_deco.version import __version__
 
@@ -174,11 +177,6 @@ def safe_custom_objects(file: str, view: AgentVecEnv) -> dict[str, Any]:
     :return: replacements for every pickled entry of the zip's ``data``, so that SB3 unpickles none
     :raises UnsafeModelFileError: naming the entries that cannot be rebuilt
     """
-    import numpy as np
-
-    from sb3_deco.common.buffers import DecoRolloutBuffer
-    from sb3_deco.common.policies import DecoPolicy
-
     with zipfile.ZipFile(file) as archive:
         data = json.loads(archive.read("data"))
     pickled = [k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v]
@@ -224,14 +222,7 @@ def known_algorithm_classes() -> dict[str, type[DecoOnPolicyAlgorithm]]:
     """:return: ``"module:Name"`` -> class, for every Deco algorithm class sb3_deco defines"""
     import sb3_deco  # noqa: F401  (imports every algorithm module)
 
-    found: dict[str, type[DecoOnPolicyAlgorithm]] = {}
-    stack: list[type] = [DecoOnPolicyAlgorithm]
-    while stack:
-        cls = stack.pop()
-        stack.extend(cls.__subclasses__())
-        if cls.__module__.startswith("sb3_deco."):
-            found[f"{cls.__module__}:{cls.__qualname__}"] = cls
-    return found
+    return {k: c for k, c in _subclasses(DecoOnPolicyAlgorithm).items() if c.__module__.startswith("sb3_deco.")}
 
 
 def resolve_algorithm_class(name: str, algo_class: type[DecoOnPolicyAlgorithm] | None) -> type[DecoOnPolicyAlgorithm]:
