@@ -34,6 +34,7 @@ from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.linear_features import LinearFeaturePolicy, feature_logits
 from sb3_deco.common.losses import counterfactual_advantage, critic_loss, policy_gradient_loss, track_average
+from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, NLMS_EPSILON
 from sb3_deco.common.schedules import StepDecay, rate_at
 
 if TYPE_CHECKING:
@@ -60,6 +61,7 @@ def online_linear_kwargs(
     critic_rate: float | StepDecay,
     joint_features: np.ndarray | None = None,
     estimator_features: np.ndarray | None = None,
+    own_estimator_features: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """
     The per-agent ``DecoTeam`` settings of the paper's online linear experiment: ``n_steps=1``, one epoch, plain
@@ -72,10 +74,13 @@ def online_linear_kwargs(
     :param critic_rate: ``α_t``
     :param joint_features: ``(S, A^N, K)`` replaces the env's ``φ(s, a)`` table of the joint critics
     :param estimator_features: ``(S, A^N, K')`` the table of ``R(s, a; λ)`` (``joint_features`` by default)
+    :param own_estimator_features: ``(N, S, A, L')`` the table of V-Deco's ``R(s, a^i; ζ)`` (the policy's
+        ``f(s, a^i)`` by default, as the paper)
     :return: keyword arguments of ``DecoTeam(algo_class, env, graph, n_envs=1, **kwargs)``
     """
     phi = env.reward_features_flat if joint_features is None else np.asarray(joint_features)
     phi_estimator = phi if estimator_features is None else np.asarray(estimator_features)
+    own = env.policy_features if own_estimator_features is None else np.asarray(own_estimator_features)
     return dict(
         policy=LinearFeaturePolicy,
         policy_kwargs=dict(policy_features=env.policy_features, state_features=env.state_features, joint_features=phi),
@@ -98,7 +103,7 @@ def online_linear_kwargs(
         estimator_batch_size=1,
         estimator_buffer_size=0,
         estimator_max_grad_norm=None,  # plain SGD, as the listing (and the batched path)
-        estimator_kwargs=dict(architecture="features", joint_features=phi_estimator, own_features=env.policy_features),
+        estimator_kwargs=dict(architecture="features", joint_features=phi_estimator, own_features=own),
     )
 
 
@@ -117,11 +122,13 @@ class BatchedLinearTeam:
     :param joint_features: ``(S, A^N, K)`` the table ``φ(s, a)`` of the joint critics (the env's
         ``reward_features_flat`` by default)
     :param estimator_features: ``(S, A^N, K')`` the table of ``R(s, a; λ)`` (``joint_features`` by default)
+    :param own_estimator_features: ``(N, S, A, L')`` the table of ``R(s, a^i; ζ)`` (the policy's features by default)
     :param consensus_kwargs: passed to :class:`ConsensusManager` (``rounds``, ``fit_blocks``, ``edge_drop_prob``...)
     :param ent_coef: entropy bonus coefficient
     :param vf_coef: critic loss weight (0.5 gives the paper's critic step)
     :param mu_source: ``"reward"`` or ``"estimate"`` (``μ`` on ``r̂``), as the per-agent path's option
-    :param actor_warmup_steps: the actor's rate is 0 for the first this many iterations
+    :param actor_warmup_steps: the actor's rate is 0 for the first this many iterations, then ``β_{t − T0}``
+    :param estimator_step: ``"sgd"`` or ``"nlms"`` (normalised LMS for ``λ`` and ``ζ``), as the per-agent option
     :param seed: seeds the env's trajectory, the consensus draws and the action sampler
     :param sampler: overrides the action sampler (tests replay another run's actions through it)
     """
@@ -137,6 +144,7 @@ class BatchedLinearTeam:
         mu_learning_rate: float | StepDecay,
         joint_features: np.ndarray | None = None,
         estimator_features: np.ndarray | None = None,
+        own_estimator_features: np.ndarray | None = None,
         consensus_kwargs: dict | None = None,
         ent_coef: float = 0.0,
         vf_coef: float = 0.5,
@@ -144,6 +152,7 @@ class BatchedLinearTeam:
         sampler: Sampler | None = None,
         mu_source: str = "reward",
         actor_warmup_steps: int = 0,
+        estimator_step: str = "sgd",
     ):
         self.algo_class, self.env = algo_class, env
         self.n_agents, self.n_actions = env.n_agents, env.n_actions
@@ -155,6 +164,9 @@ class BatchedLinearTeam:
         }
         self.ent_coef, self.vf_coef = ent_coef, vf_coef
         self.mu_source, self.actor_warmup_steps = mu_source, int(actor_warmup_steps)
+        if estimator_step not in ESTIMATOR_STEPS:
+            raise ValueError(f"estimator_step must be one of {ESTIMATOR_STEPS}, got {estimator_step!r}")
+        self.nlms = estimator_step == "nlms"
         self.agents = list(env.possible_agents)
         self.consensus = ConsensusManager(graph, self.agents, seed=seed, **(consensus_kwargs or {}))
         self._rng = np.random.default_rng(seed)
@@ -183,7 +195,9 @@ class BatchedLinearTeam:
         k = self.estimator_features.shape[-1]
         self.lam = th.zeros(n, k, requires_grad=True) if algo_class.uses_reward_estimator else None
         uses_zeta = kind == "v" and getattr(algo_class, "uses_truncated_estimator", False)
-        self.zeta = th.zeros(n, self.policy_features.shape[-1], requires_grad=True) if uses_zeta else None
+        own = env.policy_features if own_estimator_features is None else own_estimator_features
+        self.own_features = th.as_tensor(np.asarray(own), dtype=f32)  # (N, S, A, L')
+        self.zeta = th.zeros(n, self.own_features.shape[-1], requires_grad=True) if uses_zeta else None
         self.mu = th.zeros(n)
         self.t = 0
         self.reward_sum = 0.0
@@ -257,6 +271,7 @@ class BatchedLinearTeam:
         self.t += 1
         self.reward_sum += float(rewards_64.mean())
         rate = {name: rate_at(r, self.t) for name, r in self.rates.items()}
+        rate["actor"] = rate_at(self.rates["actor"], self.t - self.actor_warmup_steps)  # afresh after the warm-up
         if self.t <= self.actor_warmup_steps:
             rate["actor"] = 0.0
         phi_sa = self.estimator_features[s, (actions * self._place).sum()]  # (K',)
@@ -271,7 +286,10 @@ class BatchedLinearTeam:
                     source = (self.lam @ phi_sa).detach()  # r̂ before this step's fit
                 self.mu = th.as_tensor(track_average(self.mu, source, rate["mu"]))
             if r < blocks and self.lam is not None:
-                self._sgd(critic_loss(rewards, self.lam @ phi_sa).sum(), [(self.lam, rate["estimator"])])
+                errors = critic_loss(rewards, self.lam @ phi_sa)
+                if self.nlms:
+                    errors = errors / (NLMS_EPSILON + phi_sa @ phi_sa)
+                self._sgd(errors.sum(), [(self.lam, rate["estimator"])])
             if rounds > 0:
                 self._mix()
 
@@ -322,8 +340,11 @@ class BatchedLinearTeam:
     ) -> th.Tensor:
         """A V actor's TD reward: ``R(s, a^i; ζ)`` (V-Deco, fitted here), ``R(s, a; λ)`` (V-Decentral), else ``r``."""
         if self.zeta is not None:
-            own = self.policy_features[th.arange(self.n_agents), state, actions]  # (N, L)
-            self._sgd(critic_loss(critic_rewards, (self.zeta * own).sum(-1)).sum(), [(self.zeta, rate["estimator"])])
+            own = self.own_features[th.arange(self.n_agents), state, actions]  # (N, L')
+            errors = critic_loss(critic_rewards, (self.zeta * own).sum(-1))
+            if self.nlms:
+                errors = errors / (NLMS_EPSILON + (own * own).sum(-1))
+            self._sgd(errors.sum(), [(self.zeta, rate["estimator"])])
             with th.no_grad():
                 return (self.zeta * own).sum(-1)
         if self.lam is not None:

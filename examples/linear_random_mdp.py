@@ -38,7 +38,7 @@ import torch as th  # noqa: E402
 
 from envs import random_mdp  # noqa: E402
 from envs.linear_experiment import BatchedLinearTeam, squared_error_rate  # noqa: E402
-from sb3_deco import QCentral, QDecentral, QDeco, VCentral, VDecentral, VDeco  # noqa: E402
+from sb3_deco import QCentral, QDecentral, QDeco, QIndependent, VCentral, VDecentral, VDeco, VIndependent  # noqa: E402
 from sb3_deco.common.schedules import StepDecay  # noqa: E402
 
 VARIANTS = {
@@ -48,11 +48,30 @@ VARIANTS = {
     "V-Deco": VDeco,
     "V-Central": VCentral,
     "V-Decentral": VDecentral,
+    "Q-Independent": QIndependent,
+    "V-Independent": VIndependent,
 }
+#: The variants of the paper's tables (Independent, added for issue 13, runs in --ablation).
+PAPER_VARIANTS = [name for name in VARIANTS if not name.endswith("Independent")]
+#: --ablation (issue 13): each option alone, the recommended pair, and all together. An option only runs on the
+#: variants it changes (μ on r̂: Deco; NLMS: every λ or ζ; warm-up: every actor); Decentral and Independent run
+#: the paper's listing only, except V-Decentral's NLMS, whose actor reads λ.
+ABLATION_CONFIGS: dict[str, dict] = {
+    "paper": {},
+    "mu on r̂": {"mu_source": "estimate"},
+    "NLMS": {"estimator_step": "nlms"},
+    "warm-up": {"actor_warmup_steps": 1000},
+    "recommended": {"mu_source": "estimate", "estimator_step": "nlms"},
+    "all": {"mu_source": "estimate", "estimator_step": "nlms", "actor_warmup_steps": 1000},
+}
+RECOMMENDED = "recommended"
+ABLATION_ITERATIONS = 10_000
 #: iterations and step-size scales (α_t = cα / t^0.85, β_t = cβ / t^0.95). "tuned" comes from --sweep (README).
 SETTINGS = {
     "paper": dict(iterations=3000, alpha_scale=1.0, beta_scale=1.0),
     "tuned": dict(iterations=30_000, alpha_scale=1.0, beta_scale=300.0),
+    # Issue 13: the tuned scales on the realisable instance, with the recommended options, at the ablation's horizon.
+    "realisable": dict(iterations=10_000, alpha_scale=1.0, beta_scale=300.0),
 }
 SWEEP_GRID = [(ca, cb) for ca in (0.3, 1.0) for cb in (30.0, 100.0, 300.0, 1000.0)]
 #: The sweep scores each pair by the Central variants only, so that the choice does not favour Deco.
@@ -81,7 +100,11 @@ class Run:
     mu_source: str = "reward"
     """"estimate": μ tracked on r̂ instead of r^i (issue 13)"""
     actor_warmup_steps: int = 0
-    """iterations before the actor moves (issue 13)"""
+    """iterations before the actor moves, whose schedule then starts afresh (issue 13)"""
+    estimator_step: str = "sgd"
+    """"nlms": normalised LMS for λ and ζ (issue 13)"""
+    own_features: str = "policy"
+    """V-Deco's R(s, a^i; ζ): on the policy's f(s, a^i) (the paper), or "tabular" one-hot (s, a^i) (issue 13)"""
     extra: dict = field(default_factory=dict)
 
 
@@ -100,6 +123,27 @@ def estimator_table(env: random_mdp.RandomNetworkedMDP, k: int | None, seed: int
 def centred(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Relative values minus their mean under ``weights`` (average-reward values are defined up to a constant)."""
     return values - (values * weights).sum() / weights.sum()
+
+
+def estimator_fit(team: BatchedLinearTeam, env: random_mdp.RandomNetworkedMDP, policies: np.ndarray) -> dict | None:
+    """
+    Every agent's ``R(s, a; λ^i)`` against ``r̄`` under the current policies' ``d_π(s) π(a | s)``: the mean squared
+    error, the share of r̄'s on-policy variance explained (R²), and the gap between μ and the mean of ``r̂``.
+    """
+    estimates = team.estimator_tables()
+    if estimates is None:
+        return None
+    d = random_mdp.stationary_distribution(env, policies)
+    weights = d[:, None] * random_mdp.joint_policy_table(policies).reshape(env.n_states, -1)
+    r_bar = env.team_mean_reward_flat
+    err = ((estimates - r_bar) ** 2 * weights).sum(axis=(1, 2))
+    variance = ((r_bar - (r_bar * weights).sum()) ** 2 * weights).sum()
+    return {
+        "estimator_mse_on_policy": float(err.mean()),
+        # The critic's TD error is r̂ − μ: a gap between μ and the on-policy mean of r̂ is a bias it integrates.
+        "mu_minus_mean_r_hat": float(np.mean(team.mu.numpy() - (estimates * weights).sum(axis=(1, 2)))),
+        "estimator_r2_on_policy": float(1.0 - err.mean() / variance),
+    }
 
 
 def value_report(team: BatchedLinearTeam, env: random_mdp.RandomNetworkedMDP) -> dict:
@@ -145,17 +189,7 @@ def value_report(team: BatchedLinearTeam, env: random_mdp.RandomNetworkedMDP) ->
         )
         report["truncated_learned_mean_over_agents"] = truncated.mean(axis=0).tolist()
         report["samples"] = {"learned": mine[0][:, :64].ravel().tolist(), "exact": truth[:, :64].ravel().tolist()}
-    estimates = team.estimator_tables()
-    if estimates is not None:
-        weights = d[:, None] * random_mdp.joint_policy_table(policies).reshape(env.n_states, -1)
-        r_bar = env.team_mean_reward_flat
-        err = ((estimates - r_bar) ** 2 * weights).sum(axis=(1, 2))
-        variance = ((r_bar - (r_bar * weights).sum()) ** 2 * weights).sum()
-        # The share of the team reward's on-policy variance over (s, a) that each agent's R(s, a; λ^i) explains.
-        report["estimator_mse_on_policy"] = float(err.mean())
-        # The critic's TD error is r̂ − μ: a gap between μ and the on-policy mean of r̂ is a bias it integrates.
-        report["mu_minus_mean_r_hat"] = float(np.mean(team.mu.numpy() - (estimates * weights).sum(axis=(1, 2))))
-        report["estimator_r2_on_policy"] = float(1.0 - err.mean() / variance)
+    report.update(estimator_fit(team, env, policies) or {})
     return report
 
 
@@ -167,13 +201,23 @@ def env_kwargs(run: Run) -> dict:
 
 
 def options(run: Run) -> dict:
-    """The issue-13 options that differ from the paper's listing."""
+    """The issue-13 options of the team that differ from the paper's listing."""
     out: dict = {}
     if run.mu_source != "reward":
         out["mu_source"] = run.mu_source
     if run.actor_warmup_steps:
         out["actor_warmup_steps"] = run.actor_warmup_steps
+    if run.estimator_step != "sgd":
+        out["estimator_step"] = run.estimator_step
     return out
+
+
+def own_estimator_table(env: random_mdp.RandomNetworkedMDP, kind: str) -> np.ndarray | None:
+    """The features of V-Deco's ``R(s, a^i; ζ)``: None (the policy's ``f``) or one-hot ``(s, a^i)``."""
+    if kind == "policy":
+        return None
+    n, s, a = env.n_agents, env.n_states, env.n_actions
+    return np.broadcast_to(np.eye(s * a).reshape(s, a, s * a), (n, s, a, s * a)).copy()
 
 
 def one_run(run: Run) -> dict:
@@ -190,11 +234,12 @@ def one_run(run: Run) -> dict:
         estimator_learning_rate=squared_error_rate(StepDecay(ca, 0.85)),  # Alg. 1's λ step with α_t
         mu_learning_rate=StepDecay(ca, 0.85),
         estimator_features=estimator_table(env, run.reward_features, run.seed),
+        own_estimator_features=own_estimator_table(env, run.own_features),
         consensus_kwargs={"rounds": 1, "edge_drop_prob": run.edge_drop_prob},
         seed=run.seed,
         **options(run),
     )
-    curve: dict[str, list] = {"t": [], "running_average": [], "J": [], "saturated": []}
+    curve: dict[str, list] = {"t": [], "running_average": [], "J": [], "saturated": [], "estimator_r2": []}
     values: dict = {}
 
     start = time.time()
@@ -207,6 +252,8 @@ def one_run(run: Run) -> dict:
             curve["J"].append(random_mdp.average_reward(env, policies))
             # Share of (agent, state) rows whose policy is near-deterministic: softmax steps vanish there.
             curve["saturated"].append(float((policies.max(axis=-1) > 0.99).mean()))
+            fit = estimator_fit(team, env, policies)
+            curve["estimator_r2"].append(None if fit is None else fit["estimator_r2_on_policy"])
         if t == min(VALUE_STEP, run.iterations):
             values.update(value_report(team, env))
     policies = team.policies()
@@ -214,7 +261,7 @@ def one_run(run: Run) -> dict:
         **asdict(run),
         # random_mdp.parallel_env(seed=seed, **env_kwargs) rebuilds the instance.
         "env_kwargs": env_kwargs(run),
-        "options": options(run),
+        "options": {**options(run), **({"own_features": run.own_features} if run.own_features != "policy" else {})},
         "J": random_mdp.average_reward(env, policies),
         "policies": policies.tolist(),
         "mu": team.mu.tolist(),
@@ -332,7 +379,7 @@ def plot_curves(records: list[dict], refs: dict[int, dict], family: str, path: s
     seed = min(r["seed"] for r in records)
     ref = refs[seed]
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.6))
-    colours = {"Deco": "tab:blue", "Central": "tab:green", "Decentral": "tab:orange"}
+    colours = {"Deco": "tab:blue", "Central": "tab:green", "Decentral": "tab:orange", "Independent": "tab:red"}
     for r in records:
         if not r["variant"].startswith(family) or r["seed"] != seed:
             continue
@@ -414,7 +461,9 @@ def main() -> None:
     parser.add_argument("--beta-scale", type=float, help="cβ of β_t = cβ / t^0.95 (actor)")
     parser.add_argument("--beta-offset", type=float, default=0.0, help="t_0 of β_t = cβ / (t + t_0)^0.95")
     parser.add_argument("--reward-features", type=int, help="K of the estimator's φ(s, a); 0 for tabular")
-    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument(
+        "--variants", nargs="+", choices=list(VARIANTS), help="default: the paper's six (all 8 for realisable)"
+    )
     parser.add_argument("--sweep", action="store_true", help="the step-size sweep that chose the tuned setting")
     parser.add_argument("--feature-study", action="store_true", help="Deco/Central for K in 12, 48, 192 and tabular")
     parser.add_argument("--jobs", type=int, default=2)
@@ -423,7 +472,20 @@ def main() -> None:
     parser.add_argument("--realisable", action="store_true", help="the instance whose r̄ is linear in φ (issue 13)")
     parser.add_argument("--mu-source", choices=["reward", "estimate"], default="reward", help="μ on r^i or on r̂")
     parser.add_argument("--actor-warmup", type=int, default=0, help="iterations before the actor moves")
+    parser.add_argument("--estimator-step", choices=["sgd", "nlms"], default="sgd", help="LMS or normalised LMS")
+    parser.add_argument(
+        "--own-features", choices=["policy", "tabular"], default="policy", help="the features of V-Deco's ζ"
+    )
+    parser.add_argument("--ablation", action="store_true", help="the issue-13 grid of options (10k iterations)")
     args = parser.parse_args()
+    if args.setting == "realisable":
+        # The realisable instance with the recommended options (unless some are given), every variant.
+        args.realisable = True
+        recommended = ABLATION_CONFIGS[RECOMMENDED]
+        if (args.mu_source, args.estimator_step, args.actor_warmup) == ("reward", "sgd", 0):
+            args.mu_source, args.estimator_step = recommended["mu_source"], recommended["estimator_step"]
+        args.variants = args.variants or list(VARIANTS)
+    args.variants = args.variants or PAPER_VARIANTS
     os.makedirs(args.out, exist_ok=True)
     setting = dict(SETTINGS[args.setting])
     for key in ("iterations", "alpha_scale", "beta_scale"):
@@ -434,6 +496,8 @@ def main() -> None:
         sweep(args, setting)
     elif args.feature_study:
         feature_study(args, setting)
+    elif args.ablation:
+        ablation(args, setting)
     else:
         study(args, setting)
     print(f"wall time {time.time() - start:.0f} s")
@@ -447,6 +511,8 @@ def study(args: argparse.Namespace, setting: dict) -> None:
         + (", realisable r̄" if args.realisable else "")
         + (f", μ on {args.mu_source}" if args.mu_source != "reward" else "")
         + (f", actor warm-up {args.actor_warmup}" if args.actor_warmup else "")
+        + (", NLMS" if args.estimator_step != "sgd" else "")
+        + (f", ζ on {args.own_features} features" if args.own_features != "policy" else "")
     )
     if args.plot_only:
         with open(os.path.join(args.out, "results.json")) as f:
@@ -463,8 +529,11 @@ def study(args: argparse.Namespace, setting: dict) -> None:
                 record_every=args.record_every,
                 beta_offset=args.beta_offset,
                 realisable=args.realisable,
-                mu_source=args.mu_source,
+                # An option a variant has no use for is left off (μ on r̂ without an estimator is refused).
+                mu_source=args.mu_source if VARIANTS[name].reward_source == "estimate" else "reward",
                 actor_warmup_steps=args.actor_warmup,
+                estimator_step=args.estimator_step if uses_estimator(name) else "sgd",
+                own_features=args.own_features,
                 **setting,
             )
             for name in args.variants
@@ -566,6 +635,184 @@ def feature_study(args: argparse.Namespace, setting: dict) -> None:
         )
     with open(os.path.join(args.out, "features.json"), "w") as f:
         json.dump({"setting": setting, "seeds": args.seeds, "table": out}, f, indent=2)
+
+
+def uses_estimator(name: str) -> bool:
+    """Whether a variant fits ``λ`` or ``ζ`` (what the NLMS option changes)."""
+    algo = VARIANTS[name]
+    return bool(algo.uses_reward_estimator or getattr(algo, "uses_truncated_estimator", False))
+
+
+def effective_options(name: str, config: dict) -> dict:
+    """The part of an ablation config that changes variant ``name`` (see :data:`ABLATION_CONFIGS`)."""
+    algo = VARIANTS[name]
+    family = name.split("-", 1)[1]
+    out = {}
+    if "mu_source" in config and algo.reward_source == "estimate":
+        out["mu_source"] = config["mu_source"]
+    if "estimator_step" in config and uses_estimator(name) and family in ("Deco", "Decentral"):
+        out["estimator_step"] = config["estimator_step"]
+    if "actor_warmup_steps" in config and family in ("Deco", "Central"):
+        out["actor_warmup_steps"] = config["actor_warmup_steps"]
+    return out
+
+
+def ablation(args: argparse.Namespace, setting: dict) -> None:
+    """
+    The issue-13 grid on one instance: every variant under the paper's listing, each option alone, the
+    recommended pair and all together (each run once per seed and distinct set of options), at the tuned
+    scales and :data:`ABLATION_ITERATIONS` iterations. Per config: the median gap closed per variant, and the gain
+    ratio Deco/Central against Central under the same config (the options that apply to it).
+    """
+    iterations = args.iterations or ABLATION_ITERATIONS
+    instance = "realisable" if args.realisable else "paper"
+    refs = references(args.seeds, 10, 10, args.jobs, args.realisable)
+    wanted: dict[tuple, Run] = {}
+    for config in ABLATION_CONFIGS.values():
+        for name in VARIANTS:
+            opts = effective_options(name, config)
+            if config and not opts:
+                continue  # nothing in this config changes the variant: its paper run stands for it
+            for seed in args.seeds:
+                key = (name, seed, tuple(sorted(opts.items())))
+                wanted[key] = Run(
+                    name,
+                    seed,
+                    iterations,
+                    setting["alpha_scale"],
+                    setting["beta_scale"],
+                    realisable=args.realisable,
+                    record_every=args.record_every,
+                    **opts,
+                )
+    path = os.path.join(args.out, "ablation.json")
+    done: dict[tuple, dict] = {}
+    if os.path.exists(path):  # resumable: reuse the runs of an earlier, interrupted call
+        with open(path) as f:
+            for r in json.load(f)["runs"]:
+                done[(r["variant"], r["seed"], tuple(sorted(r["options"].items())))] = r
+    todo = [run for key, run in wanted.items() if key not in done]
+    print(f"ablation on the {instance} instance: {len(wanted)} runs, {len(todo)} to go, {iterations} iterations")
+    with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
+        for record in pool.map(one_run, todo):
+            done[(record["variant"], record["seed"], tuple(sorted(record["options"].items())))] = record
+            save_ablation(path, instance, iterations, refs, list(done.values()))
+    records = [done[key] for key in wanted]
+    table = ablation_table(records, refs)
+    save_ablation(path, instance, iterations, refs, records, table)
+    print_ablation(table, instance, iterations, args.seeds)
+    plot_ablation(records, refs, table, os.path.join(args.out, "ablation.png"), instance)
+    print(f"wrote ablation.json and ablation.png to {args.out}")
+
+
+def save_ablation(
+    path: str, instance: str, iterations: int, refs: dict, records: list, table: list | None = None
+) -> None:
+    slim = [{k: v for k, v in r.items() if k != "policies"} | {"policies": r["policies"]} for r in records]
+    with open(path + ".tmp", "w") as f:
+        json.dump({"instance": instance, "iterations": iterations, "references": refs, "table": table, "runs": slim}, f)
+    os.replace(path + ".tmp", path)
+
+
+def ablation_table(records: list[dict], refs: dict[int, dict]) -> list[dict]:
+    """One row per (config, variant): gap closed per seed, R² at the end, and Deco/Central per seed."""
+    for r in records:
+        ref = refs[r["seed"]]
+        r["gain"] = r["J"] - ref["J_uniform"]
+        r["gap_closed"] = r["gain"] / (ref["J_ceiling"] - ref["J_uniform"])
+
+    def find(name: str, seed: int, opts: dict) -> dict:
+        key = tuple(sorted(opts.items()))
+        return next(
+            r for r in records if (r["variant"], r["seed"], tuple(sorted(r["options"].items()))) == (name, seed, key)
+        )
+
+    seeds = sorted({r["seed"] for r in records})
+    rows = []
+    for config_name, config in ABLATION_CONFIGS.items():
+        for name in VARIANTS:
+            opts = effective_options(name, config)
+            if config and not opts:
+                continue
+            mine = [find(name, seed, opts) for seed in seeds]
+            row = {
+                "config": config_name,
+                "variant": name,
+                "options": opts,
+                "gap_closed": [r["gap_closed"] for r in mine],
+                "gap_closed_median": float(np.median([r["gap_closed"] for r in mine])),
+            }
+            r2 = [r["curve"]["estimator_r2"][-1] for r in mine]
+            if all(v is not None for v in r2):
+                row["estimator_r2_final"] = r2
+                row["estimator_r2_median"] = float(np.median(r2))
+            if name.endswith("-Deco"):
+                central = name[0] + "-Central"
+                gains = [find(central, seed, effective_options(central, config))["gain"] for seed in seeds]
+                # A Central that has not moved (e.g. still in its warm-up) gives no ratio.
+                ratios = [r["gain"] / g if abs(g) > 1e-12 else float("nan") for r, g in zip(mine, gains, strict=True)]
+                row["deco_over_central"] = ratios
+                row["deco_over_central_median"] = float(np.median(ratios))
+                row["deco_over_central_of_means"] = float(np.mean([r["gain"] for r in mine]) / np.mean(gains))
+            rows.append(row)
+    return rows
+
+
+def print_ablation(table: list[dict], instance: str, iterations: int, seeds: list[int]) -> None:
+    print(f"\nablation, {instance} instance, {iterations} iterations, seeds {seeds}: gap closed to the linear ceiling")
+    print(
+        f"{'config':<13}{'variant':<15}{'median':>8}{'per seed':>36}{'R²':>7}{'Deco/Central (of means; per seed)':>44}"
+    )
+    for row in table:
+        per_seed = " ".join(f"{v:+.2f}" for v in row["gap_closed"])
+        r2 = f"{row['estimator_r2_median']:.2f}" if "estimator_r2_median" in row else ""
+        ratio = ""
+        if "deco_over_central" in row:
+            per = " ".join(f"{v:+.2f}" for v in row["deco_over_central"])
+            ratio = f"{row['deco_over_central_of_means']:+.2f}; {per}"
+        print(
+            f"{row['config']:<13}{row['variant']:<15}{row['gap_closed_median']:>+8.3f}{per_seed:>36}{r2:>7}{ratio:>44}"
+        )
+
+
+def plot_ablation(records: list[dict], refs: dict[int, dict], table: list[dict], path: str, instance: str) -> None:
+    """Left: median gap closed per config and variant. Right: the Deco estimators' on-policy R² over time."""
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(14, 4.8))
+    configs = list(ABLATION_CONFIGS)
+    names = list(VARIANTS)
+    width = 0.8 / len(configs)
+    for k, config in enumerate(configs):
+        values = [
+            next((r["gap_closed_median"] for r in table if r["config"] == config and r["variant"] == n), np.nan)
+            for n in names
+        ]
+        ax.bar(np.arange(len(names)) + (k - len(configs) / 2 + 0.5) * width, values, width, label=config)
+    ax.set_xticks(np.arange(len(names)), names, rotation=20, fontsize=8)
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_ylabel("median gap closed (uniform → linear ceiling)")
+    ax.set_title(f"{instance} instance: each option alone and together")
+    ax.legend(fontsize=7, ncol=2)
+    for config, style in (("paper", ":"), ("NLMS", "--"), (RECOMMENDED, "-")):
+        for name, colour in (("Q-Deco", "tab:blue"), ("V-Deco", "tab:purple")):
+            opts = tuple(sorted(effective_options(name, ABLATION_CONFIGS[config]).items()))
+            mine = [r for r in records if r["variant"] == name and tuple(sorted(r["options"].items())) == opts]
+            if not mine:
+                continue
+            curves = np.array([[np.nan if v is None else v for v in r["curve"]["estimator_r2"]] for r in mine])
+            bx.plot(
+                mine[0]["curve"]["t"], np.nanmedian(curves, axis=0), color=colour, ls=style, label=f"{name}, {config}"
+            )
+    bx.set_ylim(-2, 1.05)
+    bx.axhline(1.0, color="k", lw=0.8)
+    bx.set_xlabel("iteration t")
+    bx.set_ylabel("on-policy R² of R(s, a; λ^i) against r̄ (median over seeds)")
+    bx.set_title("the estimator over time")
+    bx.legend(fontsize=7)
+    for a in (ax, bx):
+        a.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -3,10 +3,13 @@
 import networkx as nx
 import numpy as np
 import pytest
+import torch as th
 
 from envs import random_mdp
 from envs.linear_experiment import online_linear_kwargs
 from sb3_deco import DecoTeam, QDeco, QIndependent, VDeco
+from sb3_deco.common.linear_features import FeatureTableRegressor
+from sb3_deco.common.reward_estimators import RewardEstimator, fit_regression
 from sb3_deco.common.schedules import StepDecay
 
 KW = dict(n_agents=5, n_states=6, seed=3)
@@ -61,3 +64,30 @@ def test_the_actor_warmup_changes_only_the_actor():
 def test_mu_on_the_estimate_is_refused_without_an_estimator():
     with pytest.raises(ValueError, match=r"mu_source='estimate' needs a critic trained on R\(s, a; λ\); QIndependent"):
         DecoTeam(QIndependent, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), mu_source="estimate")
+
+
+def test_nlms_takes_the_normalised_lms_step():
+    env = random_mdp.parallel_env(**KW)
+    model = FeatureTableRegressor(env.reward_features_flat, env.n_actions)
+    model.weight.data = th.linspace(-1, 1, model.weight.numel())
+    x = th.zeros(1, model.input_dim)
+    x[0, 2] = 1.0  # state 2, every agent's action 0
+    x[0, env.n_states :: env.n_actions] = 1.0
+    phi = th.as_tensor(env.reward_features_flat[2, 0], dtype=th.float32)
+    before, target, rate = model.weight.detach().clone(), th.tensor([3.0]), 0.25
+    fit_regression(model, th.optim.SGD(model.parameters(), lr=rate), x, target, 1, 1, normalized=True)
+    error = target - phi @ before
+    # The squared error's gradient carries a 2: w + 2·rate·(r − w·φ) φ / (ε + ‖φ‖²).
+    np.testing.assert_allclose(model.weight.detach(), before + 2 * rate * error * phi / (1e-6 + phi @ phi), rtol=1e-5)
+    # At 2·rate = 1 the step interpolates the sample, whatever the feature scale: no LMS overshoot.
+    fit_regression(model, th.optim.SGD(model.parameters(), lr=0.5), x, target, 1, 1, normalized=True)
+    assert float(model(x).detach()) == pytest.approx(3.0, abs=1e-4)
+
+
+def test_nlms_is_refused_for_an_mlp_estimator():
+    with pytest.raises(ValueError, match="needs a linear estimator"):
+        DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator_step="nlms")
+    with pytest.raises(ValueError, match="estimator_step must be one of"):
+        DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator_step="adam")
+    linear = RewardEstimator(3, net_arch=[])
+    assert float(linear.sample_gradient_sq_norm(th.tensor([[1.0, 2.0, 0.0]]))) == 6.0  # ‖x‖² + the bias

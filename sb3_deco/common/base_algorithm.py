@@ -37,7 +37,7 @@ from sb3_deco.common.linear_features import FeatureTableRegressor
 from sb3_deco.common.losses import critic_loss, policy_gradient_loss, track_average
 from sb3_deco.common.normalization import AgentNormalizer, normalize_config
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
-from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
+from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, AgentPooledEstimator, RewardEstimator, fit_regression
 from sb3_deco.common.schedules import StepDecay, rate_at
 from sb3_deco.common.utils import encode_policy_actions, flat_dim, flatten_batch
 
@@ -103,6 +103,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param estimator_max_grad_norm: gradient-norm clip of each estimator step (``None``: plain SGD, as the paper's
         listing). The default 10 is never reached on Spread (largest norm seen: 3.9), so it changes nothing there,
         but rewards or observations tens of times larger than ~1 slow the fit instead of making it diverge
+    :param estimator_step: ``"sgd"`` (the paper's LMS step on the squared error) or ``"nlms"`` (normalised LMS: each
+        sample's step is divided by ``ε + ‖φ‖²``, so a rate near 1 fits fast without the overshoot that plain LMS
+        has while ``α_t ‖φ‖² > 2``; linear estimators only, issue 13)
     :param estimator_kwargs: ``net_arch`` (hidden sizes, ``[]`` for linear), ``activation_fn``,
         ``optimizer_class`` (default SGD) and ``optimizer_kwargs`` of the reward estimators, and
         ``architecture``: ``"mlp"`` (default), ``"pooled"`` (:class:`AgentPooledEstimator`, for teams of
@@ -114,7 +117,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         for the Central baselines) or ``"estimate"`` (``r̂ = R(s, a; λ^i)`` on the same samples, before the local
         fit: the estimate the critic's TD error pairs ``μ`` with, issue 13; Deco and Decentral only)
     :param actor_warmup_steps: the actor's rate is 0 for the first this many steps per env copy, while critics,
-        estimators and ``μ`` learn (issue 13; 0 is the paper's listing)
+        estimators and ``μ`` learn (issue 13; 0 is the paper's listing). A ``StepDecay`` actor rate then starts
+        its schedule afresh: step ``t`` uses ``β_{t − T0}``, so the first actor step reads a trained critic
     :param normalize: running normalisation of the actor's observation, the global state and the rewards (off by
         default): ``True``, or a dict of some of ``obs``, ``reward``, ``clip_obs``, ``clip_reward``, ``epsilon``
         (:mod:`~sb3_deco.common.normalization`); the statistics are saved with the agent and used by ``predict``
@@ -180,6 +184,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         estimator_batch_size: int = 256,
         estimator_buffer_size: int = 100_000,
         estimator_max_grad_norm: float | None = 10.0,
+        estimator_step: str = "sgd",
         estimator_kwargs: dict[str, Any] | None = None,
         mu_learning_rate: float | StepDecay = 0.1,
         normalize: bool | dict[str, Any] | None = False,
@@ -240,6 +245,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.estimator_batch_size = estimator_batch_size
         self.estimator_buffer_size = estimator_buffer_size
         self.estimator_max_grad_norm = estimator_max_grad_norm
+        if estimator_step not in ESTIMATOR_STEPS:
+            raise ValueError(f"estimator_step must be one of {ESTIMATOR_STEPS}, got {estimator_step!r}")
+        self.estimator_step = estimator_step
         self.estimator_kwargs = dict(estimator_kwargs or {})
         self.mu_learning_rate = mu_learning_rate
         self.normalize = normalize_config(normalize)
@@ -411,6 +419,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                 model = RewardEstimator(input_dim, arch, activation)
         if model.input_dim != input_dim:
             raise ValueError(f"the {architecture!r} reward estimator reads {model.input_dim} inputs, not {input_dim}")
+        if self.estimator_step == "nlms":
+            model.sample_gradient_sq_norm(th.zeros(1, input_dim))  # refuses a model without a closed form
         model = model.to(self.device)
         optimizer_class = kwargs.get("optimizer_class", th.optim.SGD)
         optimizer = optimizer_class(
@@ -564,6 +574,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                 share,
                 self.estimator_batch_size,
                 self.estimator_max_grad_norm,
+                normalized=self.estimator_step == "nlms",
             )
             self.logger.record("deco/estimator_loss", loss)
             self.check_finite(self.reward_estimator, "reward estimator", "R(s, a; λ) after its local fit")
@@ -676,11 +687,12 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     # ------------------------------------------------------------------ update
     def _update_learning_rate(self, optimizers: Any) -> None:  # type: ignore[override]
+        # A StepDecay actor counts its steps from the end of the warm-up, so it starts its schedule afresh.
         actor_lr, critic_lr = (
-            rate.at(self._step) if isinstance(rate, StepDecay) else schedule(self._current_progress_remaining)
-            for rate, schedule in (
-                (self.learning_rate, self.lr_schedule),
-                (self.critic_learning_rate, self.critic_lr_schedule),
+            rate.at(step) if isinstance(rate, StepDecay) else schedule(self._current_progress_remaining)
+            for rate, schedule, step in (
+                (self.learning_rate, self.lr_schedule, self._step - self.actor_warmup_steps),
+                (self.critic_learning_rate, self.critic_lr_schedule, self._step),
             )
         )
         if self._step <= self.actor_warmup_steps:

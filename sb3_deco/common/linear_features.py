@@ -86,6 +86,11 @@ class FeatureTableRegressor(RewardEstimator):
         states, actions = block_indices(x, self.n_states, self.n_blocks, self.n_actions)
         return self.features[states, ravel_actions(actions, self.n_actions)] @ self.weight
 
+    def sample_gradient_sq_norm(self, x: th.Tensor) -> th.Tensor:
+        states, actions = block_indices(x, self.n_states, self.n_blocks, self.n_actions)
+        phi = self.features[states, ravel_actions(actions, self.n_actions)]
+        return (phi * phi).sum(-1)
+
 
 class StateFeatureCritic(nn.Module):
     """

@@ -40,6 +40,18 @@ class RewardEstimator(nn.Module):
         """
         return self.net(x).squeeze(-1)
 
+    def sample_gradient_sq_norm(self, x: th.Tensor) -> th.Tensor:
+        """
+        ``‖∂R(x)/∂w‖²`` per sample, which normalised LMS divides each step by. Only linear models have it in
+        closed form (``‖x‖² + 1`` with the bias); an MLP raises.
+
+        :param x: ``(batch, input_dim)`` inputs
+        :return: ``(batch,)``
+        """
+        if len(self.net) != 1:
+            raise ValueError("normalised LMS (estimator_step='nlms') needs a linear estimator: net_arch=[] or features")
+        return (x * x).sum(-1) + 1.0
+
     def parameters_vector(self) -> th.Tensor:
         """:return: all parameters as one detached 1-D tensor (what consensus mixes)"""
         return nn.utils.parameters_to_vector(self.parameters()).detach().clone()
@@ -98,6 +110,15 @@ class AgentPooledEstimator(RewardEstimator):
         h = self.encoder(th.cat([states, actions], dim=-1))
         return self.head(th.cat([h.max(dim=1).values, h.mean(dim=1)], dim=-1)).squeeze(-1)
 
+    def sample_gradient_sq_norm(self, x: th.Tensor) -> th.Tensor:
+        raise ValueError("normalised LMS (estimator_step='nlms') needs a linear estimator, not the pooled one")
+
+
+#: How each estimator step is taken: plain SGD on the squared error, or normalised LMS (issue 13).
+ESTIMATOR_STEPS = ("sgd", "nlms")
+#: ``ε`` of normalised LMS, ``w ← w + α (r − R) ∇R / (ε + ‖∇R‖²)``.
+NLMS_EPSILON = 1e-6
+
 
 def fit_regression(
     model: nn.Module,
@@ -107,6 +128,7 @@ def fit_regression(
     n_samples: int,
     batch_size: int,
     max_grad_norm: float | None = None,
+    normalized: bool = False,
 ) -> float:
     """
     Minibatch MSE regression (lines 7–8 of Alg. 1 and 2, batched over a rollout).
@@ -121,6 +143,9 @@ def fit_regression(
     :param max_grad_norm: clip each step's gradient to this norm (``None``: plain SGD). It bounds every step, so
         rewards or inputs far larger than the rate was chosen for slow the fit down instead of blowing it up
         (issue 12)
+    :param normalized: normalised LMS: each sample's squared error is divided by ``ε + ‖∂R/∂w‖²``
+        (:meth:`RewardEstimator.sample_gradient_sq_norm`), so that the step ``α (r − R) φ / (ε + ‖φ‖²)`` of a
+        linear model no longer scales with ``‖φ‖²`` and is stable for every rate in ``(0, 1]`` (issue 13)
     :return: the mean squared error over the samples drawn
     """
     n = inputs.shape[0]
@@ -129,11 +154,19 @@ def fit_regression(
     total = 0.0
     for start in range(0, n_samples, batch_size):
         idx = order[start : start + batch_size]
-        loss = nn.functional.mse_loss(model(inputs[idx]), targets[idx])
+        predictions = model(inputs[idx])
+        if normalized:
+            with th.no_grad():
+                scale = NLMS_EPSILON + model.sample_gradient_sq_norm(inputs[idx])  # type: ignore[operator]
+            loss = ((predictions - targets[idx]) ** 2 / scale).mean()
+            mse = nn.functional.mse_loss(predictions.detach(), targets[idx]).item()
+        else:
+            loss = nn.functional.mse_loss(predictions, targets[idx])
+            mse = loss.item()
         optimizer.zero_grad()
         loss.backward()
         if max_grad_norm is not None:
             nn.utils.clip_grad_norm_(model.parameters(), max_grad_norm)
         optimizer.step()
-        total += loss.item() * len(idx)
+        total += mse * len(idx)
     return total / max(n_samples, 1)

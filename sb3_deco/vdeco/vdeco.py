@@ -98,6 +98,7 @@ class VDeco(DecoOnPolicyAlgorithm):
             self.estimator_epochs * len(x),
             self.estimator_batch_size,
             self.estimator_max_grad_norm,
+            normalized=self.estimator_step == "nlms",
         )
         self.logger.record("deco/truncated_estimator_loss", loss)
         self.check_finite(self.truncated_estimator, "reward estimator", "the truncated R(s, a^i; ζ) after its fit")
