@@ -128,6 +128,12 @@ class PrivateSpread(ParallelEnv, EzPickle):
         self.metadata = self._env.metadata
         self.render_mode = render_mode
         self.state_space = self._env.state_space
+        # Fixed per world: what each step's reward computation reads (sizes and collide flags never change).
+        self._n = len(world.agents)
+        sizes = np.array([a.size for a in world.agents], dtype=np.float64)
+        self._size_sums = sizes[:, None] + sizes[None, :]
+        self._diagonal = np.eye(self._n, dtype=bool)
+        self._collide = np.array([a.collide for a in world.agents], dtype=bool)
 
     @property
     def agents(self) -> list[str]:
@@ -185,18 +191,15 @@ class PrivateSpread(ParallelEnv, EzPickle):
         """
         obs, shared, terminations, truncations, infos = self._env.step(actions)
         shared = {agent: float(r) for agent, r in shared.items()}
-        world = self._raw.world
-        agent_pos = np.array([a.state.p_pos for a in world.agents], dtype=np.float64)
-        landmark_pos = np.array([lm.state.p_pos for lm in world.landmarks], dtype=np.float64)
-        # dist[k, j] = d(landmark k, agent j), as mpe2 computes it.
-        dist = np.sqrt(np.sum(np.square(landmark_pos[:, None, :] - agent_pos[None, :, :]), axis=-1))
-        index = self._raw._index_map
-
-        # Agent pairs in contact, as mpe2's is_collision decides (sum of sizes), computed once for all agents.
-        sizes = np.array([a.size for a in world.agents], dtype=np.float64)
-        gaps = np.sqrt(np.sum(np.square(agent_pos[:, None, :] - agent_pos[None, :, :]), axis=-1))
-        touching = gaps < sizes[:, None] + sizes[None, :]
-        np.fill_diagonal(touching, False)
+        world, n = self._raw.world, self._n
+        # One pairwise distance matrix over agents then landmarks, as mpe2 computes distances; read in blocks.
+        pos = np.array([e.state.p_pos for e in world.entities], dtype=np.float64)
+        diff = pos[:, None, :] - pos[None, :, :]
+        dist_all = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+        dist = dist_all[n:, :n]  # dist[k, j] = d(landmark k, agent j)
+        # Agent pairs in contact, as mpe2's is_collision decides (sum of sizes); an agent never touches itself.
+        touching = dist_all[:n, :n] < self._size_sums
+        touching[self._diagonal] = False
 
         if self.reward_mode == "shared":
             rewards = shared
@@ -206,21 +209,18 @@ class PrivateSpread(ParallelEnv, EzPickle):
             penalty_on = (not scenario.curriculum) or scenario.CURRICULUM_STAGES[scenario.curriculum_stage][
                 "collision_penalty"
             ]
-            collide = np.array([a.collide for a in world.agents], dtype=bool)
-            local = -touching.sum(axis=1).astype(np.float64) * (collide & penalty_on)
-            n = len(world.agents)
-            rewards = {}
-            for agent in shared:
-                i = index[agent]
-                if self.reward_mode == "private":
-                    coverage = -n * (1.0 - self.local_ratio) * float(dist[i].min())
-                    rewards[agent] = coverage + self.local_ratio * float(local[i])
-                else:  # "nearest"
-                    rewards[agent] = -float(dist[:, i].min()) + float(local[i])
+            local = (-touching.sum(axis=1) * (self._collide & penalty_on)).tolist()
+            index = self._raw._index_map
+            if self.reward_mode == "private":
+                coverage = (-n * (1.0 - self.local_ratio) * dist.min(axis=1)).tolist()  # agent i owns landmark i
+                rewards = {a: coverage[index[a]] + self.local_ratio * local[index[a]] for a in shared}
+            else:  # "nearest"
+                nearest = (-dist.min(axis=0)).tolist()
+                rewards = {a: nearest[index[a]] + local[index[a]] for a in shared}
 
-        team_reward = float(np.mean(list(shared.values()))) if shared else 0.0
-        occupied = int(np.sum(dist.min(axis=1) < self._raw.scenario.CAPTURE_RADIUS))
-        collisions = int(np.triu(touching).sum())
+        team_reward = sum(shared.values()) / len(shared) if shared else 0.0
+        occupied = int((dist.min(axis=1) < self._raw.scenario.CAPTURE_RADIUS).sum())
+        collisions = int(touching.sum()) // 2
         extra = {"team_reward": team_reward, "occupied_landmarks": occupied, "collisions": collisions}
         infos = {agent: {**infos.get(agent, {}), **extra} for agent in shared}
         return obs, rewards, terminations, truncations, infos

@@ -1,9 +1,27 @@
-"""Throughput of the team loop on Spread, against raw mpe2 stepping measured in the same run.
+"""Throughput on MPE Spread against the SB3 recipe users run today, measured in the same process (issue 9).
 
-    python examples/benchmark_spread.py --repeats 3 --steps 20000
+    python examples/benchmark_spread.py                 # make bench: 3 alternated repeats, ~25 min on 2 cores
+    python examples/benchmark_spread.py --repeats 1 --budget 4096 --eval-episodes 4   # a smoke run
 
-Prints a table of medians over ``--repeats`` runs (joint env steps per second) and writes ``benchmark.json``.
-The ratio to raw stepping is the figure to compare across machines; the absolute numbers are noisy here.
+Learners, at equal settings (Spread N=4, T=30, ``--n-envs`` copies, ``n_steps`` 128, 10 epochs, minibatch 256
+samples per agent, the same total of joint env steps):
+
+- **recipe**: SB3 PPO with one shared policy over SuperSuit's ``pettingzoo_env_to_vec_env_v1`` +
+  ``concat_vec_envs_v1`` (the PettingZoo SB3 tutorial), on mpe2's shared reward. Each of its minibatches holds
+  ``256 × N`` agent-samples, so it takes as many gradient steps as one Deco agent;
+- **Q-Deco**, **V-Deco** (private rewards, consensus on ``λ``), and **IPPO** (``VIndependent``: each agent PPO on
+  its own private reward), all ``DecoTeam`` on mpe2 copies with the library's defaults (``torch_threads=1``);
+- **Q-Deco, batched env**: the same on :class:`envs.spread_vec.VectorSpread`, which steps all copies at once;
+- **2 env procs**: the recipe with SuperSuit's ``num_cpus=2`` and Q-Deco with ``env_workers=2``, the copies
+  stepped in two worker processes.
+
+Columns: agent-steps/s of the whole ``learn`` (joint steps × N), of collection alone (the rollout loop: acting,
+stepping, storing; a team's per-rollout estimator fits and consensus rounds count as learning), its ratio to the
+raw mpe2 env with random actions (the ceiling), the ratio to the recipe, the gradient steps taken per agent, and
+the team return ``Σ_t r̄_t`` (mpe2's mean reward) after the budget, mean over ``--eval-episodes`` seeded episodes.
+The recipe runs with torch's own thread count, as a new user runs it. Every figure is a median over the repeats;
+the learners run in a rotated order in each repeat, so drifts in machine load hit them alike. Writes
+``DIR/benchmark.json`` and ``DIR/benchmark.png``.
 """
 
 from __future__ import annotations
@@ -12,82 +30,212 @@ import argparse
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import Any
 
-import networkx as nx
-import numpy as np
-import torch as th
+import matplotlib
 
-from envs import spread
-from sb3_deco import DecoTeam, QDeco, VDeco
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import networkx as nx  # noqa: E402
+import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
+
+from envs import spread  # noqa: E402
+from envs.spread_vec import VectorSpread  # noqa: E402
+from sb3_deco import DecoTeam, QDeco, VDeco, VIndependent  # noqa: E402
+from sb3_deco.common.evaluation import run_episodes  # noqa: E402
+
+N_AGENTS, MAX_CYCLES, N_STEPS, EPOCHS, BATCH_PER_AGENT = 4, 30, 128, 10, 256
+LEARNERS = ("recipe", "Q-Deco", "V-Deco", "IPPO", "Q-Deco, batched env", "recipe, 2 env procs", "Q-Deco, 2 env procs")
 
 
 @dataclass
 class Args:
-    steps: int = 20_000
+    budget: int = 16_384
+    """joint env steps per learner and repeat"""
     repeats: int = 3
     n_envs: int = 8
+    eval_episodes: int = 20
     out: str = "results/benchmark"
 
 
-def make_env():
-    return spread.parallel_env(N=4, max_cycles=30, reward_mode="private")
+class Timer:
+    """Wraps a bound method and sums the wall time of its calls."""
+
+    def __init__(self, obj: Any, name: str):
+        self.seconds = 0.0
+        inner = getattr(obj, name)
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                self.seconds += time.perf_counter() - start
+
+        setattr(obj, name, timed)
 
 
-def raw_steps_per_second(steps: int, seed: int) -> float:
-    env = make_env()
+def make_env(**kwargs: Any) -> spread.PrivateSpread:
+    return spread.parallel_env(N=N_AGENTS, max_cycles=MAX_CYCLES, reward_mode="private", **kwargs)
+
+
+def raw_agent_steps_per_second(joint_steps: int, seed: int) -> float:
+    """mpe2's own ParallelEnv with uniform random actions: the ceiling of any collection loop on it."""
+    env = spread.mpe_spread.parallel_env(N=N_AGENTS, max_cycles=MAX_CYCLES)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     start = time.perf_counter()
-    for _ in range(steps):
+    for _ in range(joint_steps):
         _, _, terms, truncs, _ = env.step({a: int(rng.integers(5)) for a in env.possible_agents})
         if any(terms.values()) or any(truncs.values()):
             env.reset()
-    return steps / (time.perf_counter() - start)
+    return joint_steps * N_AGENTS / (time.perf_counter() - start)
 
 
-def team_steps_per_second(algo, steps: int, n_envs: int, seed: int) -> float:
+def run_recipe(args: Args, seed: int, num_cpus: int = 1) -> dict:
+    """The PettingZoo SB3 tutorial: one PPO over SuperSuit's vectorised agents, shared reward."""
+    import supersuit as ss
+    from stable_baselines3 import PPO
+
+    env = spread.mpe_spread.parallel_env(N=N_AGENTS, max_cycles=MAX_CYCLES, continuous_actions=False)
+    vec = ss.pettingzoo_env_to_vec_env_v1(env)
+    vec = ss.concat_vec_envs_v1(vec, args.n_envs, num_cpus=num_cpus, base_class="stable_baselines3")
+    th.manual_seed(seed)  # PPO(seed=...) calls env.seed(), which SuperSuit's ConcatVecEnv lacks
+    model = PPO("MlpPolicy", vec, n_steps=N_STEPS, batch_size=BATCH_PER_AGENT * N_AGENTS, n_epochs=EPOCHS)
+    collect = Timer(model, "collect_rollouts")
+    start = time.perf_counter()
+    model.learn(args.budget * N_AGENTS)
+    seconds = time.perf_counter() - start
+    vec.close()
+    act = lambda obs: {a: model.predict(o, deterministic=True)[0] for a, o in obs.items()}  # noqa: E731
+    rollouts = model.num_timesteps // (N_STEPS * args.n_envs * N_AGENTS)
+    minibatches = -(-N_STEPS * args.n_envs * N_AGENTS // (BATCH_PER_AGENT * N_AGENTS))
+    return _row(args, model.num_timesteps, seconds, collect.seconds, 0.0, rollouts * EPOCHS * minibatches, act)
+
+
+def run_team(args: Args, algo: type, seed: int, batched: bool = False, workers: int = 0) -> dict:
+    env: Any = VectorSpread(num_envs=args.n_envs, N=N_AGENTS, max_cycles=MAX_CYCLES) if batched else make_env
     team = DecoTeam(
         algo,
-        make_env,
-        nx.cycle_graph(4),
-        n_envs=n_envs,
+        env,
+        nx.cycle_graph(N_AGENTS),
+        n_envs=args.n_envs,
         seed=seed,
-        estimator_learning_rate=0.1,
-        estimator_epochs=8,
-        estimator_kwargs={"architecture": "pooled"},
-        consensus_kwargs={"rounds": 40, "fit_blocks": 32},
+        n_steps=N_STEPS,
+        n_epochs=EPOCHS,
+        batch_size=BATCH_PER_AGENT,
+        env_workers=workers,
     )
+    # Collection is the rollout loop; the per-rollout estimator fits and consensus rounds at its end are learning.
+    collect, fits = Timer(team, "_collect_rollout"), Timer(team, "_end_rollout")
     start = time.perf_counter()
-    team.learn(steps)
-    return team.num_timesteps / (time.perf_counter() - start)
+    team.learn(args.budget)
+    seconds = time.perf_counter() - start
+    team.close()
+    act = lambda obs: team.predict(obs, deterministic=True)[0]  # noqa: E731
+    rollouts = team.num_timesteps // (N_STEPS * args.n_envs)
+    minibatches = -(-N_STEPS * args.n_envs // BATCH_PER_AGENT)
+    steps = team.num_timesteps * N_AGENTS
+    return _row(
+        args, steps, seconds, collect.seconds - fits.seconds, fits.seconds, rollouts * EPOCHS * minibatches, act
+    )
+
+
+def _row(
+    args: Args, agent_steps: int, seconds: float, collect: float, fits: float, grad_steps: int, act: Callable
+) -> dict:
+    stats = run_episodes(make_env(), act, args.eval_episodes, seed=10_000)
+    return {
+        "agent_steps": agent_steps,
+        "learn_agent_steps_per_s": agent_steps / seconds,
+        "collect_agent_steps_per_s": agent_steps / collect,
+        "seconds": seconds,
+        "collect_seconds": collect,
+        "estimator_and_consensus_seconds": fits,
+        "gradient_steps_per_agent": grad_steps,
+        "team_return": float(np.mean(stats.returns)),
+    }
 
 
 def main(args: Args) -> dict:
-    th.set_num_threads(1)
-    rows: dict[str, list[float]] = {"raw mpe2 (random actions)": [], "QDeco team learn": [], "VDeco team learn": []}
+    runners: dict[str, Callable[[int], dict]] = {
+        "recipe": lambda seed: run_recipe(args, seed),
+        "Q-Deco": lambda seed: run_team(args, QDeco, seed),
+        "V-Deco": lambda seed: run_team(args, VDeco, seed),
+        "IPPO": lambda seed: run_team(args, VIndependent, seed),
+        "Q-Deco, batched env": lambda seed: run_team(args, QDeco, seed, batched=True),
+        "recipe, 2 env procs": lambda seed: run_recipe(args, seed, num_cpus=2),
+        "Q-Deco, 2 env procs": lambda seed: run_team(args, QDeco, seed, workers=2),
+    }
+    runs: dict[str, list[dict]] = {name: [] for name in LEARNERS}
+    raw: list[float] = []
     for r in range(args.repeats):
-        rows["raw mpe2 (random actions)"].append(raw_steps_per_second(args.steps, r))
-        rows["QDeco team learn"].append(team_steps_per_second(QDeco, args.steps, args.n_envs, r))
-        rows["VDeco team learn"].append(team_steps_per_second(VDeco, args.steps, args.n_envs, r))
-    raw = float(np.median(rows["raw mpe2 (random actions)"]))
-    result = {"args": asdict(args), "median_steps_per_second": {}, "ratio_to_raw": {}}
-    print(f"{'what':<28} {'joint steps/s (median)':>24} {'ratio to raw':>14}")
-    for name, values in rows.items():
-        med = float(np.median(values))
-        result["median_steps_per_second"][name] = med
-        result["ratio_to_raw"][name] = med / raw
-        print(f"{name:<28} {med:>24.0f} {med / raw:>14.2f}")
+        order = LEARNERS[r % len(LEARNERS) :] + LEARNERS[: r % len(LEARNERS)]
+        raw.append(raw_agent_steps_per_second(min(args.budget, 20_000), r))
+        for name in order:
+            runs[name].append(runners[name](r))
+            print(f"repeat {r}: {name:<20} {runs[name][-1]['learn_agent_steps_per_s']:>8.0f} agent-steps/s", flush=True)
+    raw_median = float(np.median(raw))
+    summary: dict[str, dict] = {}
+    for name in LEARNERS:
+        med = {k: float(np.median([run[k] for run in runs[name]])) for k in runs[name][0]}
+        # Ratios per repeat (each against the recipe of the same repeat), then their median.
+        pairs = zip(runs[name], runs["recipe"], strict=True)
+        med["ratio_to_recipe"] = float(
+            np.median([a["learn_agent_steps_per_s"] / b["learn_agent_steps_per_s"] for a, b in pairs])
+        )
+        med["collect_ratio_to_raw"] = med["collect_agent_steps_per_s"] / raw_median
+        summary[name] = med
+    threads = th.get_num_threads()
+    print(f"\nSpread N={N_AGENTS}, {args.budget} joint steps, {args.n_envs} copies, medians of {args.repeats} repeats")
+    print(f"raw mpe2, random actions: {raw_median:.0f} agent-steps/s; torch threads outside DecoTeam.learn: {threads}")
+    print(f"{'learner':<21}{'learn/s':>9}{'× recipe':>10}{'collect/s':>11}{'× raw':>7}{'grad steps':>12}{'return':>9}")
+    for name, row in summary.items():
+        print(
+            f"{name:<21}{row['learn_agent_steps_per_s']:>9.0f}{row['ratio_to_recipe']:>10.2f}"
+            f"{row['collect_agent_steps_per_s']:>11.0f}{row['collect_ratio_to_raw']:>7.2f}"
+            f"{row['gradient_steps_per_agent']:>12.0f}{row['team_return']:>9.2f}"
+        )
     os.makedirs(args.out, exist_ok=True)
+    result = {"args": asdict(args), "raw_agent_steps_per_s": raw, "summary": summary, "runs": runs, "threads": threads}
     with open(os.path.join(args.out, "benchmark.json"), "w") as f:
         json.dump(result, f, indent=2)
+    plot(summary, raw_median, os.path.join(args.out, "benchmark.png"), args)
+    print(f"wrote benchmark.json and benchmark.png to {args.out}")
     return result
+
+
+def plot(summary: dict[str, dict], raw: float, path: str, args: Args) -> None:
+    names = list(summary)
+    x = np.arange(len(names))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.2))
+    ax.bar(x - 0.2, [summary[n]["learn_agent_steps_per_s"] for n in names], 0.4, label="whole learn")
+    ax.bar(x + 0.2, [summary[n]["collect_agent_steps_per_s"] for n in names], 0.4, label="collection alone")
+    ax.axhline(raw, color="k", ls="--", lw=1, label="raw mpe2, random actions")
+    ax.axhline(0.7 * raw, color="k", ls=":", lw=1, label="70 % of raw")
+    ax.set_xticks(x, names, rotation=15, fontsize=8)
+    ax.set_ylabel("agent-steps / s (median)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"throughput, {args.budget} joint steps, {args.n_envs} copies")
+    bx.bar(x, [summary[n]["team_return"] for n in names], color="tab:green")
+    bx.set_xticks(x, names, rotation=15, fontsize=8)
+    bx.set_ylabel("team return Σ r̄ (higher is better)")
+    bx.set_title(f"after the budget ({args.eval_episodes} episodes)")
+    for a in (ax, bx):
+        a.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=Args.steps)
+    parser.add_argument("--budget", type=int, default=Args.budget)
     parser.add_argument("--repeats", type=int, default=Args.repeats)
     parser.add_argument("--n-envs", type=int, default=Args.n_envs)
+    parser.add_argument("--eval-episodes", type=int, default=Args.eval_episodes)
     parser.add_argument("--out", default=Args.out)
     main(Args(**vars(parser.parse_args())))

@@ -15,6 +15,7 @@ from sb3_deco.common.distributions import (
     SquashedGaussianDistribution,
     make_box_distribution,
 )
+from sb3_deco.common.policies import DecoPolicy
 from tests.conftest import TinyTeamEnv
 
 BOX = spaces.Box(np.array([0.0, -2.0, 1.0], np.float32), np.array([1.0, 3.0, 1.5], np.float32))
@@ -168,7 +169,7 @@ def test_v_deco_truncated_estimator_reads_the_executed_own_action(monkeypatch):
     model = team.models["agent_1"]
     seen = {}
 
-    def record(model_, optimizer, x, y, *args):
+    def record(model_, optimizer, x, y, *args, **kwargs):
         seen["x"] = x.clone()
         return 0.0
 
@@ -178,3 +179,39 @@ def test_v_deco_truncated_estimator_reads_the_executed_own_action(monkeypatch):
     executed = model.rollout_buffer.flat("joint_actions")[:, 1:2]
     np.testing.assert_allclose(own, executed, atol=1e-6)
     assert np.abs(model.rollout_buffer.flat("actions")).max() > 1.0, "pre-squash samples exceed the box"
+
+
+@pytest.mark.parametrize("deterministic", [False, True])
+def test_the_discrete_fast_path_draws_exactly_what_categorical_draws(deterministic):
+    policy = DecoPolicy(spaces.Box(-1, 1, (6,)), spaces.Discrete(5), lambda _: 1e-3, critic_input_dim=6)
+    obs = th.randn(64, 6) * 3
+    with th.no_grad():
+        th.manual_seed(0)
+        actions, log_probs = policy(obs, deterministic=deterministic)
+        after_fast = th.rand(3)
+        th.manual_seed(0)
+        distribution = policy.get_distribution(obs)
+        expected = distribution.get_actions(deterministic=deterministic)
+        after_slow = th.rand(3)
+    assert th.equal(actions, expected) and th.equal(log_probs, distribution.log_prob(expected))
+    assert th.equal(after_fast, after_slow), "the fast path consumed the random stream differently"
+    assert deterministic or len(th.unique(actions)) > 1
+
+
+def test_the_discrete_fast_path_evaluates_actions_with_the_same_values_and_gradients():
+    policy = DecoPolicy(spaces.Box(-1, 1, (6,)), spaces.Discrete(5), lambda _: 1e-3, critic_input_dim=6)
+    obs, actions = th.randn(64, 6) * 3, th.randint(0, 5, (64,))
+    results = []
+    for fast in (True, False):
+        policy.zero_grad()
+        if fast:
+            log_prob, entropy = policy.evaluate_actions(obs, actions)
+        else:
+            distribution = policy.get_distribution(obs)
+            log_prob, entropy = distribution.log_prob(actions), distribution.entropy()
+        (log_prob.mean() - 0.01 * entropy.mean()).backward()
+        grads = [p.grad.clone() for p in policy.actor_parameters()]
+        results.append((log_prob.detach(), entropy.detach(), grads))
+    (lp, ent, grads), (lp_ref, ent_ref, grads_ref) = results
+    assert th.equal(lp, lp_ref) and th.equal(ent, ent_ref)
+    assert all(th.equal(g, r) for g, r in zip(grads, grads_ref, strict=True))

@@ -23,6 +23,7 @@ from gymnasium import spaces
 
 from sb3_deco.common.utils import executed_box_action, flat_dim, joint_action_vector
 from sb3_deco.common.vec_env import (
+    CopyAccess,
     JointStep,
     encoded_observation_space,
     flat_state_part,
@@ -39,7 +40,7 @@ def is_batched_env(obj: Any) -> bool:
     return bool(getattr(obj, "is_batched", False))
 
 
-class BatchedJointEnv:
+class BatchedJointEnv(CopyAccess):
     """
     A batched env with the public interface of :class:`~sb3_deco.common.vec_env.JointVecEnv`.
 

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.distributions import Distribution, make_proba_distribution
+from stable_baselines3.common.distributions import CategoricalDistribution, Distribution, make_proba_distribution
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN, create_mlp
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
@@ -209,9 +209,35 @@ class DecoPolicy(BasePolicy):
         :return: policy-space actions (what the rollout buffer stores; :meth:`env_action` executes them) and
             their log-probabilities
         """
+        if self._fast_categorical():
+            logits = self._categorical_logits(obs)
+            probs = th.softmax(logits, dim=-1)
+            if deterministic:
+                actions = th.argmax(probs, dim=1)
+            else:
+                actions = th.multinomial(probs.reshape(-1, probs.shape[-1]), 1, True).T.reshape(probs.shape[:-1])
+            return actions, logits.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
         distribution = self.get_distribution(obs)
         actions = distribution.get_actions(deterministic=deterministic)
         return actions, distribution.log_prob(actions)
+
+    def _fast_categorical(self) -> bool:
+        """
+        Discrete actions skip torch's ``Categorical`` objects in :meth:`forward` and :meth:`evaluate_actions`:
+        building them (with argument validation) took a third of a rollout step for these small networks
+        (issue 9). The same operations, in the same order (logits normalised by their log-sum-exp, one
+        ``multinomial`` draw from their softmax or the argmax, the clamped ``p log p``), give bit-identical
+        actions, log-probabilities, entropies, gradients and random-stream use (``tests/test_distributions.py``).
+        A subclass with its own :meth:`get_distribution` keeps it.
+        """
+        return (
+            isinstance(self.action_dist, CategoricalDistribution) and type(self).get_distribution is _GET_DISTRIBUTION
+        )
+
+    def _categorical_logits(self, obs: th.Tensor) -> th.Tensor:
+        """:return: the logits of ``π(· | o)`` normalised by their log-sum-exp, as ``Categorical`` holds them"""
+        logits = self.action_net(self.actor_net(self.extract_features(obs, self.features_extractor)))
+        return logits - logits.logsumexp(dim=-1, keepdim=True)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         # SB3's predict() returns what this gives (clipped to the Box, a no-op here): executed actions.
@@ -243,6 +269,13 @@ class DecoPolicy(BasePolicy):
         :param actions: the actions taken
         :return: their log-probabilities and the distribution's entropy
         """
+        if self._fast_categorical():
+            logits = self._categorical_logits(obs)
+            log_prob = logits.gather(-1, actions.long().reshape(-1, 1)).squeeze(-1)
+            # The softmax after the gather, as Categorical's lazy probs: autograd then sums in the same order.
+            probs = th.softmax(logits, dim=-1)
+            entropy = -(th.clamp(logits, min=th.finfo(logits.dtype).min) * probs).sum(-1)
+            return log_prob, entropy
         distribution = self.get_distribution(obs)
         return distribution.log_prob(actions), distribution.entropy()
 
@@ -309,3 +342,7 @@ class DecoCnnPolicy(DecoPolicy):
         super().__init__(
             observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
         )
+
+
+#: :meth:`DecoPolicy.forward` takes its fast Discrete path only where a subclass keeps this distribution.
+_GET_DISTRIBUTION = DecoPolicy.get_distribution

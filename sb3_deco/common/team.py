@@ -41,6 +41,7 @@ from sb3_deco.common.env_resolution import EnvSpec, check_graph, check_n_envs, e
 from sb3_deco.common.evaluation import EpisodeStats, run_episodes
 from sb3_deco.common.normalization import set_team_reward_scale
 from sb3_deco.common.persistence import load_team, save_team
+from sb3_deco.common.subproc_vec_env import SubprocJointVecEnv
 from sb3_deco.common.utils import joint_action_vector
 from sb3_deco.common.vec_env import (
     STRUCTURED_SPACES,
@@ -80,6 +81,10 @@ class DecoTeam:
         SB3 model). The team (the remaining agents) trains on ``r̄``, the mean of *its* agents' rewards, and the
         graph's nodes are its agents; the others' observations and actions still enter the global state and the
         joint action. This makes competitive tasks usable (e.g. MPE adversaries with a fixed policy).
+    :param env_workers: step the ``n_envs`` ParallelEnv copies in this many worker processes
+        (:class:`~sb3_deco.common.subproc_vec_env.SubprocJointVecEnv`; same results as in-process). 0 (default)
+        steps them in this process. Workers pay where the env's own stepping dominates and cores are free
+        (README "Speed" has the measurements); ignored for batched envs, which step all copies at once
     :param algo_kwargs: passed to every agent's ``algo_class`` (``policy`` included, default ``"MlpPolicy"``)
     """
 
@@ -97,6 +102,7 @@ class DecoTeam:
         monitor_dir: str | None = None,
         torch_threads: int | None = 1,
         fixed_policies: dict[str, Any] | None = None,
+        env_workers: int = 0,
         **algo_kwargs: Any,
     ):
         if not (isinstance(algo_class, type) and issubclass(algo_class, DecoOnPolicyAlgorithm)):
@@ -112,6 +118,7 @@ class DecoTeam:
             tensorboard_log,
             monitor_dir,
             fixed_policies=fixed_policies,
+            env_workers=env_workers,
         )
         for agent in self.agents:
             space = self.joint_env.action_spaces[self._env_index[agent]]
@@ -145,6 +152,7 @@ class DecoTeam:
         monitor_dir: str | None,
         expected_agents: list[str] | None = None,
         fixed_policies: dict[str, Any] | None = None,
+        env_workers: int = 0,
     ) -> None:
         self.algo_class = algo_class
         self.n_envs = check_n_envs(n_envs)
@@ -152,7 +160,7 @@ class DecoTeam:
         self.verbose = verbose
         self.tensorboard_log = tensorboard_log
         self.monitor_dir = monitor_dir
-        self.joint_env: JointVecEnv | BatchedJointEnv
+        self.joint_env: JointVecEnv | BatchedJointEnv | SubprocJointVecEnv
         if is_batched_env(env):
             # All copies in one object (e.g. envs.spread_vec.VectorSpread); it evaluates on its ParallelEnv twin.
             if self.n_envs not in (1, env.num_envs):  # type: ignore[union-attr]
@@ -168,7 +176,12 @@ class DecoTeam:
                 assert self._factory is not None
                 fns = [self._factory] * self.n_envs
             self._instance = instance
-            self.joint_env = JointVecEnv(fns)
+            if env_workers:
+                if self._factory is None:
+                    raise ValueError("env_workers needs an env factory, or an EzPickle env that rebuilds")
+                self.joint_env = SubprocJointVecEnv(fns, env_workers)
+            else:
+                self.joint_env = JointVecEnv(fns)
         #: every agent of the env, in ``possible_agents`` order; the team's own learners are :attr:`agents`
         self.env_agents: list[str] = list(self.joint_env.agents)
         self.fixed_policies = dict(fixed_policies or {})
@@ -273,6 +286,11 @@ class DecoTeam:
             if fresh:
                 self._monitor_writer.writerow(["r", "l", "t", "score"])
         return run_dir
+
+    def close(self) -> None:
+        """Close the env copies (and stop their worker processes, with ``env_workers``) and the monitor file."""
+        self.joint_env.close()
+        self._close_monitor()
 
     def _close_monitor(self) -> None:
         if self._monitor_file is not None:

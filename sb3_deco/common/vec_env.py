@@ -24,6 +24,7 @@ from sb3_deco.common.utils import executed_box_action, flat_dim, flatten_batch, 
 
 if TYPE_CHECKING:
     from sb3_deco.common.batched_env import BatchedJointEnv
+    from sb3_deco.common.subproc_vec_env import SubprocJointVecEnv
 
 
 @dataclass
@@ -168,7 +169,25 @@ def raise_early_exit(ended: Sequence[str], agents: Sequence[str], copy: int) -> 
     )
 
 
-class JointVecEnv:
+class CopyAccess:
+    """Attribute and method access to the env copies held in ``self.envs`` (what SB3's ``VecEnv`` calls reach)."""
+
+    envs: list[Any]
+
+    def get_attr(self, name: str, indices: Sequence[int]) -> list[Any]:
+        """:return: attribute ``name`` of the copies ``indices``"""
+        return [getattr(self.envs[k], name) for k in indices]
+
+    def set_attr(self, name: str, value: Any, indices: Sequence[int]) -> None:
+        for k in indices:
+            setattr(self.envs[k], name, value)
+
+    def env_method(self, name: str, args: tuple, kwargs: dict, indices: Sequence[int]) -> list[Any]:
+        """:return: what method ``name`` of each copy in ``indices`` returns"""
+        return [getattr(self.envs[k], name)(*args, **kwargs) for k in indices]
+
+
+class JointVecEnv(CopyAccess):
     """
     ``n_envs`` copies of a PettingZoo ``ParallelEnv``, stepped together with auto-reset.
 
@@ -273,12 +292,12 @@ class JointVecEnv:
         ended: list[int] = []
         final_obs: dict[int, dict[str, Any]] = {}
         final_raw_states: dict[int, Any] = {}
+        # Per agent, the copies' actions as the env takes them (Python ints for Discrete), converted once.
+        per_agent = [self._env_actions(actions[i], i) for i in range(n_agents)]
         for k, env in enumerate(self.envs):
-            act = {a: self._env_action(actions[i][k], i) for i, a in enumerate(self.agents)}
-            obs, rew, term, trunc, info = env.step(act)
-            for i, a in enumerate(self.agents):
-                rewards[k, i] = float(rew[a])
-            if not np.all(np.isfinite(rewards[k])):
+            obs, rew, term, trunc, info = env.step({a: per_agent[i][k] for i, a in enumerate(self.agents)})
+            rewards[k] = [rew[a] for a in self.agents]
+            if not np.isfinite(rewards[k]).all():
                 bad = [a for i, a in enumerate(self.agents) if not np.isfinite(rewards[k, i])]
                 raise ValueError(f"non-finite reward from agent(s) {bad} in env copy {k}: {rewards[k].tolist()}")
             first_info = info.get(self.agents[0], {}) if info else {}
@@ -326,10 +345,11 @@ class JointVecEnv:
             terminal_states,
         )
 
-    def _env_action(self, action: np.ndarray, index: int) -> Any:
+    def _env_actions(self, actions: np.ndarray, index: int) -> list[Any]:
+        """:return: agent ``index``'s action for each copy: Python ints for Discrete, arrays of its dtype else"""
         if isinstance(self.action_spaces[index], spaces.Discrete):
-            return int(action)
-        return np.asarray(action, dtype=self.action_spaces[index].dtype)
+            return np.asarray(actions).reshape(-1).astype(np.int64).tolist()
+        return list(np.asarray(actions, dtype=self.action_spaces[index].dtype))
 
     def close(self) -> None:
         for env in self.envs:
@@ -347,7 +367,7 @@ class AgentVecEnv(VecEnv):
     :param agent_index: the agent's index in ``possible_agents``
     """
 
-    def __init__(self, joint: JointVecEnv | BatchedJointEnv, agent_index: int):
+    def __init__(self, joint: JointVecEnv | BatchedJointEnv | SubprocJointVecEnv, agent_index: int):
         self.joint = joint
         self.agent_index = agent_index
         self.agent = joint.agents[agent_index]
@@ -374,18 +394,14 @@ class AgentVecEnv(VecEnv):
     def close(self) -> None:
         pass
 
-    def _targets(self, indices: Any) -> list[ParallelEnv]:
-        return [self.joint.envs[i] for i in self._get_indices(indices)]
-
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        return [getattr(env, attr_name) for env in self._targets(indices)]
+        return self.joint.get_attr(attr_name, list(self._get_indices(indices)))
 
     def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-        for env in self._targets(indices):
-            setattr(env, attr_name, value)
+        self.joint.set_attr(attr_name, value, list(self._get_indices(indices)))
 
     def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
-        return [getattr(env, method_name)(*method_args, **method_kwargs) for env in self._targets(indices)]
+        return self.joint.env_method(method_name, method_args, method_kwargs, list(self._get_indices(indices)))
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: Any = None) -> list[bool]:
-        return [False for _ in self._targets(indices)]
+        return [False for _ in self._get_indices(indices)]
