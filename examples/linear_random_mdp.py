@@ -37,6 +37,7 @@ import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 
 from envs import random_mdp  # noqa: E402
+from envs import random_mdp_exact as mdp_exact  # noqa: E402
 from envs.linear_experiment import BatchedLinearTeam, squared_error_rate  # noqa: E402
 from sb3_deco import QCentral, QDecentral, QDeco, QIndependent, VCentral, VDecentral, VDeco, VIndependent  # noqa: E402
 from sb3_deco.common.schedules import StepDecay  # noqa: E402
@@ -133,8 +134,8 @@ def estimator_fit(team: BatchedLinearTeam, env: random_mdp.RandomNetworkedMDP, p
     estimates = team.estimator_tables()
     if estimates is None:
         return None
-    d = random_mdp.stationary_distribution(env, policies)
-    weights = d[:, None] * random_mdp.joint_policy_table(policies).reshape(env.n_states, -1)
+    d = mdp_exact.stationary_distribution(env, policies)
+    weights = d[:, None] * mdp_exact.joint_policy_table(policies).reshape(env.n_states, -1)
     r_bar = env.team_mean_reward_flat
     err = ((estimates - r_bar) ** 2 * weights).sum(axis=(1, 2))
     variance = ((r_bar - (r_bar * weights).sum()) ** 2 * weights).sum()
@@ -149,7 +150,7 @@ def estimator_fit(team: BatchedLinearTeam, env: random_mdp.RandomNetworkedMDP, p
 def value_report(team: BatchedLinearTeam, env: random_mdp.RandomNetworkedMDP) -> dict:
     """Learned against exact values of the current policies, centred by ``d_π`` (and ``π``), as MAE and tables."""
     policies = team.policies()
-    exact = random_mdp.relative_values(env, policies)
+    exact = mdp_exact.relative_values(env, policies)
     d = exact.stationary
     learned = team.critic_tables()
     algo = team.algo_class
@@ -158,13 +159,13 @@ def value_report(team: BatchedLinearTeam, env: random_mdp.RandomNetworkedMDP) ->
         mine = np.array([centred(v, d) for v in learned])
         kind = "V(s)"
     elif algo.joint_critic:
-        joint_pi = random_mdp.joint_policy_table(policies).reshape(env.n_states, -1)
+        joint_pi = mdp_exact.joint_policy_table(policies).reshape(env.n_states, -1)
         weights = d[:, None] * joint_pi
         truth = exact.q.reshape(env.n_states, -1)
         mine = np.array([centred(q, weights) for q in learned])
         kind = "Q(s, a)"
     else:
-        q_tilde = random_mdp.truncated_q(env, policies, exact)
+        q_tilde = mdp_exact.truncated_q(env, policies, exact)
         mine = np.array([centred(q, d[:, None] * policies[i]) for i, q in enumerate(learned)])
         truth = np.array([centred(q, d[:, None] * policies[i]) for i, q in enumerate(q_tilde)])
         kind = "Q̃^i(s, a^i)"
@@ -183,7 +184,7 @@ def value_report(team: BatchedLinearTeam, env: random_mdp.RandomNetworkedMDP) ->
         shape = (env.n_states, *env.joint_shape)
         truncated = np.array(
             [
-                random_mdp.truncated_q(env, policies, random_mdp.RelativeValues(0.0, d, exact.v, q.reshape(shape)))[i]
+                mdp_exact.truncated_q(env, policies, mdp_exact.RelativeValues(0.0, d, exact.v, q.reshape(shape)))[i]
                 for i, q in enumerate(mine)
             ]
         )
@@ -249,7 +250,7 @@ def one_run(run: Run) -> dict:
             curve["t"].append(t)
             curve["running_average"].append(team.running_average_reward)
             policies = team.policies()
-            curve["J"].append(random_mdp.average_reward(env, policies))
+            curve["J"].append(mdp_exact.average_reward(env, policies))
             # Share of (agent, state) rows whose policy is near-deterministic: softmax steps vanish there.
             curve["saturated"].append(float((policies.max(axis=-1) > 0.99).mean()))
             fit = estimator_fit(team, env, policies)
@@ -262,7 +263,7 @@ def one_run(run: Run) -> dict:
         # random_mdp.parallel_env(seed=seed, **env_kwargs) rebuilds the instance.
         "env_kwargs": env_kwargs(run),
         "options": {**options(run), **({"own_features": run.own_features} if run.own_features != "policy" else {})},
-        "J": random_mdp.average_reward(env, policies),
+        "J": mdp_exact.average_reward(env, policies),
         "policies": policies.tolist(),
         "mu": team.mu.tolist(),
         "curve": curve,
@@ -299,10 +300,10 @@ def references(seeds: list[int], n_agents: int, n_states: int, jobs: int, realis
 def _reference(seed: int, n_agents: int, n_states: int, realisable: bool = False) -> dict:
     th.set_num_threads(1)
     env = random_mdp.parallel_env(n_agents=n_agents, n_states=n_states, seed=seed, realisable=realisable)
-    ceiling, _ = random_mdp.boltzmann_policy_ceiling(env, steps=1500, lr=0.1, restarts=3, seed=seed)
+    ceiling, _ = mdp_exact.boltzmann_policy_ceiling(env, steps=1500, lr=0.1, restarts=3, seed=seed)
     return {
-        "J_star": random_mdp.optimal_average_reward(env),
-        "J_uniform": random_mdp.average_reward(env, random_mdp.uniform_policies(env)),
+        "J_star": mdp_exact.optimal_average_reward(env),
+        "J_uniform": mdp_exact.average_reward(env, mdp_exact.uniform_policies(env)),
         "J_ceiling": ceiling,
     }
 

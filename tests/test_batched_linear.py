@@ -9,6 +9,7 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 
 from envs import random_mdp
+from envs import random_mdp_exact as mdp_exact
 from envs.linear_experiment import BatchedLinearTeam, online_linear_kwargs
 from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, VCentral, VDecentral, VDeco
 from sb3_deco.common.linear_features import FeatureTableRegressor, JointFeatureCritic
@@ -190,12 +191,12 @@ def test_step_decay_rates_continue_after_save_and_load(tmp_path):
 
 def test_linear_policy_ceiling_lies_between_uniform_and_optimal():
     env = random_mdp.parallel_env(n_agents=2, n_states=3, seed=4)
-    ceiling, theta = random_mdp.boltzmann_policy_ceiling(env, steps=300, lr=0.1, restarts=1)
+    ceiling, theta = mdp_exact.boltzmann_policy_ceiling(env, steps=300, lr=0.1, restarts=1)
     logits = np.einsum("nsal,nl->nsa", env.policy_features, theta)
     probs = np.exp(logits) / np.exp(logits).sum(axis=-1, keepdims=True)
-    assert ceiling == pytest.approx(random_mdp.average_reward(env, probs), abs=1e-9)
-    uniform = random_mdp.average_reward(env, random_mdp.uniform_policies(env))
-    assert uniform + 0.01 < ceiling <= random_mdp.optimal_average_reward(env) + 1e-9
+    assert ceiling == pytest.approx(mdp_exact.average_reward(env, probs), abs=1e-9)
+    uniform = mdp_exact.average_reward(env, mdp_exact.uniform_policies(env))
+    assert uniform + 0.01 < ceiling <= mdp_exact.optimal_average_reward(env) + 1e-9
 
 
 def test_linear_experiment_record_rechecks_its_exact_j():
@@ -212,6 +213,6 @@ def test_linear_experiment_record_rechecks_its_exact_j():
     policies = np.array(record["policies"])
     assert policies.shape == (3, 4, 2)
     np.testing.assert_allclose(policies.sum(axis=-1), 1.0)
-    assert record["J"] == pytest.approx(random_mdp.average_reward(env, policies))
+    assert record["J"] == pytest.approx(mdp_exact.average_reward(env, policies))
     assert record["curve"]["t"] == [20, 40, 60] and record["values"]["kind"] == "V(s)"
     assert record["values_at"] == 60 and record["values"]["mae"] >= 0

@@ -11,15 +11,14 @@ import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from envs import random_mdp
-from envs.random_mdp import (
-    RandomNetworkedMDP,
+from envs.random_mdp import RandomNetworkedMDP, random_connected_graph
+from envs.random_mdp_exact import (
     agent_average_rewards,
     average_reward,
     average_reward_joint,
     joint_policy_table,
     optimal_average_reward,
     optimal_solution,
-    random_connected_graph,
     relative_values,
     stationary_distribution,
     truncated_q,

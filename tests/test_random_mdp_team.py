@@ -5,6 +5,7 @@ import pytest
 import torch as th
 
 from envs import random_mdp
+from envs import random_mdp_exact as mdp_exact
 from sb3_deco import DecoTeam, QDeco, VDeco
 
 
@@ -32,10 +33,10 @@ def test_consensus_mu_tracks_the_exact_average_reward(algo):
         policies = [m.policy.action_probabilities(states).numpy().astype(np.float64) for m in team.models.values()]
     for p in policies:
         p /= p.sum(axis=1, keepdims=True)
-    exact = random_mdp.average_reward(env, policies)
+    exact = mdp_exact.average_reward(env, policies)
     mus = np.array([m.mu for m in team.models.values()])
     # Every agent's μ^i estimates the *team's* average reward, though each saw only its own reward.
     np.testing.assert_allclose(mus, exact, rtol=0.03)
-    own = [random_mdp.agent_average_rewards(env, policies)[i] for i in range(6)]
+    own = [mdp_exact.agent_average_rewards(env, policies)[i] for i in range(6)]
     assert np.ptp(own) > 0.1, "the agents' own average rewards differ, so consensus did the work"
     assert team.models["agent_0"].rollout_buffer.gamma == 1.0

@@ -234,7 +234,7 @@ class DecoPolicy(BasePolicy):
             isinstance(self.action_dist, CategoricalDistribution) and type(self).get_distribution is _GET_DISTRIBUTION
         )
 
-    def _categorical_logits(self, obs: th.Tensor) -> th.Tensor:
+    def _categorical_logits(self, obs: PyTorchObs) -> th.Tensor:
         """:return: the logits of ``π(· | o)`` normalised by their log-sum-exp, as ``Categorical`` holds them"""
         logits = self.action_net(self.actor_net(self.extract_features(obs, self.features_extractor)))
         return logits - logits.logsumexp(dim=-1, keepdim=True)
