@@ -477,7 +477,9 @@ def main() -> None:
     parser.add_argument(
         "--own-features", choices=["policy", "tabular"], default="policy", help="the features of V-Deco's ζ"
     )
-    parser.add_argument("--ablation", action="store_true", help="the issue-13 grid of options (10k iterations)")
+    parser.add_argument(
+        "--ablation", action="store_true", help="the issue-13 grid of options (10k iterations, the tuned scales)"
+    )
     args = parser.parse_args()
     if args.setting == "realisable":
         # The realisable instance with the recommended options (unless some are given), every variant.
@@ -498,7 +500,7 @@ def main() -> None:
     elif args.feature_study:
         feature_study(args, setting)
     elif args.ablation:
-        ablation(args, setting)
+        ablation(args)
     else:
         study(args, setting)
     print(f"wall time {time.time() - start:.0f} s")
@@ -658,7 +660,7 @@ def effective_options(name: str, config: dict) -> dict:
     return out
 
 
-def ablation(args: argparse.Namespace, setting: dict) -> None:
+def ablation(args: argparse.Namespace) -> None:
     """
     The issue-13 grid on one instance: every variant under the paper's listing, each option alone, the
     recommended pair and all together (each run once per seed and distinct set of options), at the tuned
@@ -666,6 +668,9 @@ def ablation(args: argparse.Namespace, setting: dict) -> None:
     ratio Deco/Central against Central under the same config (the options that apply to it).
     """
     iterations = args.iterations or ABLATION_ITERATIONS
+    # The tuned scales (at the paper's, no variant moves from J(uniform) in 10k iterations), unless given.
+    alpha = args.alpha_scale or SETTINGS["tuned"]["alpha_scale"]
+    beta = args.beta_scale or SETTINGS["tuned"]["beta_scale"]
     instance = "realisable" if args.realisable else "paper"
     refs = references(args.seeds, 10, 10, args.jobs, args.realisable)
     wanted: dict[tuple, Run] = {}
@@ -680,8 +685,8 @@ def ablation(args: argparse.Namespace, setting: dict) -> None:
                     name,
                     seed,
                     iterations,
-                    setting["alpha_scale"],
-                    setting["beta_scale"],
+                    alpha,
+                    beta,
                     realisable=args.realisable,
                     record_every=args.record_every,
                     **opts,
@@ -691,9 +696,12 @@ def ablation(args: argparse.Namespace, setting: dict) -> None:
     if os.path.exists(path):  # resumable: reuse the runs of an earlier, interrupted call
         with open(path) as f:
             for r in json.load(f)["runs"]:
+                if (r["iterations"], r["alpha_scale"], r["beta_scale"]) != (iterations, alpha, beta):
+                    raise ValueError(f"{path} holds runs of other iterations or scales: use another --out")
                 done[(r["variant"], r["seed"], tuple(sorted(r["options"].items())))] = r
     todo = [run for key, run in wanted.items() if key not in done]
-    print(f"ablation on the {instance} instance: {len(wanted)} runs, {len(todo)} to go, {iterations} iterations")
+    print(f"ablation, {instance} instance, cα={alpha:g}, cβ={beta:g}, {iterations} iterations: {len(wanted)} runs")
+    print(f"{len(wanted) - len(todo)} of them done in an earlier call")
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
         for record in pool.map(one_run, todo):
             done[(record["variant"], record["seed"], tuple(sorted(record["options"].items())))] = record

@@ -40,6 +40,18 @@ def test_workers_give_the_same_run_as_in_process(algo):
     assert score == score_w and mu == mu_w
 
 
+def test_a_saved_team_reloads_onto_workers_and_trains_on(tmp_path):
+    make = lambda: TinyTeamEnv()  # noqa: E731
+    team = DecoTeam(QDeco, make, nx.path_graph(3), **SETTINGS)
+    team.learn(64)
+    team.save(tmp_path / "team")
+    loaded = DecoTeam.load(tmp_path / "team", env=make, env_workers=2)
+    assert isinstance(loaded.joint_env, SubprocJointVecEnv)
+    loaded.learn(64, reset_num_timesteps=False)
+    assert loaded.num_timesteps == 128
+    loaded.close()
+
+
 def test_an_error_in_a_worker_names_it_and_the_copies():
     team = DecoTeam(QDeco, lambda: TinyTeamEnv(bad_reward=True), nx.path_graph(3), env_workers=2, **SETTINGS)
     with pytest.raises(ValueError, match=r"in env worker 0 \(copies 0\.\.1\): non-finite reward"):

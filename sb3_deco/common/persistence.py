@@ -257,6 +257,7 @@ def load_team(
     fixed_policies: dict[str, Any] | None = None,
     algo_class: type[DecoOnPolicyAlgorithm] | None = None,
     safe: bool = False,
+    env_workers: int = 0,
 ) -> DecoTeam:
     """Rebuild a saved team on ``env``; the parameters are :meth:`DecoTeam.load`'s."""
     path = team_folder(path)
@@ -303,6 +304,7 @@ def load_team(
         monitor_dir,
         expected_agents=agents,
         fixed_policies=fixed_policies,
+        env_workers=env_workers,
     )
     if meta.get("consensus_rng_state") is not None:
         team.consensus.set_rng_state(meta["consensus_rng_state"])

@@ -788,6 +788,7 @@ class DecoTeam:
         fixed_policies: dict[str, Any] | None = None,
         algo_class: type[DecoOnPolicyAlgorithm] | None = None,
         safe: bool = False,
+        env_workers: int = 0,
     ) -> DecoTeam:
         """
         Rebuild a saved team on ``env``, checking agents and spaces against it.
@@ -806,6 +807,7 @@ class DecoTeam:
             names it, and only sb3_deco's own classes are imported from that name)
         :param safe: unpickle nothing from the agent zips (:mod:`~sb3_deco.common.persistence`); files holding
             pickled objects that cannot be rebuilt are refused with ``UnsafeModelFileError``
+        :param env_workers: worker processes for the env copies, as for the constructor
         :return: the team
         :raises ValueError: on a corrupted or mismatched save
         """
@@ -822,4 +824,5 @@ class DecoTeam:
             fixed_policies=fixed_policies,
             algo_class=algo_class,
             safe=safe,
+            env_workers=env_workers,
         )
