@@ -57,6 +57,7 @@ episodes; standard error of the mean 0.9, and other action streams give means fr
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium
@@ -130,10 +131,8 @@ class PrivateSpread(ParallelEnv, EzPickle):
         self.state_space = self._env.state_space
         # Fixed per world: what each step's reward computation reads (sizes and collide flags never change).
         self._n = len(world.agents)
-        sizes = np.array([a.size for a in world.agents], dtype=np.float64)
-        self._size_sums = sizes[:, None] + sizes[None, :]
-        self._diagonal = np.eye(self._n, dtype=bool)
-        self._collide = np.array([a.collide for a in world.agents], dtype=bool)
+        self._sizes = [float(a.size) for a in world.agents]
+        self._collide = [bool(a.collide) for a in world.agents]
 
     @property
     def agents(self) -> list[str]:
@@ -192,14 +191,26 @@ class PrivateSpread(ParallelEnv, EzPickle):
         obs, shared, terminations, truncations, infos = self._env.step(actions)
         shared = {agent: float(r) for agent, r in shared.items()}
         world, n = self._raw.world, self._n
-        # One pairwise distance matrix over agents then landmarks, as mpe2 computes distances; read in blocks.
-        pos = np.array([e.state.p_pos for e in world.entities], dtype=np.float64)
-        diff = pos[:, None, :] - pos[None, :, :]
-        dist_all = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-        dist = dist_all[n:, :n]  # dist[k, j] = d(landmark k, agent j)
+        # Plain floats: for a handful of entities, Python arithmetic is several times faster than numpy calls
+        # on tiny arrays, and sqrt(dx*dx + dy*dy) rounds exactly as mpe2's np.sqrt(np.sum(np.square(delta))).
+        xy = [(float(p[0]), float(p[1])) for p in (e.state.p_pos for e in world.entities)]
+        agents_xy, landmarks_xy = xy[:n], xy[n:]
+        # dist[k][j] = d(landmark k, agent j)
+        dist = [
+            [math.sqrt((lx - ax) * (lx - ax) + (ly - ay) * (ly - ay)) for ax, ay in agents_xy]
+            for lx, ly in landmarks_xy
+        ]
         # Agent pairs in contact, as mpe2's is_collision decides (sum of sizes); an agent never touches itself.
-        touching = dist_all[:n, :n] < self._size_sums
-        touching[self._diagonal] = False
+        contacts = [0] * n
+        collisions = 0
+        for i in range(n):
+            (xi, yi), size_i = agents_xy[i], self._sizes[i]
+            for j in range(i + 1, n):
+                xj, yj = agents_xy[j]
+                if math.sqrt((xi - xj) * (xi - xj) + (yi - yj) * (yi - yj)) < size_i + self._sizes[j]:
+                    contacts[i] += 1
+                    contacts[j] += 1
+                    collisions += 1
 
         if self.reward_mode == "shared":
             rewards = shared
@@ -209,18 +220,16 @@ class PrivateSpread(ParallelEnv, EzPickle):
             penalty_on = (not scenario.curriculum) or scenario.CURRICULUM_STAGES[scenario.curriculum_stage][
                 "collision_penalty"
             ]
-            local = (-touching.sum(axis=1) * (self._collide & penalty_on)).tolist()
+            local = [-float(c) if self._collide[i] and penalty_on else -0.0 for i, c in enumerate(contacts)]
             index = self._raw._index_map
             if self.reward_mode == "private":
-                coverage = (-n * (1.0 - self.local_ratio) * dist.min(axis=1)).tolist()  # agent i owns landmark i
-                rewards = {a: coverage[index[a]] + self.local_ratio * local[index[a]] for a in shared}
+                scale = -n * (1.0 - self.local_ratio)  # agent i owns landmark i
+                rewards = {a: scale * min(dist[index[a]]) + self.local_ratio * local[index[a]] for a in shared}
             else:  # "nearest"
-                nearest = (-dist.min(axis=0)).tolist()
-                rewards = {a: nearest[index[a]] + local[index[a]] for a in shared}
+                rewards = {a: -min(row[index[a]] for row in dist) + local[index[a]] for a in shared}
 
         team_reward = sum(shared.values()) / len(shared) if shared else 0.0
-        occupied = int((dist.min(axis=1) < self._raw.scenario.CAPTURE_RADIUS).sum())
-        collisions = int(touching.sum()) // 2
+        occupied = sum(min(row) < self._raw.scenario.CAPTURE_RADIUS for row in dist)
         extra = {"team_reward": team_reward, "occupied_landmarks": occupied, "collisions": collisions}
         infos = {agent: {**infos.get(agent, {}), **extra} for agent in shared}
         return obs, rewards, terminations, truncations, infos
