@@ -66,13 +66,13 @@ ABLATION_CONFIGS: dict[str, dict] = {
     "all": {"mu_source": "estimate", "estimator_step": "nlms", "actor_warmup_steps": 1000},
 }
 RECOMMENDED = "recommended"
-ABLATION_ITERATIONS = 10_000
+ABLATION_ITERATIONS = 6_000
 #: iterations and step-size scales (α_t = cα / t^0.85, β_t = cβ / t^0.95). "tuned" comes from --sweep (README).
 SETTINGS = {
     "paper": dict(iterations=3000, alpha_scale=1.0, beta_scale=1.0),
     "tuned": dict(iterations=30_000, alpha_scale=1.0, beta_scale=300.0),
     # Issue 13: the tuned scales on the realisable instance, with the recommended options, at the ablation's horizon.
-    "realisable": dict(iterations=10_000, alpha_scale=1.0, beta_scale=300.0),
+    "realisable": dict(iterations=6_000, alpha_scale=1.0, beta_scale=300.0),
 }
 SWEEP_GRID = [(ca, cb) for ca in (0.3, 1.0) for cb in (30.0, 100.0, 300.0, 1000.0)]
 #: The sweep scores each pair by the Central variants only, so that the choice does not favour Deco.
@@ -478,7 +478,7 @@ def main() -> None:
         "--own-features", choices=["policy", "tabular"], default="policy", help="the features of V-Deco's ζ"
     )
     parser.add_argument(
-        "--ablation", action="store_true", help="the issue-13 grid of options (10k iterations, the tuned scales)"
+        "--ablation", action="store_true", help="the issue-13 grid of options (6k iterations, the tuned scales)"
     )
     args = parser.parse_args()
     if args.setting == "realisable":
