@@ -59,10 +59,10 @@ PAPER_VARIANTS = [name for name in VARIANTS if not name.endswith("Independent")]
 #: the paper's listing only, except V-Decentral's NLMS, whose actor reads λ.
 ABLATION_CONFIGS: dict[str, dict] = {
     "paper": {},
-    "mu on r̂": {"mu_source": "estimate"},
-    "NLMS": {"estimator_step": "nlms"},
-    "warm-up": {"actor_warmup_steps": 1000},
     "recommended": {"mu_source": "estimate", "estimator_step": "nlms"},
+    "NLMS": {"estimator_step": "nlms"},
+    "mu on r̂": {"mu_source": "estimate"},
+    "warm-up": {"actor_warmup_steps": 1000},
     "all": {"mu_source": "estimate", "estimator_step": "nlms", "actor_warmup_steps": 1000},
 }
 RECOMMENDED = "recommended"
