@@ -39,7 +39,17 @@ import torch as th  # noqa: E402
 from envs import random_mdp  # noqa: E402
 from envs import random_mdp_exact as mdp_exact  # noqa: E402
 from envs.linear_experiment import BatchedLinearTeam, squared_error_rate  # noqa: E402
-from sb3_deco import QCentral, QDecentral, QDeco, QIndependent, VCentral, VDecentral, VDeco, VIndependent  # noqa: E402
+from sb3_deco import (  # noqa: E402
+    QCentral,
+    QDecentral,
+    QDeco,
+    QDecoJointCritic,
+    QIndependent,
+    VCentral,
+    VDecentral,
+    VDeco,
+    VIndependent,
+)
 from sb3_deco.common.schedules import StepDecay  # noqa: E402
 
 VARIANTS = {
@@ -51,9 +61,11 @@ VARIANTS = {
     "V-Decentral": VDecentral,
     "Q-Independent": QIndependent,
     "V-Independent": VIndependent,
+    # Q-Deco with Q-Central's critic class (issue 13): what the truncated critic costs, apart from consensus.
+    "Q-Deco-joint": QDecoJointCritic,
 }
 #: The variants of the paper's tables (Independent, added for issue 13, runs in --ablation).
-PAPER_VARIANTS = [name for name in VARIANTS if not name.endswith("Independent")]
+PAPER_VARIANTS = ["Q-Deco", "Q-Central", "Q-Decentral", "V-Deco", "V-Central", "V-Decentral"]
 #: --ablation (issue 13): each option alone, the recommended pair, and all together. An option only runs on the
 #: variants it changes (μ on r̂: Deco; NLMS: every λ or ζ; warm-up: every actor); Decentral and Independent run
 #: the paper's listing only, except V-Decentral's NLMS, whose actor reads λ.
@@ -337,7 +349,7 @@ def summarise(records: list[dict], refs: dict[int, dict]) -> list[dict]:
         r2 = [r["values"].get("estimator_r2_on_policy") for r in mine]
         if all(v is not None for v in r2):
             row["estimator_r2_median"] = float(np.median(r2))
-        if name.endswith("-Deco"):
+        if family(name) == "Deco":
             central = {r["seed"]: r for r in records if r["variant"] == name[0] + "-Central"}
             key = "truncated_learned_mean_over_agents" if name == "Q-Deco" else "learned_mean_over_agents"
             gaps = [
@@ -384,7 +396,7 @@ def plot_curves(records: list[dict], refs: dict[int, dict], family: str, path: s
     for r in records:
         if not r["variant"].startswith(family) or r["seed"] != seed:
             continue
-        c = colours[r["variant"].split("-", 1)[1]]
+        c = "tab:purple" if r["variant"] == "Q-Deco-joint" else colours[family(r["variant"])]
         axes[0].plot(r["curve"]["t"], r["curve"]["running_average"], color=c, lw=1.8, label=r["variant"])
         axes[0].plot(r["curve"]["t"][::5], r["curve"]["J"][::5], "o", color=c, ms=3.5)
     for value, name, ls in (
@@ -409,7 +421,7 @@ def plot_curves(records: list[dict], refs: dict[int, dict], family: str, path: s
                 for r in mine
             ]
         )
-        c = colours[name.split("-", 1)[1]]
+        c = "tab:purple" if name == "Q-Deco-joint" else colours[family(name)]
         axes[1].plot(t, closed.mean(axis=0), color=c, lw=2, label=f"{name} ({len(mine)} seeds)")
         axes[1].fill_between(t, closed.min(axis=0), closed.max(axis=0), color=c, alpha=0.15)
     axes[1].axhline(1.0, color="k", ls="-.", lw=1, label="linear-class ceiling")
@@ -618,7 +630,7 @@ def feature_study(args: argparse.Namespace, setting: dict) -> None:
             mine = [r for r in records if "Central" in r["variant"] or r["reward_features"] == k]
             rows = summarise(mine, refs)
             for row in rows:
-                if row["variant"].endswith("-Deco"):
+                if family(row["variant"]) == "Deco":
                     central = next(c for c in rows if c["variant"] == row["variant"][0] + "-Central")
                     out.append(
                         {
@@ -640,6 +652,15 @@ def feature_study(args: argparse.Namespace, setting: dict) -> None:
         json.dump({"setting": setting, "seeds": args.seeds, "table": out}, f, indent=2)
 
 
+def family(name: str) -> str:
+    """:return: ``"Deco"``, ``"Central"``, ``"Decentral"`` or ``"Independent"`` (``"Q-Deco-joint"`` is a Deco)"""
+    return name.split("-")[1]
+
+
+#: Variants that run only some ablation configs.
+ABLATION_ONLY = {"Q-Deco-joint": ("paper", RECOMMENDED)}
+
+
 def uses_estimator(name: str) -> bool:
     """Whether a variant fits ``λ`` or ``ζ`` (what the NLMS option changes)."""
     algo = VARIANTS[name]
@@ -649,13 +670,13 @@ def uses_estimator(name: str) -> bool:
 def effective_options(name: str, config: dict) -> dict:
     """The part of an ablation config that changes variant ``name`` (see :data:`ABLATION_CONFIGS`)."""
     algo = VARIANTS[name]
-    family = name.split("-", 1)[1]
+    kind = family(name)
     out = {}
     if "mu_source" in config and algo.reward_source == "estimate":
         out["mu_source"] = config["mu_source"]
-    if "estimator_step" in config and uses_estimator(name) and family in ("Deco", "Decentral"):
+    if "estimator_step" in config and uses_estimator(name) and kind in ("Deco", "Decentral"):
         out["estimator_step"] = config["estimator_step"]
-    if "actor_warmup_steps" in config and family in ("Deco", "Central"):
+    if "actor_warmup_steps" in config and kind in ("Deco", "Central"):
         out["actor_warmup_steps"] = config["actor_warmup_steps"]
     return out
 
@@ -674,10 +695,10 @@ def ablation(args: argparse.Namespace) -> None:
     instance = "realisable" if args.realisable else "paper"
     refs = references(args.seeds, 10, 10, args.jobs, args.realisable)
     wanted: dict[tuple, Run] = {}
-    for config in ABLATION_CONFIGS.values():
+    for config_name, config in ABLATION_CONFIGS.items():
         for name in VARIANTS:
             opts = effective_options(name, config)
-            if config and not opts:
+            if (config and not opts) or config_name not in ABLATION_ONLY.get(name, ABLATION_CONFIGS):
                 continue  # nothing in this config changes the variant: its paper run stands for it
             for seed in args.seeds:
                 key = (name, seed, tuple(sorted(opts.items())))
@@ -741,7 +762,7 @@ def ablation_table(records: list[dict], refs: dict[int, dict]) -> list[dict]:
     for config_name, config in ABLATION_CONFIGS.items():
         for name in VARIANTS:
             opts = effective_options(name, config)
-            if config and not opts:
+            if (config and not opts) or config_name not in ABLATION_ONLY.get(name, ABLATION_CONFIGS):
                 continue
             mine = [find(name, seed, opts) for seed in seeds]
             row = {
@@ -755,7 +776,7 @@ def ablation_table(records: list[dict], refs: dict[int, dict]) -> list[dict]:
             if all(v is not None for v in r2):
                 row["estimator_r2_final"] = r2
                 row["estimator_r2_median"] = float(np.median(r2))
-            if name.endswith("-Deco"):
+            if family(name) == "Deco":
                 central = name[0] + "-Central"
                 gains = [find(central, seed, effective_options(central, config))["gain"] for seed in seeds]
                 # A Central that has not moved (e.g. still in its warm-up) gives no ratio.

@@ -9,7 +9,7 @@ from sb3_deco.common.base_algorithm import TrainingDivergedError
 from sb3_deco.common.callbacks import TeamCallback, TeamCheckpointCallback, TeamEvalCallback
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.team import DecoTeam
-from sb3_deco.qdeco import QDeco
+from sb3_deco.qdeco import QDeco, QDecoJointCritic
 from sb3_deco.vdeco import VDeco
 from sb3_deco.version import __version__
 
@@ -19,6 +19,7 @@ __all__ = [
     "QCentral",
     "QDeco",
     "QDecentral",
+    "QDecoJointCritic",
     "QIndependent",
     "TeamCallback",
     "TeamCheckpointCallback",

@@ -11,7 +11,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from envs import random_mdp
 from envs import random_mdp_exact as mdp_exact
 from envs.linear_experiment import BatchedLinearTeam, online_linear_kwargs
-from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, VCentral, VDecentral, VDeco
+from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, QDecoJointCritic, VCentral, VDecentral, VDeco
 from sb3_deco.common.linear_features import FeatureTableRegressor, JointFeatureCritic
 from sb3_deco.common.schedules import StepDecay
 from sb3_deco.common.utils import flatten_batch
@@ -101,6 +101,8 @@ def test_batched_path_matches_the_per_agent_path_over_200_iterations(algo):
         (VDeco, {"estimator_step": "nlms"}),
         (VDecentral, {"estimator_step": "nlms"}),
         (QDeco, {"mu_source": "estimate", "actor_warmup_steps": 50, "estimator_step": "nlms"}),
+        (QDecoJointCritic, {}),
+        (QDecoJointCritic, {"mu_source": "estimate", "estimator_step": "nlms"}),
     ],
 )
 def test_batched_path_matches_the_per_agent_path_with_each_option(algo, options):

@@ -1,4 +1,4 @@
 from sb3_deco.qdeco.policies import MlpPolicy
-from sb3_deco.qdeco.qdeco import QDeco
+from sb3_deco.qdeco.qdeco import QDeco, QDecoJointCritic
 
-__all__ = ["MlpPolicy", "QDeco"]
+__all__ = ["MlpPolicy", "QDeco", "QDecoJointCritic"]

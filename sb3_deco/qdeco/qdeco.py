@@ -133,3 +133,19 @@ class QDeco(DecoOnPolicyAlgorithm):
             advantages = returns - baseline.cpu().numpy().reshape(shape)
         buf.advantages = advantages.astype(np.float32)
         self.logger.record("deco/critic_reward_mean", float(rewards.mean()))
+
+
+class QDecoJointCritic(QDeco):
+    """
+    Q-Deco with a COMA-style joint critic ``Q^i(s, a)`` per agent instead of the truncated ``Q̃^i(s, a^i)``
+    (issue 13): the same consensus estimate ``r̂^i = R(s, a; λ^i)`` and ``μ``, and the advantage
+    ``Q^i(s, a) − Σ_b π^i(b | o) Q^i(s, (b, a^{-i}))``, with the critic class of
+    :class:`~sb3_deco.baselines.QCentral`.
+
+    Not one of the paper's algorithms. It separates what consensus costs from what the truncated critic's class
+    costs. On the random MDP's realisable instance, Q-Deco's estimator explains R² ≈ 0.9 of ``r̄`` with
+    ``estimator_step="nlms"``, yet Q-Deco closes a fraction of Q-Central's gap; with this critic it closes about
+    as much as Q-Central (README, "Settling the linear claim").
+    """
+
+    joint_critic = True
