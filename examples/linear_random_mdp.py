@@ -349,7 +349,7 @@ def summarise(records: list[dict], refs: dict[int, dict]) -> list[dict]:
         r2 = [r["values"].get("estimator_r2_on_policy") for r in mine]
         if all(v is not None for v in r2):
             row["estimator_r2_median"] = float(np.median(r2))
-        if family(name) == "Deco":
+        if variant_family(name) == "Deco":
             central = {r["seed"]: r for r in records if r["variant"] == name[0] + "-Central"}
             key = "truncated_learned_mean_over_agents" if name == "Q-Deco" else "learned_mean_over_agents"
             gaps = [
@@ -396,7 +396,7 @@ def plot_curves(records: list[dict], refs: dict[int, dict], family: str, path: s
     for r in records:
         if not r["variant"].startswith(family) or r["seed"] != seed:
             continue
-        c = "tab:purple" if r["variant"] == "Q-Deco-joint" else colours[family(r["variant"])]
+        c = "tab:purple" if r["variant"] == "Q-Deco-joint" else colours[variant_family(r["variant"])]
         axes[0].plot(r["curve"]["t"], r["curve"]["running_average"], color=c, lw=1.8, label=r["variant"])
         axes[0].plot(r["curve"]["t"][::5], r["curve"]["J"][::5], "o", color=c, ms=3.5)
     for value, name, ls in (
@@ -421,7 +421,7 @@ def plot_curves(records: list[dict], refs: dict[int, dict], family: str, path: s
                 for r in mine
             ]
         )
-        c = "tab:purple" if name == "Q-Deco-joint" else colours[family(name)]
+        c = "tab:purple" if name == "Q-Deco-joint" else colours[variant_family(name)]
         axes[1].plot(t, closed.mean(axis=0), color=c, lw=2, label=f"{name} ({len(mine)} seeds)")
         axes[1].fill_between(t, closed.min(axis=0), closed.max(axis=0), color=c, alpha=0.15)
     axes[1].axhline(1.0, color="k", ls="-.", lw=1, label="linear-class ceiling")
@@ -630,7 +630,7 @@ def feature_study(args: argparse.Namespace, setting: dict) -> None:
             mine = [r for r in records if "Central" in r["variant"] or r["reward_features"] == k]
             rows = summarise(mine, refs)
             for row in rows:
-                if family(row["variant"]) == "Deco":
+                if variant_family(row["variant"]) == "Deco":
                     central = next(c for c in rows if c["variant"] == row["variant"][0] + "-Central")
                     out.append(
                         {
@@ -652,7 +652,7 @@ def feature_study(args: argparse.Namespace, setting: dict) -> None:
         json.dump({"setting": setting, "seeds": args.seeds, "table": out}, f, indent=2)
 
 
-def family(name: str) -> str:
+def variant_family(name: str) -> str:
     """:return: ``"Deco"``, ``"Central"``, ``"Decentral"`` or ``"Independent"`` (``"Q-Deco-joint"`` is a Deco)"""
     return name.split("-")[1]
 
@@ -670,7 +670,7 @@ def uses_estimator(name: str) -> bool:
 def effective_options(name: str, config: dict) -> dict:
     """The part of an ablation config that changes variant ``name`` (see :data:`ABLATION_CONFIGS`)."""
     algo = VARIANTS[name]
-    kind = family(name)
+    kind = variant_family(name)
     out = {}
     if "mu_source" in config and algo.reward_source == "estimate":
         out["mu_source"] = config["mu_source"]
@@ -776,7 +776,7 @@ def ablation_table(records: list[dict], refs: dict[int, dict]) -> list[dict]:
             if all(v is not None for v in r2):
                 row["estimator_r2_final"] = r2
                 row["estimator_r2_median"] = float(np.median(r2))
-            if family(name) == "Deco":
+            if variant_family(name) == "Deco":
                 central = name[0] + "-Central"
                 gains = [find(central, seed, effective_options(central, config))["gain"] for seed in seeds]
                 # A Central that has not moved (e.g. still in its warm-up) gives no ratio.
