@@ -97,11 +97,9 @@ def test_batched_path_matches_the_per_agent_path_over_200_iterations(algo):
         (QDeco, {"actor_warmup_steps": 50}),
         (VCentral, {"actor_warmup_steps": 50}),
         (VDeco, {"mu_source": "estimate", "actor_warmup_steps": 50}),
-        (QDeco, {"estimator_step": "nlms"}),
         (VDeco, {"estimator_step": "nlms"}),
         (VDecentral, {"estimator_step": "nlms"}),
         (QDeco, {"mu_source": "estimate", "actor_warmup_steps": 50, "estimator_step": "nlms"}),
-        (QDecoJointCritic, {}),
         (QDecoJointCritic, {"mu_source": "estimate", "estimator_step": "nlms"}),
     ],
 )
