@@ -25,7 +25,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper
 
-from sb3_deco.common.utils import executed_box_action
+from sb3_deco.common.utils import executed_box_action, flat_dim
 from sb3_deco.common.vec_env import JointStep, JointVecEnv
 
 #: The JointVecEnv attributes the main process mirrors (read once from worker 0).
@@ -42,7 +42,6 @@ SPACE_ATTRIBUTES = (
 
 def _worker(remote: Connection, parent: Connection, fns: CloudpickleWrapper) -> None:
     parent.close()
-    joint: JointVecEnv | None = None
     try:
         joint = JointVecEnv(fns.var)
         remote.send(("ok", {name: getattr(joint, name) for name in SPACE_ATTRIBUTES}))
@@ -167,7 +166,7 @@ class SubprocJointVecEnv:
 
     @property
     def state_dim(self) -> int:
-        return int(np.prod(self.state_space.shape or ()))
+        return flat_dim(self.state_space)
 
     def seed(self, seed: int | None) -> None:
         """:param seed: copy ``k`` is reset with ``seed + k`` at the next :meth:`reset`"""
