@@ -61,12 +61,14 @@ def worker(rank, world, port, out, job):
     os._exit(0)  # do not wait for dead peers in destroy_process_group
 
 
-def run(world, job, tmp_path):
+def run(world, job, tmp_path, target=worker, wait=90):
+    """Start ``world`` ranks of ``target``; join each alone (a dead rank must not stop the others, as
+    ``ProcessContext.join`` would); return what each rank that finished saved."""
     ctx = mp.start_processes(
-        worker, args=(world, free_port(), str(tmp_path), job), nprocs=world, join=False, start_method="spawn"
+        target, args=(world, free_port(), str(tmp_path), job), nprocs=world, join=False, start_method="spawn"
     )
     for p in ctx.processes:
-        p.join(90)
+        p.join(wait)
     return {r: th.load(tmp_path / f"rank{r}.pt") for r in range(world) if (tmp_path / f"rank{r}.pt").exists()}
 
 

@@ -21,7 +21,8 @@ with one rollout per iteration the difference is one mixing step of lag, and usi
 from __future__ import annotations
 
 import inspect
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -274,6 +275,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.mu = 0.0
         #: False for agents whose critic is agent 0's (shared critic): only its owner trains it.
         self.trains_critic = True
+        #: This agent's own (torch, numpy) random states, or None to draw from the global streams as SB3 does
+        #: (:meth:`own_random_streams`).
+        self._rng_streams: tuple[th.Tensor, dict[str, Any]] | None = None
         self.state_space = state_space if state_space is not None else getattr(env, "state_space", None)
         if joint_action_spaces is None:
             joint_action_spaces = getattr(env, "joint_action_spaces", None)
@@ -461,7 +465,45 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     def _excluded_save_params(self) -> list[str]:
         # The reward replay is training data, not model state (and would weigh megabytes per agent).
-        return [*super()._excluded_save_params(), "_reward_replay", "_fit_data"]
+        return [*super()._excluded_save_params(), "_reward_replay", "_fit_data", "_rng_streams"]
+
+    # ------------------------------------------------------------ random streams (issue 10)
+    def own_random_streams(self, state: tuple[th.Tensor, dict[str, Any]] | None = None) -> None:
+        """
+        Give this agent its own torch and numpy random streams: from then on, what it draws inside
+        :meth:`random_streams` (action sampling, minibatch order, the estimator's shuffles) no longer depends on
+        what other agents or the user draw. That is what lets a team split over processes repeat the in-process
+        run exactly, whatever the agents' order or placement.
+
+        :param state: the streams' state, as :attr:`random_state` returns it; by default the global streams' state
+            now (right after construction, which seeds them with this agent's seed, that is a function of the seed
+            alone)
+        """
+        # The legacy global numpy stream is the one SB3 draws minibatch orders from, so it is what is swapped.
+        if state is None:
+            state = (th.random.get_rng_state(), dict(np.random.get_state(legacy=False)))  # type: ignore[arg-type]  # noqa: NPY002
+        self._rng_streams = (state[0].clone(), dict(state[1]))
+
+    @property
+    def random_state(self) -> tuple[th.Tensor, dict[str, Any]] | None:
+        """:return: the state of this agent's own streams (None when it draws from the global ones)"""
+        return self._rng_streams
+
+    @contextmanager
+    def random_streams(self) -> Iterator[None]:
+        """Run the block on this agent's own streams (if it has them), and put the global ones back after."""
+        if self._rng_streams is None:
+            yield
+            return
+        outer = th.random.get_rng_state(), np.random.get_state()  # noqa: NPY002
+        th.random.set_rng_state(self._rng_streams[0])
+        np.random.set_state(self._rng_streams[1])  # type: ignore[arg-type]  # noqa: NPY002
+        try:
+            yield
+        finally:
+            self._rng_streams = (th.random.get_rng_state(), dict(np.random.get_state(legacy=False)))  # type: ignore[arg-type]  # noqa: NPY002
+            th.random.set_rng_state(outer[0])
+            np.random.set_state(outer[1])  # noqa: NPY002
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts = ["policy", "policy.optimizer"]

@@ -1,7 +1,8 @@
 """Consensus between processes on ``torch.distributed``: messages cross graph edges only (issue 10).
 
 Each rank owns some agents (agent ``i`` on rank ``i % world_size`` by default). A mixing round is one batch of
-point-to-point messages (``isend``/``irecv``, gloo on CPU; nccl on GPU is the same code but untested here): every
+point-to-point messages (``isend``/``irecv`` over gloo, also when the learners train on a GPU: the messages are
+small CPU vectors, which nccl cannot carry, so a job that uses nccl passes a gloo ``group``): every
 agent sends its vector to each neighbour whose edge is up this round, to the neighbour's rank, in a fixed order
 (sorted by sender, then receiver; the tag encodes the pair). Vectors of agents on the same rank never leave it.
 What crosses the network per round is one vector (plus one float) per live edge and direction: parameters only,
@@ -25,6 +26,7 @@ from __future__ import annotations
 import datetime
 import logging
 from collections.abc import Sequence
+from typing import Any
 
 import networkx as nx
 import numpy as np
@@ -41,6 +43,43 @@ class PeerFailureError(RuntimeError):
     """A neighbouring rank died or did not answer within the timeout (``on_peer_failure="raise"``)."""
 
 
+def exchange(
+    sends: dict[int, th.Tensor],
+    receives: dict[int, th.Tensor],
+    tag: int,
+    timeout: datetime.timedelta,
+    group: dist.ProcessGroup | None = None,
+) -> set[int]:
+    """
+    Post every send, then every receive (each in rank order), and wait for each within ``timeout``.
+
+    :param sends: peer rank -> tensor to send it
+    :param receives: peer rank -> buffer to receive its tensor into
+    :param tag: the message tag (both ends use the same)
+    :param timeout: how long each wait may take
+    :param group: the process group
+    :return: the peers that failed: the connection reset, or no answer in time
+    """
+    failed: set[int] = set()
+    works: list[tuple[int, Any]] = []
+    for op, tensors in ((dist.isend, sends), (dist.irecv, receives)):
+        for peer, tensor in sorted(tensors.items()):
+            if peer in failed:
+                continue
+            try:
+                works.append((peer, op(tensor, peer, group=group, tag=tag)))
+            except RuntimeError:  # the connection to a dead rank is already known to be gone
+                failed.add(peer)
+    for peer, work in works:
+        if peer in failed:
+            continue
+        try:
+            work.wait(timeout)
+        except RuntimeError:
+            failed.add(peer)
+    return failed
+
+
 class DistributedConsensus:
     """
     The consensus step of a team whose agents live in several processes.
@@ -49,6 +88,7 @@ class DistributedConsensus:
     :param agents: all agents' names, in ``possible_agents`` order
     :param owners: agent index -> the rank that holds it (default ``i % world_size``)
     :param rounds: mixing rounds per :meth:`mix`
+    :param fit_blocks: as for :class:`~sb3_deco.common.consensus.ConsensusManager` (used by a team)
     :param edge_drop_prob: probability that an edge is down in a round (drawn from ``seed`` on every rank alike)
     :param seed: seed of the edge-drop draws; must be equal on all ranks
     :param aggregation: ``"mean"`` (Metropolis weights) or ``"wmsr"`` (resilient, see
@@ -57,6 +97,7 @@ class DistributedConsensus:
     :param timeout: seconds to wait for a neighbour's message before treating its rank as failed
     :param on_peer_failure: ``"raise"`` or ``"drop"`` (see the module doc)
     :param group: the process group (the default group when None)
+    :param allow_disconnected: accept a disconnected graph, as for the in-process manager
     """
 
     def __init__(
@@ -65,6 +106,7 @@ class DistributedConsensus:
         agents: Sequence[str],
         owners: Sequence[int] | None = None,
         rounds: int = 1,
+        fit_blocks: int = 1,
         edge_drop_prob: float = 0.0,
         seed: int | None = None,
         aggregation: str = "mean",
@@ -72,6 +114,7 @@ class DistributedConsensus:
         timeout: float = 30.0,
         on_peer_failure: str = "raise",
         group: dist.ProcessGroup | None = None,
+        allow_disconnected: bool = False,
     ):
         if on_peer_failure not in FAILURE_MODES:
             raise ValueError(f"on_peer_failure must be one of {FAILURE_MODES}, got {on_peer_failure!r}")
@@ -79,8 +122,23 @@ class DistributedConsensus:
             raise ValueError(f"unknown aggregation {aggregation!r}; choose one of {AGGREGATIONS}")
         if not dist.is_initialized():
             raise RuntimeError("torch.distributed is not initialised: call init_process_group first (or use torchrun)")
+        if dist.get_backend(group) == "nccl":
+            raise ValueError(
+                "the messages are small CPU vectors, which nccl cannot carry: pass a gloo group, e.g. "
+                "group=torch.distributed.new_group(backend='gloo') beside the nccl one (the learners may stay on GPU)"
+            )
         # The in-process manager checks the graph and draws the live edges, identically on every rank.
-        self.manager = ConsensusManager(graph, agents, rounds=rounds, edge_drop_prob=edge_drop_prob, seed=seed)
+        self.manager = ConsensusManager(
+            graph,
+            agents,
+            rounds=rounds,
+            fit_blocks=fit_blocks,
+            edge_drop_prob=edge_drop_prob,
+            seed=seed,
+            allow_disconnected=allow_disconnected,
+            aggregation=aggregation,
+            trim=trim,
+        )
         self.agents = list(agents)
         self.group = group
         self.rank = dist.get_rank(group)
@@ -90,6 +148,7 @@ class DistributedConsensus:
             raise ValueError(f"owners must give a rank in 0..{world - 1} for each of the {len(self.agents)} agents")
         self.local = [i for i, r in enumerate(self.owners) if r == self.rank]
         self.rounds, self.aggregation, self.trim = int(rounds), aggregation, int(trim)
+        self.fit_blocks = self.manager.fit_blocks
         self.timeout = datetime.timedelta(seconds=float(timeout))
         self.on_peer_failure = on_peer_failure
         #: Agents whose rank failed (``"drop"``); they are out of the graph from then on.
@@ -98,6 +157,28 @@ class DistributedConsensus:
         self.events: list[tuple[int, str]] = []
         self.num_rounds = 0
         self._components = 1
+
+    # What a saved team records, as the in-process manager gives it (DecoTeam.load rebuilds that manager).
+    def config(self) -> dict:
+        """:return: the settings, as :meth:`ConsensusManager.config` gives them"""
+        return self.manager.config()
+
+    def rng_state(self) -> dict:
+        """:return: the state of the edge-drop draws (equal on every rank)"""
+        return self.manager.rng_state()
+
+    def set_rng_state(self, state: dict) -> None:
+        """Continue the edge-drop draws from :meth:`rng_state`."""
+        self.manager.set_rng_state(state)
+
+    def edges(self) -> list[tuple[str, str]]:
+        """:return: the graph's edges as agent-name pairs"""
+        return self.manager.edges()
+
+    @property
+    def dead_ranks(self) -> set[int]:
+        """:return: the ranks dropped after a failure (``"drop"``)"""
+        return {self.owners[i] for i in self.dead}
 
     def _tag(self, src: int, dst: int) -> int:
         return src * len(self.agents) + dst
@@ -148,7 +229,7 @@ class DistributedConsensus:
             except RuntimeError:
                 failed_ranks.add(peer)
         if failed_ranks:
-            self._on_failure(failed_ranks)
+            self.handle_failure(failed_ranks)
         mixed = {}
         for i in self.local:
             neighbours = [int(j) for j in np.flatnonzero(live[i]) if self.owners[j] not in failed_ranks]
@@ -176,7 +257,13 @@ class DistributedConsensus:
             failed.add(peer)
             return None
 
-    def _on_failure(self, ranks: set[int]) -> None:
+    def handle_failure(self, ranks: set[int]) -> None:
+        """
+        React to ranks found dead (here, or by a team's other messages): raise, or drop their agents.
+
+        :param ranks: the ranks that failed
+        :raises PeerFailureError: with ``on_peer_failure="raise"``, naming the ranks and their agents
+        """
         lost = sorted(i for i, r in enumerate(self.owners) if r in ranks)
         names = [self.agents[i] for i in lost]
         message = f"rank(s) {sorted(ranks)} holding agent(s) {names} died or did not answer within {self.timeout}"

@@ -47,6 +47,31 @@ TEAM_FILE = "team.json"
 TEAM_FORMAT = "sb3_deco.team/1"
 LATEST_FILE = "LATEST"
 REPLAY_SUFFIX = ".replay.pt"
+RNG_SUFFIX = ".rng.pt"
+
+
+def encode_random_state(state: tuple[th.Tensor, dict[str, Any]]) -> dict[str, Any]:
+    """:return: an agent's own (torch, numpy) stream state as tensors and numbers (``weights_only`` loads it)"""
+    torch_state, np_state = state
+    return {
+        "torch": torch_state,
+        "numpy_key": th.from_numpy(np.asarray(np_state["state"]["key"], dtype=np.int64)),
+        "numpy_pos": int(np_state["state"]["pos"]),
+        "numpy_has_gauss": int(np_state["has_gauss"]),
+        "numpy_gauss": float(np_state["gauss"]),
+    }
+
+
+def decode_random_state(data: dict[str, Any]) -> tuple[th.Tensor, dict[str, Any]]:
+    """The inverse of :func:`encode_random_state`."""
+    key = data["numpy_key"].numpy().astype(np.uint32)
+    np_state = {
+        "bit_generator": "MT19937",
+        "state": {"key": key, "pos": int(data["numpy_pos"])},
+        "has_gauss": int(data["numpy_has_gauss"]),
+        "gauss": float(data["numpy_gauss"]),
+    }
+    return data["torch"], np_state
 
 
 def check_save_path(path: str) -> None:
@@ -81,6 +106,13 @@ def team_folder(path: str) -> str:
 
 def save_team(team: DecoTeam, path: str, include_replay: bool = False) -> None:
     """Write ``team`` into folder ``path`` (see the module doc); :meth:`DecoTeam.save` calls this."""
+    save_agents(team, path, include_replay)
+    if team.writes_team_file:
+        save_team_file(team, path)
+
+
+def save_agents(team: DecoTeam, path: str, include_replay: bool = False) -> None:
+    """Write the files of the team's agents in this process (zips, replays, random streams) into ``path``."""
     check_save_path(path)
     os.makedirs(path, exist_ok=True)
     for agent, model in team.models.items():
@@ -88,6 +120,13 @@ def save_team(team: DecoTeam, path: str, include_replay: bool = False) -> None:
         replay = getattr(model, "_reward_replay", None)
         if include_replay and replay is not None:
             th.save(replay, os.path.join(path, agent + REPLAY_SUFFIX))
+        if model.random_state is not None:
+            # The agent's own streams go on where they stopped (rng_streams="agent").
+            th.save(encode_random_state(model.random_state), os.path.join(path, agent + RNG_SUFFIX))
+
+
+def save_team_file(team: DecoTeam, path: str) -> None:
+    """Write ``team.json``: the agents, graph, consensus settings and state, spaces and step count."""
     meta = {
         "format": TEAM_FORMAT,
         "sb3_deco_version": __version__,
@@ -101,6 +140,7 @@ def save_team(team: DecoTeam, path: str, include_replay: bool = False) -> None:
         "consensus_rng_state": team.consensus.rng_state(),
         "n_envs": team.n_envs,
         "seed": team.seed,
+        "rng_streams": team.rng_streams,
         "num_timesteps": team.num_timesteps,
         "observation_spaces": [repr(sp) for sp in team.joint_env.observation_spaces],
         "action_spaces": [repr(sp) for sp in team.joint_env.action_spaces],
@@ -277,6 +317,7 @@ def load_team(
     seed = consensus.pop("seed", None)
     team = cls.__new__(cls)
     team.torch_threads = torch_threads
+    team.rng_streams = meta.get("rng_streams", "global")
     if is_batched_env(env):
         n = int(env.num_envs)  # type: ignore[union-attr]
     elif n_envs is None:
@@ -340,4 +381,9 @@ def _load_agent(
     replay_file = os.path.join(path, agent + REPLAY_SUFFIX)
     if os.path.exists(replay_file):
         model._reward_replay = th.load(replay_file, map_location=model.device, weights_only=True)
+    if team.rng_streams == "agent":
+        rng_file = os.path.join(path, agent + RNG_SUFFIX)
+        if not os.path.exists(rng_file):
+            raise FileNotFoundError(f"missing random-stream file {rng_file!r} of a team saved with rng_streams='agent'")
+        model.own_random_streams(decode_random_state(th.load(rng_file, weights_only=True)))
     return model

@@ -54,6 +54,16 @@ from sb3_deco.common.vec_env import (
 SelfDecoTeam = TypeVar("SelfDecoTeam", bound="DecoTeam")
 
 
+RNG_STREAMS = ("global", "agent")
+
+
+def check_rng_streams(rng_streams: str) -> str:
+    """:raises ValueError: unless ``rng_streams`` is one of :data:`RNG_STREAMS`"""
+    if rng_streams not in RNG_STREAMS:
+        raise ValueError(f"rng_streams must be one of {RNG_STREAMS}, got {rng_streams!r}")
+    return rng_streams
+
+
 class DecoTeam:
     """
     A networked team: one SB3-style learner per agent, one joint env, one consensus manager.
@@ -85,8 +95,22 @@ class DecoTeam:
         (:class:`~sb3_deco.common.subproc_vec_env.SubprocJointVecEnv`; same results as in-process). 0 (default)
         steps them in this process. Workers pay where the env's own stepping dominates and cores are free
         (README "Speed" has the measurements); ignored for batched envs, which step all copies at once
+    :param rng_streams: ``"global"`` (default): the agents draw actions, minibatch orders and the estimators'
+        shuffles from torch's and numpy's global streams, one after the other, as SB3 models do (the README's
+        results were made so). ``"agent"``: each agent draws from its own streams, which start where its
+        construction (seeded with ``seed + i``) left the global ones, so that no agent's draws depend on another's;
+        a team split over processes (:class:`~sb3_deco.common.distributed_team.DistributedDecoTeam`) repeats such a
+        run exactly (issue 10)
     :param algo_kwargs: passed to every agent's ``algo_class`` (``policy`` included, default ``"MlpPolicy"``)
     """
+
+    #: Whether :meth:`save` writes ``team.json`` and this process the team monitor (in a team split over
+    #: processes, one process does).
+    writes_team_file = True
+    #: Whether the consensus disagreement is logged (it needs every agent's vector, so not per process).
+    logs_disagreement = True
+    agents: list[str]
+    _env_index: dict[str, int]
 
     def __init__(
         self,
@@ -103,6 +127,7 @@ class DecoTeam:
         torch_threads: int | None = 1,
         fixed_policies: dict[str, Any] | None = None,
         env_workers: int = 0,
+        rng_streams: str = "global",
         **algo_kwargs: Any,
     ):
         if not (isinstance(algo_class, type) and issubclass(algo_class, DecoOnPolicyAlgorithm)):
@@ -120,23 +145,10 @@ class DecoTeam:
             fixed_policies=fixed_policies,
             env_workers=env_workers,
         )
-        for agent in self.agents:
-            space = self.joint_env.action_spaces[self._env_index[agent]]
-            if not algo_class.supports_action_space(space):
-                raise ValueError(f"{algo_class.__name__} does not support {agent}'s action space {space}")
+        self._check_action_spaces()
         self.torch_threads = torch_threads
-        policy = algo_kwargs.pop("policy", "MlpPolicy")
-        estimator_seed = algo_kwargs.pop("estimator_seed", int(np.random.default_rng(seed).integers(2**31 - 1)))
-        self.models: dict[str, DecoOnPolicyAlgorithm] = {}
-        for i, agent in enumerate(self.agents):
-            self.models[agent] = algo_class(
-                policy,
-                AgentVecEnv(self.joint_env, self._env_index[agent]),
-                seed=None if seed is None else seed + i,
-                estimator_seed=estimator_seed,
-                device=device,
-                **algo_kwargs,
-            )
+        self.rng_streams = check_rng_streams(rng_streams)
+        self._build_models(self.agents, seed, device, algo_kwargs)
         self._tie_critics()
 
     def _init_runtime(
@@ -155,6 +167,7 @@ class DecoTeam:
         env_workers: int = 0,
     ) -> None:
         self.algo_class = algo_class
+        self.rng_streams = getattr(self, "rng_streams", "global")
         self.n_envs = check_n_envs(n_envs)
         self.seed = seed
         self.verbose = verbose
@@ -209,6 +222,34 @@ class DecoTeam:
         self._t_start = time.time()
         self.last_metrics: dict[str, float] = {}
 
+    def _check_action_spaces(self) -> None:
+        for agent in self.agents:
+            space = self.joint_env.action_spaces[self._env_index[agent]]
+            if not self.algo_class.supports_action_space(space):
+                raise ValueError(f"{self.algo_class.__name__} does not support {agent}'s action space {space}")
+
+    def _build_models(
+        self, agents: list[str], seed: int | None, device: th.device | str, algo_kwargs: dict[str, Any]
+    ) -> None:
+        # Agent i is built with seed + i (i its index in the team), so that a subset of the agents, built alone in
+        # another process, starts from the same networks and streams.
+        policy = algo_kwargs.pop("policy", "MlpPolicy")
+        estimator_seed = algo_kwargs.pop("estimator_seed", int(np.random.default_rng(seed).integers(2**31 - 1)))
+        self.models: dict[str, DecoOnPolicyAlgorithm] = {}
+        for agent in agents:
+            i = self.agents.index(agent)
+            model = self.algo_class(
+                policy,
+                AgentVecEnv(self.joint_env, self._env_index[agent]),
+                seed=None if seed is None else seed + i,
+                estimator_seed=estimator_seed,
+                device=device,
+                **algo_kwargs,
+            )
+            if self.rng_streams == "agent":
+                model.own_random_streams()
+            self.models[agent] = model
+
     def _tie_critics(self) -> None:
         # The Central baselines use one critic: agent 0's, which only agent 0 trains.
         if not self.algo_class.shares_critic:
@@ -222,12 +263,16 @@ class DecoTeam:
     @property
     def num_timesteps(self) -> int:
         """Joint env steps taken so far (each agent's ``num_timesteps``)."""
-        return self.models[self.agents[0]].num_timesteps
+        return next(iter(self.models.values())).num_timesteps
+
+    def _model_env_indices(self) -> list[int]:
+        """:return: the env index of each of this process's learners, in :attr:`models` order"""
+        return [self._env_index[a] for a in self.models]
 
     def _reset_episode_stats(self) -> None:
         self._ep_team_return = np.zeros(self.n_envs)
         self._ep_score = np.zeros(self.n_envs)
-        self._ep_agent_return = np.zeros((self.n_envs, len(self.agents)))
+        self._ep_agent_return = np.zeros((self.n_envs, len(getattr(self, "models", self.agents))))
         self._ep_length = np.zeros(self.n_envs, dtype=np.int64)
 
     # ------------------------------------------------------------------ callbacks and logging
@@ -243,14 +288,15 @@ class DecoTeam:
         # plain functions are shared, SB3 wraps them per model.
         per_agent = [
             [cb if i == 0 or not isinstance(cb, BaseCallback) else copy.deepcopy(cb) for cb in items]
-            for i in range(len(self.agents))
+            for i in range(len(self.models))
         ]
         lists = []
-        for agent, cbs in zip(self.agents, per_agent, strict=True):
+        first = next(iter(self.models))
+        for agent, cbs in zip(self.models, per_agent, strict=True):
             for cb in cbs:
                 if isinstance(cb, BaseCallback):
                     self._prefix_checkpoints(cb, agent)
-            if progress_bar and agent == self.agents[0]:
+            if progress_bar and agent == first:
                 # One bar for the team: agent 0 counts the joint steps.
                 cbs.append(ProgressBarCallback())
             lists.append(CallbackList([self._as_callback(cb) for cb in cbs]))
@@ -260,21 +306,29 @@ class DecoTeam:
     def _as_callback(callback: Any) -> BaseCallback:
         return callback if isinstance(callback, BaseCallback) else ConvertCallback(callback)
 
+    def _run_dir(self, tb_log_name: str, reset_num_timesteps: bool) -> str:
+        """:return: the TensorBoard run folder, numbered as SB3 numbers its runs"""
+        assert self.tensorboard_log is not None
+        run_id = get_latest_run_id(self.tensorboard_log, tb_log_name) + (1 if reset_num_timesteps else 0)
+        return os.path.join(self.tensorboard_log, f"{tb_log_name}_{max(run_id, 1)}")
+
+    #: The run sub-folder of the team-level TensorBoard scalars.
+    team_log_folder = "team"
+
     def _configure_logging(self, tb_log_name: str, reset_num_timesteps: bool) -> str | None:
         run_dir = None
         if self.tensorboard_log is not None:
-            run_id = get_latest_run_id(self.tensorboard_log, tb_log_name) + (1 if reset_num_timesteps else 0)
-            run_dir = os.path.join(self.tensorboard_log, f"{tb_log_name}_{max(run_id, 1)}")
+            run_dir = self._run_dir(tb_log_name, reset_num_timesteps)
             for agent, model in self.models.items():
                 model.set_logger(configure(os.path.join(run_dir, agent), ["tensorboard"]))
-            self.logger = configure(os.path.join(run_dir, "team"), ["tensorboard"])
+            self.logger = configure(os.path.join(run_dir, self.team_log_folder), ["tensorboard"])
         else:
             for model in self.models.values():
                 model.set_logger(Logger(None, []))
             self.logger = Logger(None, [])
         monitor_dir = self.monitor_dir or run_dir
         self._close_monitor()
-        if monitor_dir is not None:
+        if monitor_dir is not None and self.writes_team_file:
             os.makedirs(monitor_dir, exist_ok=True)
             path = os.path.join(monitor_dir, "team.monitor.csv")
             fresh = reset_num_timesteps or not os.path.exists(path)
@@ -375,7 +429,8 @@ class DecoTeam:
                 if log_interval is not None and iteration % log_interval == 0:
                     self._dump_logs(iteration)
                 for model in self.models.values():
-                    model.train()
+                    with model.random_streams():
+                        model.train()
                 # Team callbacks see every agent updated (and may evaluate on the training env itself).
                 keep_going = all([team_cb.on_update() for team_cb in team_callbacks])
                 if self._obs is None:
@@ -407,11 +462,12 @@ class DecoTeam:
             model.rollout_buffer.reset()
             cb.on_rollout_start()
         assert self._obs is not None and self._states is not None
+        names = list(self.models)
         for n_step in range(n_steps):
             # What the networks read (the raw arrays unless `normalize` is on).
             obs = {a: m.model_obs(self._obs[a]) for a, m in self.models.items()}
             states = {a: m.model_states(self._states) for a, m in self.models.items()}
-            sampled = [m.act(obs[a]) for a, m in self.models.items()]
+            sampled = [self._draw(m, obs[a]) for a, m in self.models.items()]
             own = {a: m.executed_actions(act) for (a, m), (act, _) in zip(self.models.items(), sampled, strict=True)}
             step = self.joint_env.step(self._env_actions(own, self._obs))
             dones = step.dones
@@ -427,8 +483,8 @@ class DecoTeam:
                         "team": self,
                         "n_steps": n_step,
                         "actions": sampled[i][0],
-                        "new_obs": step.obs[self.agents[i]],
-                        "rewards": step.rewards[:, self._env_index[self.agents[i]]],
+                        "new_obs": step.obs[names[i]],
+                        "rewards": step.rewards[:, self._env_index[names[i]]],
                         "dones": dones,
                         "infos": agent_infos[i],
                         "rollout_buffer": model.rollout_buffer,
@@ -475,7 +531,7 @@ class DecoTeam:
         :return: the learners' private rewards ``(n_envs, n_learners)`` and ``r̄`` as they train on them: divided by
             the team's reward scale when ``normalize`` asks for it (:mod:`~sb3_deco.common.normalization`)
         """
-        private = step.rewards[:, self.joint_env.team_indices]
+        private = step.rewards[:, self._model_env_indices()]
         normalizers = [m.normalizer for m in self.models.values() if m.normalizer is not None]
         if not normalizers or normalizers[0].ret_rms is None:
             return private, step.team_rewards
@@ -490,11 +546,24 @@ class DecoTeam:
         :param obs: env agent -> ``(n, *obs_shape)`` observations (the fixed agents act on theirs)
         :return: every env agent's executed actions, in ``possible_agents`` order
         """
+        own = self._all_actions(own)
         out = []
         for i, agent in enumerate(self.env_agents):
             action = own[agent] if agent in own else self._fixed_action(agent, obs[agent])
             out.append(self.joint_env.executed_action(i, action))
         return out
+
+    def _all_actions(self, own: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """
+        :param own: this process's learners -> executed actions
+        :return: every learner's executed actions (a team split over processes exchanges them here)
+        """
+        return own
+
+    @staticmethod
+    def _draw(model: DecoOnPolicyAlgorithm, obs: np.ndarray) -> tuple[np.ndarray, th.Tensor]:
+        with model.random_streams():
+            return model.act(obs)
 
     def _fixed_action(self, agent: str, obs: np.ndarray) -> np.ndarray:
         policy = self.fixed_policies[agent]
@@ -504,16 +573,16 @@ class DecoTeam:
 
     def _sample_joint_action(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """:return: ``(n_envs, joint_action_dim)`` a joint action drawn from the current policies at ``obs``"""
-        own = {a: m.executed_actions(m.act(m.model_obs(obs[a]))[0]) for a, m in self.models.items()}
+        own = {a: m.executed_actions(self._draw(m, m.model_obs(obs[a]))[0]) for a, m in self.models.items()}
         return joint_action_vector(self.joint_env.action_spaces, self._env_actions(own, obs))
 
     def _track_episodes(self, step: Any) -> list[list[dict[str, Any]]]:
         """Per-agent SB3-style infos (``episode``, ``TimeLimit.truncated``, ``terminal_observation``); the monitor."""
         self._ep_team_return += step.team_rewards
         self._ep_score += step.scores
-        self._ep_agent_return += step.rewards[:, self.joint_env.team_indices]
+        self._ep_agent_return += step.rewards[:, self._model_env_indices()]
         self._ep_length += 1
-        per_agent: list[list[dict[str, Any]]] = [[] for _ in self.agents]
+        per_agent: list[list[dict[str, Any]]] = [[] for _ in self.models]
         elapsed = round(time.time() - self._t_start, 6)
         for k in range(self.n_envs):
             done = bool(step.dones[k])
@@ -529,7 +598,7 @@ class DecoTeam:
                     self._monitor_writer.writerow(
                         [round(team_ep["r"], 6), team_ep["l"], elapsed, round(team_ep["score"], 6)]
                     )
-            for i, agent in enumerate(self.agents):
+            for i, agent in enumerate(self.models):
                 info = dict(step.infos[k][agent])
                 if done:
                     info["TimeLimit.truncated"] = bool(step.truncated[k])
@@ -568,26 +637,28 @@ class DecoTeam:
         for r in range(max(rounds, 1)):
             if r < blocks:
                 for model in models:
-                    model.local_update(r, blocks)
+                    with model.random_streams():
+                        model.local_update(r, blocks)
             if rounds == 0:
                 continue
             vectors = {a: m.consensus_vector() for a, m in self.models.items()}
             mixed = self.consensus.mix(vectors, rounds=1)  # type: ignore[arg-type]
             for agent, model in self.models.items():
                 model.load_consensus_vector(mixed[agent])
-            if r == blocks - 1:
+            if r == blocks - 1 and self.logs_disagreement:
                 self.logger.record("team/disagreement_before_mixing", ConsensusManager.disagreement(vectors))  # type: ignore[arg-type]
-        if rounds > 0:
+        if rounds > 0 and self.logs_disagreement:
             self.logger.record("team/consensus_disagreement", ConsensusManager.disagreement(mixed))
         for model in models:
-            model.finish_rollout()
+            with model.random_streams():
+                model.finish_rollout()
 
     def _log_estimator_error(self) -> None:
         # Fresh steps, predicted with the λ of the last consensus: how well each agent knows the team reward.
         # Only the logger sees r̄; the Deco agents never train on it.
         if not self.algo_class.uses_reward_estimator:
             return
-        first = self.models[self.agents[0]].rollout_buffer
+        first = next(iter(self.models.values())).rollout_buffer
         states, joint, target = first.flat("states"), first.flat("joint_actions"), first.flat("team_rewards")
         variance = float(np.var(target))
         r2s, mses = [], []
@@ -658,7 +729,8 @@ class DecoTeam:
         actions = {}
         for agent, obs in observation.items():
             if agent in self.models:
-                actions[agent] = self.models[agent].predict(obs, deterministic=deterministic)[0]
+                with self.models[agent].random_streams():
+                    actions[agent] = self.models[agent].predict(obs, deterministic=deterministic)[0]
                 continue
             space = self.joint_env.observation_spaces[self._env_index[agent]]
             single = np.asarray(obs).shape == space.shape

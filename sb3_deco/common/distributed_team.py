@@ -1,0 +1,314 @@
+"""A team whose agents live in several processes, on ``torch.distributed`` (issue 10).
+
+**Design: replicated seeded envs, joint action exchanged each step.** Every rank holds a full copy of the joint env
+(the same ``n_envs`` copies, reset with the same seeds) and the learners of its own agents only (agent ``i`` on rank
+``owners[i]``, default ``i % world_size``). At every joint step each rank samples its agents' actions and sends them
+to every other rank; with all the actions, every replica takes the same step and sees the same observations, so
+each agent trains on exactly what it would see in one process. Between rollouts, consensus runs on
+:class:`~sb3_deco.common.distributed.DistributedConsensus`: parameter vectors cross graph edges only.
+
+What crosses the network, per rollout of ``n_steps`` steps of ``n_envs`` copies:
+
+- actions: each rank sends ``n_steps · n_envs · Σ_{its agents} d_i`` float64 values to each other rank (``d_i`` is
+  1 for a Discrete agent, the action size for Box); for the joint critics one more step's worth at each rollout's
+  end and at every truncation;
+- consensus: ``rounds`` messages of one parameter vector (and one float) per live edge and direction.
+
+Rewards never cross: each replica computes every reward, but an agent's learner reads only its own (and the team's
+average only for logging, as in one process). The price of replication is that every rank steps the whole env.
+
+**Randomness.** Every agent draws from its own streams (``rng_streams="agent"`` of
+:class:`~sb3_deco.common.team.DecoTeam`), so a split run repeats the in-process run with ``rng_streams="agent"``
+(parameters within 1e-5, tested with 2 and 4 ranks). Fixed policies (``fixed_policies``) run on every rank and must
+be deterministic.
+
+**Faults.** A rank that dies or does not answer within ``timeout`` is found by the action exchange or by consensus.
+``on_peer_failure="raise"`` stops with :class:`~sb3_deco.common.distributed.PeerFailureError` naming the rank and
+its agents. ``"drop"`` removes its agents from the graph (the survivors' Metropolis weights stay doubly stochastic
+on the live graph), logs it, and goes on. **A dead learner's agent stays in the env and takes the null action** (0
+for Discrete and MultiDiscrete, 0 clipped into the bounds for Box, 0 for MultiBinary) from that step on: there is
+no one left to choose its actions, and its policy's parameters never left its process. If a rank dies in the middle
+of an exchange, the survivors may see its last actions one step apart, and their replicas then differ from that
+step on; each goes on training on its own consistent replica.
+
+**Saving.** :meth:`DistributedDecoTeam.save` writes each rank's agents into one shared folder; the lowest live rank
+waits for the others' word and then writes ``team.json``, so a folder with ``team.json`` has every live agent's zip.
+:meth:`DecoTeam.load` reads it in one process. After a ``"drop"`` the dead agents' zips are missing (each survivor's
+zip still loads alone with ``QDeco.load``).
+"""
+
+from __future__ import annotations
+
+import datetime
+import logging
+import os
+from typing import Any
+
+import networkx as nx
+import numpy as np
+import torch as th
+import torch.distributed as dist
+from gymnasium import spaces
+from stable_baselines3.common.type_aliases import MaybeCallback
+
+from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.callbacks import TeamCallback
+from sb3_deco.common.distributed import DistributedConsensus, exchange
+from sb3_deco.common.env_resolution import EnvSpec
+from sb3_deco.common.normalization import normalize_config
+from sb3_deco.common.persistence import save_agents, save_team_file
+from sb3_deco.common.team import DecoTeam
+
+logger = logging.getLogger(__name__)
+#: The consensus options a split team accepts (Metropolis weights only: both ends compute them from degrees).
+DISTRIBUTED_CONSENSUS_KEYS = ("rounds", "fit_blocks", "edge_drop_prob", "allow_disconnected", "aggregation", "trim")
+
+
+def null_action(space: spaces.Space, n: int) -> np.ndarray:
+    """
+    :param space: an agent's action space
+    :param n: the number of env copies
+    :return: ``(n, ...)`` the action a dead learner's agent takes: zeros (Box: clipped into its bounds; Discrete:
+        the space's ``start``)
+    """
+    if isinstance(space, spaces.Discrete):
+        return np.full(n, int(space.start), dtype=np.int64)
+    if isinstance(space, spaces.MultiDiscrete):
+        start = np.broadcast_to(np.asarray(getattr(space, "start", 0), dtype=np.int64), tuple(space.shape or ()))
+        return np.tile(start, (n, 1))
+    if isinstance(space, spaces.Box):
+        return np.clip(np.zeros((n, *space.shape), dtype=space.dtype), space.low, space.high)
+    return np.zeros((n, *(space.shape or ())), dtype=space.dtype)
+
+
+class DistributedDecoTeam(DecoTeam):
+    """
+    A :class:`~sb3_deco.common.team.DecoTeam` split over the ranks of a ``torch.distributed`` process group (the
+    module doc has the design, its costs and its faults). Every rank builds it with the same arguments; each then
+    holds the learners of its own agents in :attr:`models`, and :attr:`agents` still names the whole team.
+
+    :param algo_class: as for :class:`~sb3_deco.common.team.DecoTeam` (not the Central baselines, whose agents
+        share one critic object)
+    :param env: as for ``DecoTeam`` (a factory, so that every rank builds the same copies)
+    :param graph: the communication graph, the same on every rank
+    :param n_envs: env copies, stepped on every rank
+    :param seed: required: agent ``i`` is built from ``seed + i`` on whichever rank holds it
+    :param consensus_kwargs: ``rounds``, ``fit_blocks``, ``edge_drop_prob``, ``allow_disconnected``,
+        ``aggregation``, ``trim`` (:class:`~sb3_deco.common.distributed.DistributedConsensus`)
+    :param owners: agent index -> rank (default ``i % world_size``); every rank must hold at least one agent
+    :param timeout: seconds to wait for a peer's message before treating its rank as failed
+    :param on_peer_failure: ``"raise"`` or ``"drop"``
+    :param group: the process group (the default one when None)
+    :param verbose: 1 prints the team summary on the lowest live rank
+    :param tensorboard_log: TensorBoard folder; a run writes ``<tb_log_name>/<agent>`` for each agent and
+        ``<tb_log_name>/team_rank<r>`` for each rank, unnumbered (every rank must find the same folder)
+    :param kwargs: the remaining options of ``DecoTeam`` (``device``, ``monitor_dir``, ``torch_threads``,
+        ``fixed_policies``, ``env_workers``) and the algorithm's
+    """
+
+    logs_disagreement = False
+
+    def __init__(
+        self,
+        algo_class: type[DecoOnPolicyAlgorithm],
+        env: EnvSpec,
+        graph: nx.Graph,
+        n_envs: int = 1,
+        seed: int | None = None,
+        consensus_kwargs: dict[str, Any] | None = None,
+        owners: list[int] | None = None,
+        timeout: float = 30.0,
+        on_peer_failure: str = "raise",
+        group: dist.ProcessGroup | None = None,
+        verbose: int = 0,
+        tensorboard_log: str | None = None,
+        device: th.device | str = "auto",
+        monitor_dir: str | None = None,
+        torch_threads: int | None = 1,
+        fixed_policies: dict[str, Any] | None = None,
+        env_workers: int = 0,
+        **algo_kwargs: Any,
+    ):
+        if not dist.is_initialized():
+            raise RuntimeError("torch.distributed is not initialised: call init_process_group first (or use torchrun)")
+        if seed is None:
+            raise ValueError("a team split over processes needs a seed: every rank must build the same env and agents")
+        if not (isinstance(algo_class, type) and issubclass(algo_class, DecoOnPolicyAlgorithm)):
+            raise ValueError(f"algo_class must be a Deco algorithm class such as QDeco, got {algo_class!r}")
+        if algo_class.shares_critic:
+            raise ValueError(
+                f"{algo_class.__name__}'s agents share one critic object, which cannot span processes; "
+                "train it in one process with DecoTeam"
+            )
+        normalize = normalize_config(algo_kwargs.get("normalize"))
+        if normalize is not None and normalize["reward"]:
+            raise ValueError(
+                "normalize with reward=True scales every agent's rewards by a team-wide statistic of all agents' "
+                "rewards, which would have to cross the network; pass normalize={'reward': False} (observations only)"
+            )
+        consensus_kwargs = dict(consensus_kwargs or {})
+        unknown = sorted(set(consensus_kwargs) - set(DISTRIBUTED_CONSENSUS_KEYS))
+        if unknown:
+            raise ValueError(
+                f"consensus_kwargs {unknown} are not available across processes (Metropolis weights only); "
+                f"the options are {list(DISTRIBUTED_CONSENSUS_KEYS)}"
+            )
+        self.rng_streams = "agent"
+        self.torch_threads = torch_threads
+        self.group = group
+        self.rank = dist.get_rank(group)
+        self.world_size = dist.get_world_size(group)
+        self._init_runtime(
+            algo_class,
+            env,
+            graph,
+            n_envs,
+            seed,
+            consensus_kwargs,
+            verbose,
+            tensorboard_log,
+            monitor_dir,
+            fixed_policies=fixed_policies,
+            env_workers=env_workers,
+        )
+        self._check_action_spaces()
+        self.consensus: DistributedConsensus = DistributedConsensus(  # type: ignore[assignment]
+            graph,
+            self.agents,
+            owners=owners,
+            seed=seed,
+            timeout=timeout,
+            on_peer_failure=on_peer_failure,
+            group=group,
+            **consensus_kwargs,
+        )
+        self.owners = self.consensus.owners
+        empty = sorted(set(range(self.world_size)) - set(self.owners))
+        if empty:
+            raise ValueError(f"rank(s) {empty} hold no agent: use at most {len(self.agents)} processes, or owners=")
+        self.timeout = datetime.timedelta(seconds=float(timeout))
+        self._verbose = verbose
+        local = [a for i, a in enumerate(self.agents) if self.owners[i] == self.rank]
+        self._build_models(local, seed, device, algo_kwargs)
+        n = len(self.agents)
+        self._action_tag, self._save_tag = n * n, n * n + 1  # consensus uses the tags below n²
+
+    # ------------------------------------------------------------------ who is where
+    def _live_peers(self) -> list[int]:
+        dead = self.consensus.dead_ranks
+        return sorted({r for r in self.owners if r != self.rank and r not in dead})
+
+    @property
+    def writes_team_file(self) -> bool:  # type: ignore[override]
+        """The lowest live rank writes ``team.json``, the team monitor and the summary lines."""
+        return not self._live_peers() or self.rank < min(self._live_peers())
+
+    def _agents_of(self, rank: int) -> list[str]:
+        return [a for i, a in enumerate(self.agents) if self.owners[i] == rank]
+
+    def _action_size(self, agent: str) -> int:
+        space = self.joint_env.action_spaces[self._env_index[agent]]
+        return self.n_envs * max(int(np.prod(space.shape or ())), 1)
+
+    # ------------------------------------------------------------------ the joint action
+    def _all_actions(self, own: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        peers = self._live_peers()
+        payload = th.from_numpy(
+            np.concatenate([np.asarray(own[a], dtype=np.float64).ravel() for a in self.models])
+        ).contiguous()
+        buffers = {r: th.zeros(sum(self._action_size(a) for a in self._agents_of(r)), dtype=th.float64) for r in peers}
+        failed = exchange(dict.fromkeys(peers, payload), buffers, self._action_tag, self.timeout, self.group)
+        if failed:
+            self.consensus.handle_failure(failed)  # raises with "raise"; otherwise drops and logs
+        out = dict(own)
+        for r in peers:
+            if r in failed:
+                continue
+            values, start = buffers[r].numpy(), 0
+            for agent in self._agents_of(r):
+                space = self.joint_env.action_spaces[self._env_index[agent]]
+                size = self._action_size(agent)
+                out[agent] = values[start : start + size].reshape(self.n_envs, *(space.shape or ())).astype(space.dtype)
+                start += size
+        for i in self.consensus.dead:
+            agent = self.agents[i]
+            out[agent] = null_action(self.joint_env.action_spaces[self._env_index[agent]], self.n_envs)
+        return out
+
+    # ------------------------------------------------------------------ learning
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> DistributedDecoTeam:
+        """
+        :meth:`DecoTeam.learn` on every rank (call it on all of them with the same arguments). The progress bar
+        and summary lines appear on the lowest live rank. Team-level callbacks (checkpoints, evaluation) need the
+        whole team in one process and are refused; agent callbacks run on the rank holding the agent.
+        """
+        items = [] if callback is None else (list(callback) if isinstance(callback, list) else [callback])
+        if any(isinstance(cb, TeamCallback) for cb in items):
+            raise ValueError(
+                "team callbacks (TeamCheckpointCallback, TeamEvalCallback) need the whole team in one process; "
+                "in a split team, save with team.save(path) on every rank and evaluate the loaded team"
+            )
+        lead = self.writes_team_file
+        self.verbose = self._verbose if lead else 0
+        super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar and lead)
+        return self
+
+    def _run_dir(self, tb_log_name: str, reset_num_timesteps: bool) -> str:
+        # SB3's numbering looks at the folders present, which other ranks are creating at the same moment.
+        assert self.tensorboard_log is not None
+        return os.path.join(self.tensorboard_log, tb_log_name)
+
+    @property
+    def team_log_folder(self) -> str:  # type: ignore[override]
+        """Each rank logs its own view of the team."""
+        return f"team_rank{self.rank}"
+
+    # ------------------------------------------------------------------ what needs the whole team
+    def _act(self, observation: dict[str, Any], deterministic: bool) -> dict[str, np.ndarray]:
+        remote = sorted(a for a in observation if a in self.agents and a not in self.models)
+        if remote:
+            raise ValueError(
+                f"{remote} live on other ranks; predict for this rank's agents {list(self.models)}, or load the "
+                "saved team in one process (DecoTeam.load) to act for all of them"
+            )
+        return super()._act(observation, deterministic)
+
+    def evaluate_episodes(self, *args: Any, **kwargs: Any) -> Any:
+        """Refused: an episode needs every agent's policy. Save the team and evaluate ``DecoTeam.load(path, env)``."""
+        raise NotImplementedError(
+            "a split team cannot evaluate alone: save it (team.save(path) on every rank), then evaluate "
+            "DecoTeam.load(path, env) in one process"
+        )
+
+    def estimator_r2(self, *args: Any, **kwargs: Any) -> dict[str, float]:
+        """Refused for the same reason as :meth:`evaluate_episodes`."""
+        raise NotImplementedError("estimator_r2 needs the whole team: evaluate DecoTeam.load(path, env)")
+
+    # ------------------------------------------------------------------ saving
+    def save(self, path: str, include_replay: bool = False) -> None:
+        """
+        Call on every rank with the same folder (shared by all ranks: the same machine, or a shared file system).
+        Each rank writes its agents' files; the lowest live rank then waits (within ``timeout``) for every other
+        live rank's word that it is done, and writes ``team.json``.
+        """
+        save_agents(self, path, include_replay)
+        peers = self._live_peers()
+        done = th.ones(1, dtype=th.float64)
+        if self.writes_team_file:
+            words = {r: th.zeros(1, dtype=th.float64) for r in peers}
+            failed = exchange({}, words, self._save_tag, self.timeout, self.group)
+            if failed:
+                self.consensus.handle_failure(failed)
+            save_team_file(self, path)
+        else:
+            failed = exchange({min(peers): done}, {}, self._save_tag, self.timeout, self.group)
+            if failed:
+                self.consensus.handle_failure(failed)
