@@ -84,6 +84,17 @@ def test_distributed_mixing_equals_the_in_process_manager(world, tmp_path):
         np.testing.assert_allclose(got[agent].numpy(), want[agent].numpy(), atol=1e-6)
 
 
+def test_distributed_wmsr_equals_the_in_process_rule(tmp_path):
+    # The resilient rule across processes gives what it gives in one process (agents 0, 2 on rank 0; 1, 3 on 1).
+    results = run(2, {"n_agents": 4, "rounds": 5, "aggregation": "wmsr"}, tmp_path)
+    want = ConsensusManager(GRAPH, AGENTS, rounds=5, seed=5, aggregation="wmsr").mix(start_vectors(4))
+    got = {a: v for r in results.values() for a, v in r["mixed"].items()}
+    start = start_vectors(4)
+    assert any(not th.allclose(got[a], start[a]) for a in AGENTS)  # the rule moved some vectors
+    for agent in AGENTS:
+        np.testing.assert_allclose(got[agent].numpy(), want[agent].numpy(), atol=1e-6)
+
+
 def test_a_dead_rank_raises_a_clear_error_with_raise(tmp_path):
     results = run(3, {"n_agents": 3, "rounds": 5, "dies": 2, "die_after": 2, "mode": "raise"}, tmp_path)
     assert sorted(results) == [0, 1]
