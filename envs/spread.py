@@ -82,6 +82,9 @@ class PrivateSpread(ParallelEnv, EzPickle):
     :param continuous_actions: ``Box(0, 1, (5,))`` actions instead of ``Discrete(5)``.
     :param reward_mode: ``"shared"``, ``"private"`` or ``"nearest"``.
     :param render_mode: ``None``, ``"human"`` or ``"rgb_array"``, passed to mpe2.
+    :param fast_step: step mpe2's ``SimpleEnv`` in one pass instead of through PettingZoo's AEC-to-parallel
+        round trip (:meth:`_mpe_step`); the results are mpe2's to the bit (tested), ~1.5× faster. ``False`` uses
+        ``mpe2.simple_spread.parallel_env().step`` itself.
     :param mpe_kwargs: further keywords for :func:`mpe2.simple_spread_v3.parallel_env`.
     """
 
@@ -96,6 +99,7 @@ class PrivateSpread(ParallelEnv, EzPickle):
         continuous_actions: bool = False,
         reward_mode: str = "private",
         render_mode: str | None = None,
+        fast_step: bool = True,
         **mpe_kwargs: Any,
     ) -> None:
         if reward_mode not in REWARD_MODES:
@@ -108,6 +112,7 @@ class PrivateSpread(ParallelEnv, EzPickle):
             continuous_actions=continuous_actions,
             reward_mode=reward_mode,
             render_mode=render_mode,
+            fast_step=fast_step,
             **mpe_kwargs,
         )
         self.reward_mode = reward_mode
@@ -133,6 +138,12 @@ class PrivateSpread(ParallelEnv, EzPickle):
         self._n = len(world.agents)
         self._sizes = [float(a.size) for a in world.agents]
         self._collide = [bool(a.collide) for a in world.agents]
+        # Rendering to a window happens inside mpe2's per-agent step, so that mode keeps mpe2's own path.
+        self.fast_step = bool(fast_step) and render_mode != "human"
+        self._action_spaces = {a: self._env.action_space(a) for a in self.possible_agents}
+        self._discrete_n = {
+            a: int(sp.n) for a, sp in self._action_spaces.items() if isinstance(sp, gymnasium.spaces.Discrete)
+        }
 
     @property
     def agents(self) -> list[str]:
@@ -188,7 +199,10 @@ class PrivateSpread(ParallelEnv, EzPickle):
         :return: observations, rewards (Python floats, per ``reward_mode``), terminations, truncations and
             infos (with ``"team_reward"``, ``"occupied_landmarks"``, ``"collisions"``).
         """
-        obs, shared, terminations, truncations, infos = self._env.step(actions)
+        # mpe2's own path for what it reports (a step before reset or after the episode ended).
+        ready = self._env.aec_env._has_reset and self._raw.agents == self.possible_agents
+        step = self._mpe_step if self.fast_step and ready else self._env.step
+        obs, shared, terminations, truncations, infos = step(actions)
         shared = {agent: float(r) for agent, r in shared.items()}
         world, n = self._raw.world, self._n
         # Plain floats: for a handful of entities, Python arithmetic is several times faster than numpy calls
@@ -233,6 +247,48 @@ class PrivateSpread(ParallelEnv, EzPickle):
         extra = {"team_reward": team_reward, "occupied_landmarks": occupied, "collisions": collisions}
         infos = {agent: {**infos.get(agent, {}), **extra} for agent in shared}
         return obs, rewards, terminations, truncations, infos
+
+    def _mpe_step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        """
+        What ``mpe2.simple_spread.parallel_env().step`` does, in one pass over mpe2's own ``SimpleEnv``.
+
+        PettingZoo's AEC-to-parallel wrapper steps the AEC env once per agent: it reads ``last()`` (which computes
+        that agent's observation, then thrown away) and goes through two checking wrappers per agent, and the
+        world moves only at the last agent. Here every action is checked as ``AssertOutOfBoundsWrapper`` checks it,
+        stored as ``SimpleEnv.step`` stores it, the world stepped once with mpe2's ``_execute_world_step``, each
+        observation computed once, and the AEC bookkeeping (agent selector, rewards, cumulative rewards, ended
+        agents' removal) left as mpe2 leaves it. It reads mpe2 1.1–1.2's internals; ``fast_step=False`` is the
+        reference, and the tests compare the two step by step.
+        """
+        raw = self._raw
+        for agent in raw.agents:
+            action = actions[agent]
+            n = self._discrete_n.get(agent)
+            valid = (type(action) is int and 0 <= action < n) if n is not None else False
+            if not valid and not self._action_spaces[agent].contains(action):
+                raise AssertionError("action is not in action space")  # AssertOutOfBoundsWrapper's message
+            raw.current_actions[raw._index_map[agent]] = action
+            raw.agent_selection = raw._agent_selector.next()
+        raw._execute_world_step()
+        raw.steps += 1
+        is_terminal = getattr(raw.scenario, "is_terminal", None)  # mpe2 1.2 checks success before the time limit
+        if is_terminal is not None and is_terminal(raw.world):
+            for agent in raw.agents:
+                raw.terminations[agent] = True
+        elif raw.steps >= raw.max_cycles:
+            for agent in raw.agents:
+                raw.truncations[agent] = True
+        # The wrapper sums the agents' per-step rewards from an int 0 (the earlier per-agent steps clear them).
+        rewards = {agent: 0 + raw.rewards[agent] for agent in raw.agents}
+        raw._cumulative_rewards = dict(rewards)
+        terminations, truncations, infos = dict(raw.terminations), dict(raw.truncations), dict(raw.infos)
+        observations = {agent: raw.observe(agent) for agent in raw.agents}
+        aec = self._env.aec_env
+        aec._has_updated = True
+        while raw.agents and (raw.terminations[raw.agent_selection] or raw.truncations[raw.agent_selection]):
+            aec.step(None)  # mpe2 removes the ended agents, as the wrapper has it do
+        self._env.agents = raw.agents
+        return observations, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
         """:return: the global state, all observations concatenated in ``possible_agents`` order (float32)."""

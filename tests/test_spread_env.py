@@ -178,3 +178,53 @@ def test_pickle_roundtrip_keeps_kwargs() -> None:
     obs_a, _ = env.reset(seed=11)
     obs_b, _ = clone.reset(seed=11)
     np.testing.assert_array_equal(obs_a["agent_2"], obs_b["agent_2"])
+
+
+@pytest.mark.parametrize(
+    ("mode", "continuous", "kwargs"),
+    [
+        ("private", False, {}),
+        ("nearest", True, {}),
+        ("shared", False, {"terminate_on_success": True, "N": 2}),
+    ],
+)
+def test_fast_step_is_mpe2s_parallel_step_to_the_bit(mode, continuous, kwargs) -> None:
+    # The one-pass step against mpe2's own AEC-to-parallel path, across episode ends (max_cycles 7).
+    make = lambda fast: parallel_env(  # noqa: E731
+        reward_mode=mode, continuous_actions=continuous, max_cycles=7, fast_step=fast, **kwargs
+    )
+    fast, slow = make(True), make(False)
+    assert fast.fast_step and not slow.fast_step
+    rng = np.random.default_rng(0)
+    for episode in range(6):
+        outs = [env.reset(seed=episode) for env in (fast, slow)]
+        while slow.agents:
+            if continuous:
+                actions = {a: rng.random(5).astype(np.float32) for a in slow.agents}
+            else:
+                actions = {a: int(rng.integers(5)) for a in slow.agents}
+            outs = [env.step(actions) for env in (fast, slow)]
+            (obs_f, rew_f, term_f, trunc_f, info_f), (obs_s, rew_s, term_s, trunc_s, info_s) = outs
+            assert obs_f.keys() == obs_s.keys()
+            for a in obs_s:
+                assert obs_f[a].dtype == obs_s[a].dtype and np.array_equal(obs_f[a], obs_s[a])
+            assert rew_f == rew_s and all(np.copysign(1, rew_f[a]) == np.copysign(1, rew_s[a]) for a in rew_s)
+            assert (term_f, trunc_f, info_f) == (term_s, trunc_s, info_s)
+            assert fast.agents == slow.agents
+            # mpe2's own bookkeeping is left as its path leaves it.
+            raw_f, raw_s = fast._raw, slow._raw
+            assert raw_f.agent_selection == raw_s.agent_selection and raw_f.steps == raw_s.steps
+            assert raw_f._cumulative_rewards == raw_s._cumulative_rewards and raw_f.rewards == raw_s.rewards
+            for e_f, e_s in zip(raw_f.world.entities, raw_s.world.entities, strict=True):
+                assert np.array_equal(e_f.state.p_pos, e_s.state.p_pos)
+                assert np.array_equal(e_f.state.p_vel, e_s.state.p_vel)
+    assert fast._raw.agents == slow._raw.agents == []
+
+
+def test_fast_step_refuses_what_mpe2_refuses() -> None:
+    env = parallel_env(fast_step=True)
+    env.reset(seed=0)
+    with pytest.raises(AssertionError, match="action is not in action space"):
+        env.step({a: 7 for a in env.agents})
+    with pytest.raises(KeyError):
+        env.step({"agent_0": 0})
