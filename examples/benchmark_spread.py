@@ -1,6 +1,6 @@
 """Throughput on MPE Spread against the SB3 recipe users run today, measured in the same process (issue 9).
 
-    python examples/benchmark_spread.py                 # make bench: 3 alternated repeats, ~25 min on 2 cores
+    python examples/benchmark_spread.py                 # make bench: 3 alternated repeats, ~25-30 min on 2 cores
     python examples/benchmark_spread.py --repeats 1 --budget 4096 --eval-episodes 4   # a smoke run
 
 Learners, at equal settings (Spread N=4, T=30, ``--n-envs`` copies, ``n_steps`` 128, 10 epochs, minibatch 256
@@ -13,7 +13,10 @@ samples per agent, the same total of joint env steps):
   its own private reward), all ``DecoTeam`` on mpe2 copies with the library's defaults (``torch_threads=1``);
 - **Q-Deco, batched env**: the same on :class:`envs.spread_vec.VectorSpread`, which steps all copies at once;
 - **2 env procs**: the recipe with SuperSuit's ``num_cpus=2`` and Q-Deco with ``env_workers=2``, the copies
-  stepped in two worker processes.
+  stepped in two worker processes;
+- **recipe, one-pass step**: the recipe on :class:`envs.spread.PrivateSpread` with ``reward_mode="shared"`` (mpe2's
+  rewards), whose ``fast_step`` steps mpe2 in one pass as the Deco learners' copies do: the recipe with the same
+  env stepping, to separate what the learners cost from what the env costs.
 
 Columns: agent-steps/s of the whole ``learn`` (joint steps × N), of collection alone (the rollout loop: acting,
 stepping, storing; a team's per-rollout estimator fits and consensus rounds count as learning), its ratio to the
@@ -48,7 +51,16 @@ from sb3_deco import DecoTeam, QDeco, VDeco, VIndependent  # noqa: E402
 from sb3_deco.common.evaluation import run_episodes  # noqa: E402
 
 N_AGENTS, MAX_CYCLES, N_STEPS, EPOCHS, BATCH_PER_AGENT = 4, 30, 128, 10, 256
-LEARNERS = ("recipe", "Q-Deco", "V-Deco", "IPPO", "Q-Deco, batched env", "recipe, 2 env procs", "Q-Deco, 2 env procs")
+LEARNERS = (
+    "recipe",
+    "Q-Deco",
+    "V-Deco",
+    "IPPO",
+    "Q-Deco, batched env",
+    "recipe, 2 env procs",
+    "Q-Deco, 2 env procs",
+    "recipe, one-pass step",
+)
 
 
 @dataclass
@@ -95,12 +107,14 @@ def raw_agent_steps_per_second(joint_steps: int, seed: int) -> float:
     return joint_steps * N_AGENTS / (time.perf_counter() - start)
 
 
-def run_recipe(args: Args, seed: int, num_cpus: int = 1) -> dict:
+def run_recipe(args: Args, seed: int, num_cpus: int = 1, one_pass: bool = False) -> dict:
     """The PettingZoo SB3 tutorial: one PPO over SuperSuit's vectorised agents, shared reward."""
     import supersuit as ss
     from stable_baselines3 import PPO
 
-    env = spread.mpe_spread.parallel_env(N=N_AGENTS, max_cycles=MAX_CYCLES, continuous_actions=False)
+    env: Any = spread.mpe_spread.parallel_env(N=N_AGENTS, max_cycles=MAX_CYCLES, continuous_actions=False)
+    if one_pass:
+        env = spread.parallel_env(N=N_AGENTS, max_cycles=MAX_CYCLES, reward_mode="shared")
     vec = ss.pettingzoo_env_to_vec_env_v1(env)
     vec = ss.concat_vec_envs_v1(vec, args.n_envs, num_cpus=num_cpus, base_class="stable_baselines3")
     th.manual_seed(seed)  # PPO(seed=...) calls env.seed(), which SuperSuit's ConcatVecEnv lacks
@@ -169,6 +183,7 @@ def main(args: Args) -> dict:
         "Q-Deco, batched env": lambda seed: run_team(args, QDeco, seed, batched=True),
         "recipe, 2 env procs": lambda seed: run_recipe(args, seed, num_cpus=2),
         "Q-Deco, 2 env procs": lambda seed: run_team(args, QDeco, seed, workers=2),
+        "recipe, one-pass step": lambda seed: run_recipe(args, seed, one_pass=True),
     }
     runs: dict[str, list[dict]] = {name: [] for name in LEARNERS}
     raw: list[float] = []
