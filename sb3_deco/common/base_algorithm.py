@@ -130,6 +130,12 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         action, ``"return"`` where the critic reads the own action as an input: Box, MultiDiscrete, MultiBinary
         actions and joint critics; see :class:`~sb3_deco.QDeco`)
     :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
+    :param estimator_neighbours: the agents (indices in ``possible_agents``) whose actions the team-reward estimator
+        reads besides this agent's own: ``R(s, a^i, mean_{j} a^j; λ)``, the own action's block and the mean of
+        theirs. Its size no longer grows with ``N``, and its layout is the same for every agent, so consensus still
+        averages like with like. ``DecoTeam(estimator_kappa=κ)`` passes the ``κ``-hop neighbourhood (Qu et al.'s
+        truncation, the paper's stated future work; issue 9). None (default) reads the whole joint action, as the
+        paper does. Needs equal action spaces; not with the ``"pooled"`` or ``"features"`` estimators
     :param state_space: the global state's space (taken from the team's view when None)
     :param joint_action_spaces: every agent's action space, in agent order (from the view when None)
     :param agent_index: this agent's index in ``possible_agents`` (from the view when None)
@@ -194,6 +200,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         n_baseline_samples: int = 16,
         q_advantage: str = "auto",
         estimator_seed: int = 0,
+        estimator_neighbours: Sequence[int] | None = None,
         state_space: spaces.Space | None = None,
         joint_action_spaces: Sequence[spaces.Space] | None = None,
         agent_index: int | None = None,
@@ -250,6 +257,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             raise ValueError(f"estimator_step must be one of {ESTIMATOR_STEPS}, got {estimator_step!r}")
         self.estimator_step = estimator_step
         self.estimator_kwargs = dict(estimator_kwargs or {})
+        self.estimator_neighbours = None if estimator_neighbours is None else [int(j) for j in estimator_neighbours]
         self.mu_learning_rate = mu_learning_rate
         self.normalize = normalize_config(normalize)
         if mu_source not in MU_SOURCES:
@@ -459,13 +467,53 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     def _setup_estimators(self) -> None:
         if self.uses_reward_estimator:
+            self._setup_estimator_actions()
             self.reward_estimator, self.estimator_optimizer = self._make_estimator(
-                self.state_dim + self.joint_action_dim, self.estimator_seed, joint=True
+                self.state_dim + self._estimator_action_dim, self.estimator_seed, joint=True
             )
+
+    def _setup_estimator_actions(self) -> None:
+        """The columns of the joint action that the estimator reads (``estimator_neighbours``)."""
+        assert self.joint_action_spaces is not None
+        sizes = [flat_dim(sp) for sp in self.joint_action_spaces]
+        self._estimator_action_dim = self.joint_action_dim
+        self._own_columns: np.ndarray | None = None
+        if self.estimator_neighbours is None:
+            return
+        if self.estimator_kwargs.get("architecture", "mlp") != "mlp":
+            raise ValueError("estimator_neighbours needs the 'mlp' estimator (the others read the whole joint action)")
+        if len(set(sizes)) != 1:
+            raise ValueError(f"estimator_neighbours needs equal action spaces, got action sizes {sizes}")
+        bad = [j for j in self.estimator_neighbours if not 0 <= j < len(sizes) or j == self.agent_index]
+        if bad:
+            raise ValueError(f"estimator_neighbours must be other agents' indices in 0..{len(sizes) - 1}, got {bad}")
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        block = np.arange(sizes[0])
+        self._own_columns = offsets[self.agent_index] + block
+        self._neighbour_columns = np.stack([offsets[j] + block for j in self.estimator_neighbours] or [block[:0]])
+        self._estimator_action_dim = 2 * sizes[0]
+
+    def _estimator_actions(self, joint_actions: np.ndarray) -> np.ndarray:
+        """:return: what the estimator reads of ``(n, joint_action_dim)`` joint actions (all of them by default)"""
+        if self._own_columns is None:
+            return joint_actions
+        own = joint_actions[:, self._own_columns]
+        if not self.estimator_neighbours:
+            return np.concatenate([own, np.zeros_like(own)], axis=1)
+        return np.concatenate([own, joint_actions[:, self._neighbour_columns].mean(axis=1)], axis=1)
 
     def _excluded_save_params(self) -> list[str]:
         # The reward replay is training data, not model state (and would weigh megabytes per agent).
-        return [*super()._excluded_save_params(), "_reward_replay", "_fit_data", "_rng_streams"]
+        # The estimator's action columns are rebuilt from estimator_neighbours on load.
+        return [
+            *super()._excluded_save_params(),
+            "_reward_replay",
+            "_fit_data",
+            "_rng_streams",
+            "_own_columns",
+            "_neighbour_columns",
+            "_estimator_action_dim",
+        ]
 
     # ------------------------------------------------------------ random streams (issue 10)
     def own_random_streams(self, state: tuple[th.Tensor, dict[str, Any]] | None = None) -> None:
@@ -543,7 +591,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     def _estimator_inputs(self) -> th.Tensor:
         buf = self.rollout_buffer
-        return self._tensor(np.concatenate([buf.flat("states"), buf.flat("joint_actions")], axis=1))
+        return self._tensor(
+            np.concatenate([buf.flat("states"), self._estimator_actions(buf.flat("joint_actions"))], axis=1)
+        )
 
     def predict_team_reward(self, states: np.ndarray, joint_actions: np.ndarray) -> np.ndarray:
         """
@@ -559,8 +609,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     def _estimate_team_reward(self, states: np.ndarray, joint_actions: np.ndarray) -> np.ndarray:
         """``R(s, a; λ^i)`` on states as the networks read them, in training reward units."""
         with th.no_grad():
-            x = self._tensor(np.concatenate([states, joint_actions], axis=1).astype(np.float32))
-            return self.reward_estimator(x).cpu().numpy()
+            x = np.concatenate([states, self._estimator_actions(joint_actions)], axis=1).astype(np.float32)
+            return self.reward_estimator(self._tensor(x)).cpu().numpy()
 
     def model_obs(self, obs: np.ndarray) -> np.ndarray:
         """:return: this agent's observation (one or a batch) as its actor reads it (normalised if asked)"""

@@ -254,21 +254,23 @@ class ConsensusManager:
         :return: the mixed vectors
         """
         n = len(vectors)
+        # Each agent's neighbours this round, in increasing order: the loops below then run over edges only.
+        off_diagonal = (weights > 0.0) & ~np.eye(n, dtype=bool)
+        senders_to = [np.flatnonzero(row) for row in off_diagonal]  # j with c(i, j) > 0: i receives from j
+        receivers_of = [np.flatnonzero(col) for col in off_diagonal.T]  # j with c(j, i) > 0: i sends to j
         for i in range(n):
-            for j in range(n):
-                if i != j and weights[j, i] > 0.0:
-                    self.communicator.send(i, j, vectors[i])
+            for j in receivers_of[i]:
+                self.communicator.send(i, int(j), vectors[i])
         mixed = []
         for i in range(n):
             if self.aggregation == "wmsr":
-                received = [self.communicator.recv(i, j) for j in range(n) if i != j and weights[i, j] > 0.0]
+                received = [self.communicator.recv(i, int(j)) for j in senders_to[i]]
                 stacked = th.stack(received) if received else vectors[i].new_zeros((0, vectors[i].numel()))
                 mixed.append(wmsr_aggregate(vectors[i], stacked, self.trim))
                 continue
             acc = vectors[i] * float(weights[i, i])
-            for j in range(n):
-                if i != j and weights[i, j] > 0.0:
-                    acc = acc + float(weights[i, j]) * self.communicator.recv(i, j)
+            for j in senders_to[i]:
+                acc = acc + float(weights[i, j]) * self.communicator.recv(i, int(j))
             mixed.append(acc)
         self.num_rounds += 1
         return mixed

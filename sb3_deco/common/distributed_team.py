@@ -154,6 +154,7 @@ class DistributedDecoTeam(DecoTeam):
                 f"the options are {list(DISTRIBUTED_CONSENSUS_KEYS)}"
             )
         self.rng_streams = "agent"
+        self.estimator_kappa = algo_kwargs.pop("estimator_kappa", None)
         self.torch_threads = torch_threads
         self.group = group
         self.rank = dist.get_rank(group)

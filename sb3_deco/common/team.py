@@ -101,6 +101,10 @@ class DecoTeam:
         construction (seeded with ``seed + i``) left the global ones, so that no agent's draws depend on another's;
         a team split over processes (:class:`~sb3_deco.common.distributed_team.DistributedDecoTeam`) repeats such a
         run exactly (issue 10)
+    :param estimator_kappa: each agent's team-reward estimator reads its own action and the mean of the actions of
+        the agents within ``κ`` hops on the graph, instead of the whole joint action (``estimator_neighbours`` of
+        the algorithm; issue 9): the estimator's size and each agent's cost no longer grow with ``N``. None
+        (default) is the paper's joint-action estimator
     :param algo_kwargs: passed to every agent's ``algo_class`` (``policy`` included, default ``"MlpPolicy"``)
     """
 
@@ -128,6 +132,7 @@ class DecoTeam:
         fixed_policies: dict[str, Any] | None = None,
         env_workers: int = 0,
         rng_streams: str = "global",
+        estimator_kappa: int | None = None,
         **algo_kwargs: Any,
     ):
         if not (isinstance(algo_class, type) and issubclass(algo_class, DecoOnPolicyAlgorithm)):
@@ -148,6 +153,7 @@ class DecoTeam:
         self._check_action_spaces()
         self.torch_threads = torch_threads
         self.rng_streams = check_rng_streams(rng_streams)
+        self.estimator_kappa = estimator_kappa
         self._build_models(self.agents, seed, device, algo_kwargs)
         self._tie_critics()
 
@@ -211,6 +217,8 @@ class DecoTeam:
         # Validate the graph before any network is built, so bad input fails fast.
         check_graph(graph, len(self.agents))
         self.consensus = ConsensusManager(graph, self.agents, seed=seed, **(consensus_kwargs or {}))
+        #: The graph on team indices 0..N-1 (as consensus reads it).
+        self.team_graph: nx.Graph = self.consensus.graph
         self._obs: dict[str, np.ndarray] | None = None
         self._states: np.ndarray | None = None
         self._episode_starts = np.ones(self.n_envs, dtype=bool)
@@ -236,8 +244,14 @@ class DecoTeam:
         policy = algo_kwargs.pop("policy", "MlpPolicy")
         estimator_seed = algo_kwargs.pop("estimator_seed", int(np.random.default_rng(seed).integers(2**31 - 1)))
         self.models: dict[str, DecoOnPolicyAlgorithm] = {}
+        kappa = getattr(self, "estimator_kappa", None)
+        if kappa is not None and (int(kappa) != kappa or kappa < 0):
+            raise ValueError(f"estimator_kappa must be None or an integer >= 0, got {kappa!r}")
         for agent in agents:
             i = self.agents.index(agent)
+            if kappa is not None:
+                hops = nx.single_source_shortest_path_length(self.team_graph, i, cutoff=int(kappa))
+                algo_kwargs["estimator_neighbours"] = sorted(self._env_index[self.agents[j]] for j in hops if j != i)
             model = self.algo_class(
                 policy,
                 AgentVecEnv(self.joint_env, self._env_index[agent]),
