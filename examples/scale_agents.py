@@ -8,7 +8,8 @@ Q-Deco with the library's defaults except a short rollout (``n_steps`` 32, one e
 graph (a ring, or a random connected graph of mean degree about 4) and estimator (the paper's joint-action
 ``R(s, a; λ)``, or ``estimator_kappa=1``: own action and the mean of the 1-hop neighbours'), it reports the median
 wall time of one iteration (a rollout of 32 joint steps, the estimator fits, one consensus round, every agent's
-update) and of one consensus round alone, and the estimator's size. ``--learn-steps`` then trains both estimators
+update) and of one consensus round alone, the estimator's size, and the growth from the smallest to the largest
+team (as a ratio, and as the fitted exponent of ``time ∝ N^k``). ``--learn-steps`` then trains both estimators
 at ``--learn-size`` agents on the ring and reports the average team reward of the last quarter against the first
 iteration's and a uniform random policy's. Writes ``DIR/scale_agents.json`` and ``DIR/scale_agents.png``.
 """
@@ -137,8 +138,11 @@ def main(args: argparse.Namespace) -> dict:
             pick = {r["n_agents"]: r for r in rows if r["graph"] == kind and r["estimator"] == name}
             it = pick[largest]["iteration_s"] / pick[smallest]["iteration_s"]
             rd = pick[largest]["round_s"] / pick[smallest]["round_s"]
-            growth[f"{kind}/{name}"] = {"iteration": it, "consensus_round": rd}
-            print(f"  {kind:<7} {name:<8} iteration x{it:5.1f}   consensus round x{rd:5.1f}")
+            # The least-squares slope of log time on log N over all sizes: 1 is linear, and less noisy than a ratio.
+            ns = np.log(sorted(pick))
+            exponent = float(np.polyfit(ns, np.log([pick[n]["iteration_s"] for n in sorted(pick)]), 1)[0])
+            growth[f"{kind}/{name}"] = {"iteration": it, "consensus_round": rd, "iteration_exponent": exponent}
+            print(f"  {kind:<7} {name:<8} iteration x{it:5.1f} (time ∝ N^{exponent:.2f})   consensus round x{rd:5.1f}")
     result: dict[str, Any] = {"args": vars(args), "rows": rows, "growth": growth}
     if args.learn_steps:
         result["learning"] = learning(args.learn_size, args.learn_steps, args.seed)

@@ -54,7 +54,15 @@ ALGOS: dict[str, type[DecoOnPolicyAlgorithm]] = {
 ENVS = {"spread": "envs.spread:parallel_env", "random_mdp": "envs.random_mdp:parallel_env"}
 GRAPHS = ("ring", "star", "complete", "path", "random")
 #: DecoTeam's own keywords that a hyperparameter file may set (the rest go to the algorithm).
-TEAM_KEYS = {"n_envs", "consensus_kwargs", "torch_threads", "fixed_policies", "env_workers", "rng_streams"}
+TEAM_KEYS = {
+    "n_envs",
+    "consensus_kwargs",
+    "torch_threads",
+    "fixed_policies",
+    "env_workers",
+    "rng_streams",
+    "estimator_kappa",
+}
 CONFIG_FILE = "config.yml"
 MONITOR_FILE = "team.monitor.csv"
 
