@@ -26,6 +26,8 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
+from envs.random_mdp import step_output
+
 
 class FactoredNetworkedMDP(ParallelEnv, EzPickle):
     """
@@ -142,16 +144,7 @@ class FactoredNetworkedMDP(ParallelEnv, EzPickle):
         self._state = min(drawn, self.n_states - 1)  # guards a draw above a sum that rounds below 1
         self._t += 1
         truncated = self.max_steps is not None and self._t >= self.max_steps
-        team_reward = float(rewards.mean())
-        obs = np.int64(self._state)
-        agents = self.agents
-        out = (
-            dict.fromkeys(agents, obs),
-            {agent: float(rewards[i]) for i, agent in enumerate(agents)},
-            dict.fromkeys(agents, False),
-            dict.fromkeys(agents, truncated),
-            {agent: {"team_reward": team_reward} for agent in agents},
-        )
+        out = step_output(self.agents, self._state, rewards, truncated)
         if truncated:
             self.agents = []
         return out

@@ -280,16 +280,7 @@ class RandomNetworkedMDP(ParallelEnv, EzPickle):
         self._last_rewards = rewards
 
         truncated = self.max_steps is not None and self._t >= self.max_steps
-        team_reward = float(rewards.mean())
-        obs = np.int64(self._state)
-        agents = self.agents
-        out = (
-            {agent: obs for agent in agents},
-            {agent: float(rewards[i]) for i, agent in enumerate(agents)},
-            dict.fromkeys(agents, False),
-            dict.fromkeys(agents, truncated),
-            {agent: {"team_reward": team_reward} for agent in agents},
-        )
+        out = step_output(self.agents, self._state, rewards, truncated)
         if truncated:
             self.agents = []
         if self.render_mode == "human":
@@ -311,6 +302,28 @@ class RandomNetworkedMDP(ParallelEnv, EzPickle):
 
     def close(self) -> None:
         """Nothing to release."""
+
+
+def step_output(
+    agents: list[str], state: int, rewards: np.ndarray, truncated: bool
+) -> tuple[dict[str, np.int64], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict[str, Any]]]:
+    """
+    A networked MDP's step result: every agent observes the state index; infos hold ``"team_reward"``.
+
+    :param agents: the live agents
+    :param state: the next state
+    :param rewards: ``(N,)`` this step's rewards, in agent order
+    :param truncated: whether the episode ends here (by its step limit; these tasks never terminate)
+    """
+    obs = np.int64(state)
+    team_reward = float(rewards.mean())
+    return (
+        dict.fromkeys(agents, obs),
+        {agent: float(rewards[i]) for i, agent in enumerate(agents)},
+        dict.fromkeys(agents, False),
+        dict.fromkeys(agents, truncated),
+        {agent: {"team_reward": team_reward} for agent in agents},
+    )
 
 
 def parallel_env(**kwargs: Any) -> RandomNetworkedMDP:
