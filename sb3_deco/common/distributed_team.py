@@ -40,7 +40,6 @@ zip still loads alone with ``QDeco.load``).
 from __future__ import annotations
 
 import datetime
-import logging
 import os
 from typing import Any
 
@@ -59,7 +58,6 @@ from sb3_deco.common.normalization import normalize_config
 from sb3_deco.common.persistence import save_agents, save_team_file
 from sb3_deco.common.team import DecoTeam
 
-logger = logging.getLogger(__name__)
 #: The consensus options a split team accepts (Metropolis weights only: both ends compute them from degrees).
 DISTRIBUTED_CONSENSUS_KEYS = ("rounds", "fit_blocks", "edge_drop_prob", "allow_disconnected", "aggregation", "trim")
 
