@@ -11,6 +11,8 @@ samples per agent, the same total of joint env steps):
   ``256 × N`` agent-samples, so it takes as many gradient steps as one Deco agent;
 - **Q-Deco**, **V-Deco** (private rewards, consensus on ``λ``), and **IPPO** (``VIndependent``: each agent PPO on
   its own private reward), all ``DecoTeam`` on mpe2 copies with the library's defaults (``torch_threads=1``);
+- **Q-Deco, agent by agent**: Q-Deco with ``stack_agents=False``, each agent acting and updating on its own, as
+  before the stacked path (:mod:`sb3_deco.common.stacked_update`; the results are equal bit for bit);
 - **Q-Deco, batched env**: the same on :class:`envs.spread_vec.VectorSpread`, which steps all copies at once;
 - **2 env procs**: the recipe with SuperSuit's ``num_cpus=2`` and Q-Deco with ``env_workers=2``, the copies
   stepped in two worker processes;
@@ -56,6 +58,7 @@ LEARNERS = (
     "Q-Deco",
     "V-Deco",
     "IPPO",
+    "Q-Deco, agent by agent",
     "Q-Deco, batched env",
     "recipe, 2 env procs",
     "Q-Deco, 2 env procs",
@@ -71,6 +74,8 @@ class Args:
     n_envs: int = 8
     eval_episodes: int = 20
     out: str = "results/benchmark"
+    learners: list[str] | None = None
+    """a subset of LEARNERS (the recipe always runs); all by default"""
 
 
 class Timer:
@@ -130,7 +135,9 @@ def run_recipe(args: Args, seed: int, num_cpus: int = 1, one_pass: bool = False)
     return _row(args, model.num_timesteps, seconds, collect.seconds, 0.0, rollouts * EPOCHS * minibatches, act)
 
 
-def run_team(args: Args, algo: type, seed: int, batched: bool = False, workers: int = 0) -> dict:
+def run_team(
+    args: Args, algo: type, seed: int, batched: bool = False, workers: int = 0, stack_agents: bool = True
+) -> dict:
     env: Any = VectorSpread(num_envs=args.n_envs, N=N_AGENTS, max_cycles=MAX_CYCLES) if batched else make_env
     team = DecoTeam(
         algo,
@@ -142,6 +149,7 @@ def run_team(args: Args, algo: type, seed: int, batched: bool = False, workers: 
         n_epochs=EPOCHS,
         batch_size=BATCH_PER_AGENT,
         env_workers=workers,
+        stack_agents=stack_agents,
     )
     # Collection is the rollout loop; the per-rollout estimator fits and consensus rounds at its end are learning.
     collect, fits = Timer(team, "_collect_rollout"), Timer(team, "_end_rollout")
@@ -180,22 +188,26 @@ def main(args: Args) -> dict:
         "Q-Deco": lambda seed: run_team(args, QDeco, seed),
         "V-Deco": lambda seed: run_team(args, VDeco, seed),
         "IPPO": lambda seed: run_team(args, VIndependent, seed),
+        "Q-Deco, agent by agent": lambda seed: run_team(args, QDeco, seed, stack_agents=False),
         "Q-Deco, batched env": lambda seed: run_team(args, QDeco, seed, batched=True),
         "recipe, 2 env procs": lambda seed: run_recipe(args, seed, num_cpus=2),
         "Q-Deco, 2 env procs": lambda seed: run_team(args, QDeco, seed, workers=2),
         "recipe, one-pass step": lambda seed: run_recipe(args, seed, one_pass=True),
     }
-    runs: dict[str, list[dict]] = {name: [] for name in LEARNERS}
+    learners = [name for name in LEARNERS if name in args.learners] if args.learners else list(LEARNERS)
+    if "recipe" not in learners:
+        learners.insert(0, "recipe")  # the baseline of every ratio
+    runs: dict[str, list[dict]] = {name: [] for name in learners}
     raw: list[float] = []
     for r in range(args.repeats):
-        order = LEARNERS[r % len(LEARNERS) :] + LEARNERS[: r % len(LEARNERS)]
+        order = learners[r % len(learners) :] + learners[: r % len(learners)]
         raw.append(raw_agent_steps_per_second(min(args.budget, 20_000), r))
         for name in order:
             runs[name].append(runners[name](r))
             print(f"repeat {r}: {name:<20} {runs[name][-1]['learn_agent_steps_per_s']:>8.0f} agent-steps/s", flush=True)
     raw_median = float(np.median(raw))
     summary: dict[str, dict] = {}
-    for name in LEARNERS:
+    for name in learners:
         med = {k: float(np.median([run[k] for run in runs[name]])) for k in runs[name][0]}
         # Ratios per repeat (each against the recipe of the same repeat), then their median.
         pairs = zip(runs[name], runs["recipe"], strict=True)
@@ -253,4 +265,5 @@ if __name__ == "__main__":
     parser.add_argument("--n-envs", type=int, default=Args.n_envs)
     parser.add_argument("--eval-episodes", type=int, default=Args.eval_episodes)
     parser.add_argument("--out", default=Args.out)
+    parser.add_argument("--learners", nargs="+", choices=LEARNERS, metavar="NAME", help=f"a subset of {LEARNERS}")
     main(Args(**vars(parser.parse_args())))

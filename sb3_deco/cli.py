@@ -62,6 +62,7 @@ TEAM_KEYS = {
     "env_workers",
     "rng_streams",
     "estimator_kappa",
+    "stack_agents",
 }
 CONFIG_FILE = "config.yml"
 MONITOR_FILE = "team.monitor.csv"

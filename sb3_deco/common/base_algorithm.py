@@ -35,7 +35,7 @@ from torch import nn
 
 from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.linear_features import FeatureTableRegressor
-from sb3_deco.common.losses import critic_loss, policy_gradient_loss, track_average
+from sb3_deco.common.losses import actor_critic_loss, track_average
 from sb3_deco.common.normalization import AgentNormalizer, normalize_config
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, AgentPooledEstimator, RewardEstimator, fit_regression
@@ -855,27 +855,41 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                     batch.actions.long().flatten() if isinstance(self.action_space, spaces.Discrete) else batch.actions
                 )
                 log_prob, entropy = self.policy.evaluate_actions(batch.observations, actions)
-                advantages = batch.advantages
-                if self.normalize_advantage and len(advantages) > 1:
-                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-                policy_loss = policy_gradient_loss(log_prob, advantages, batch.old_log_prob, clip_range).mean()
-                if clip_range is not None:
-                    ratio = th.exp(log_prob - batch.old_log_prob)
-                    clip_fractions.append(th.mean((th.abs(ratio - 1) > clip_range).float()).item())
-                entropy_loss = -th.mean(entropy) if entropy is not None else -th.mean(-log_prob)
-                loss = policy_loss + self.ent_coef * entropy_loss
-                if self.trains_critic:
-                    values = self.q_values(self._critic_batch_input(batch), actions)
-                    value_loss = critic_loss(batch.returns, values).mean()
-                    loss = loss + self.vf_coef * value_loss
-                    value_losses.append(value_loss.item())
+                values = self.q_values(self._critic_batch_input(batch), actions) if self.trains_critic else None
+                terms = actor_critic_loss(
+                    log_prob,
+                    entropy,
+                    batch.old_log_prob,
+                    batch.advantages,
+                    values,
+                    batch.returns,
+                    clip_range,
+                    self.normalize_advantage,
+                    self.ent_coef,
+                    self.vf_coef,
+                )
                 self.policy.optimizer.zero_grad()
-                loss.backward()
+                terms.loss.backward()
                 # Only the parameters this optimiser steps (a shared critic may hold another agent's gradients).
                 th.nn.utils.clip_grad_norm_(self._optimized_parameters(), self.max_grad_norm)
                 self.policy.optimizer.step()
-                pg_losses.append(policy_loss.item())
-                entropy_losses.append(entropy_loss.item())
+                pg_losses.append(terms.policy_loss.item())
+                entropy_losses.append(terms.entropy_loss.item())
+                if terms.value_loss is not None:
+                    value_losses.append(terms.value_loss.item())
+                if terms.clip_fraction is not None:
+                    clip_fractions.append(terms.clip_fraction.item())
+        self._record_train(pg_losses, value_losses, entropy_losses, clip_fractions, clip_range)
+
+    def _record_train(
+        self,
+        pg_losses: list[float],
+        value_losses: list[float],
+        entropy_losses: list[float],
+        clip_fractions: list[float],
+        clip_range: float | None,
+    ) -> None:
+        """The end of :meth:`train` (also of a stacked team update): counters, SB3's train/ records, the checks."""
         self._n_updates += self.n_epochs
         buf = self.rollout_buffer
         if pg_losses:

@@ -139,17 +139,26 @@ class DecoRolloutBuffer(RolloutBuffer):
     def get(self, batch_size: int | None = None) -> Generator[DecoRolloutBufferSamples, None, None]:  # type: ignore[override]
         assert self.full, "the rollout buffer is not full"
         n = self.buffer_size * self.n_envs
-        # The global stream, as in SB3, seeded by set_random_seed; the team runs agents in a fixed order.
-        indices = np.random.permutation(n)  # noqa: NPY002
-        if not self.generator_ready:
-            for name in TRAINING_FIELDS:
-                self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
-            self._flat_states = self.swap_and_flatten(self.states)
-            self._flat_joint_actions = self.swap_and_flatten(self.joint_actions)
-            self.generator_ready = True
+        indices = self.permutation()
+        self.prepare_training()
         batch_size = n if batch_size is None else batch_size
         for start in range(0, n, batch_size):
             yield self._get_samples(indices[start : start + batch_size])
+
+    def permutation(self) -> np.ndarray:
+        """:return: one epoch's sample order, drawn as SB3 draws it: from the global numpy stream (the team runs
+        the agents in a fixed order, or each on its own streams)"""
+        return np.random.permutation(self.buffer_size * self.n_envs)  # noqa: NPY002
+
+    def prepare_training(self) -> None:
+        """Flatten the training fields in place (env-major), once per rollout, as SB3's ``get()`` does."""
+        if self.generator_ready:
+            return
+        for name in TRAINING_FIELDS:
+            self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
+        self._flat_states = self.swap_and_flatten(self.states)
+        self._flat_joint_actions = self.swap_and_flatten(self.joint_actions)
+        self.generator_ready = True
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> DecoRolloutBufferSamples:  # type: ignore[override]
         data = (

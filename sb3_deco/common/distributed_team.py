@@ -101,7 +101,7 @@ class DistributedDecoTeam(DecoTeam):
     :param tensorboard_log: TensorBoard folder; a run writes ``<tb_log_name>/<agent>`` for each agent and
         ``<tb_log_name>/team_rank<r>`` for each rank, unnumbered (every rank must find the same folder)
     :param kwargs: the remaining options of ``DecoTeam`` (``device``, ``monitor_dir``, ``torch_threads``,
-        ``fixed_policies``, ``env_workers``) and the algorithm's
+        ``fixed_policies``, ``env_workers``, ``stack_agents``) and the algorithm's
     """
 
     logs_disagreement = False
@@ -153,6 +153,7 @@ class DistributedDecoTeam(DecoTeam):
             )
         self.rng_streams = "agent"
         self.estimator_kappa = algo_kwargs.pop("estimator_kappa", None)
+        self.stack_agents = bool(algo_kwargs.pop("stack_agents", True))  # this rank's own agents
         self.torch_threads = torch_threads
         self.group = group
         self.rank = dist.get_rank(group)

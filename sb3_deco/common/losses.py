@@ -7,6 +7,8 @@ every agent the gradient of its own loss because the agents' parameters are disj
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch as th
 
 
@@ -39,6 +41,53 @@ def critic_loss(targets: th.Tensor, values: th.Tensor) -> th.Tensor:
     :param values: the critic's values of the samples
     """
     return (targets.detach() - values) ** 2
+
+
+class ActorCriticLoss(NamedTuple):
+    """The terms of one minibatch's actor-critic loss, reduced over the last (sample) dimension."""
+
+    loss: th.Tensor
+    policy_loss: th.Tensor
+    entropy_loss: th.Tensor
+    value_loss: th.Tensor | None
+    clip_fraction: th.Tensor | None
+
+
+def actor_critic_loss(
+    log_prob: th.Tensor,
+    entropy: th.Tensor | None,
+    old_log_prob: th.Tensor,
+    advantages: th.Tensor,
+    values: th.Tensor | None,
+    returns: th.Tensor,
+    clip_range: float | None,
+    normalize_advantage: bool,
+    ent_coef: float,
+    vf_coef: float,
+) -> ActorCriticLoss:
+    """
+    PPO's loss on one minibatch (SB3's ``PPO.train``, with the Deco critic): the policy loss, the entropy bonus
+    (``−mean(−log π)`` where the distribution has no closed-form entropy) and the critic loss. Every argument is
+    ``(..., batch)``: one agent's ``(batch,)``, or ``(N, batch)`` for a stacked team
+    (:mod:`~sb3_deco.common.stacked_update`); the terms are reduced over the last dimension.
+
+    :param values: the critic's values of the samples, or None for an agent that does not train its critic
+    :return: the loss and its terms, each ``(...)``
+    """
+    if normalize_advantage and advantages.shape[-1] > 1:
+        advantages = (advantages - advantages.mean(-1, keepdim=True)) / (advantages.std(-1, keepdim=True) + 1e-8)
+    policy_loss = policy_gradient_loss(log_prob, advantages, old_log_prob, clip_range).mean(-1)
+    clip_fraction = None
+    if clip_range is not None:
+        ratio = th.exp(log_prob - old_log_prob)
+        clip_fraction = th.mean((th.abs(ratio - 1) > clip_range).float(), -1)
+    entropy_loss = -th.mean(entropy, -1) if entropy is not None else -th.mean(-log_prob, -1)
+    loss = policy_loss + ent_coef * entropy_loss
+    value_loss = None
+    if values is not None:
+        value_loss = critic_loss(returns, values).mean(-1)
+        loss = loss + vf_coef * value_loss
+    return ActorCriticLoss(loss, policy_loss, entropy_loss, value_loss, clip_fraction)
 
 
 def track_average(mu: float | th.Tensor, target: float | th.Tensor, rate: float) -> float | th.Tensor:

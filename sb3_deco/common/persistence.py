@@ -142,6 +142,7 @@ def save_team_file(team: DecoTeam, path: str) -> None:
         "seed": team.seed,
         "rng_streams": team.rng_streams,
         "estimator_kappa": getattr(team, "estimator_kappa", None),
+        "stack_agents": getattr(team, "stack_agents", True),
         "num_timesteps": team.num_timesteps,
         "observation_spaces": [repr(sp) for sp in team.joint_env.observation_spaces],
         "action_spaces": [repr(sp) for sp in team.joint_env.action_spaces],
@@ -320,6 +321,7 @@ def load_team(
     team.torch_threads = torch_threads
     team.rng_streams = meta.get("rng_streams", "global")
     team.estimator_kappa = meta.get("estimator_kappa")  # a record: each agent's zip holds its neighbours
+    team.stack_agents = bool(meta.get("stack_agents", True))
     if is_batched_env(env):
         n = int(env.num_envs)  # type: ignore[union-attr]
     elif n_envs is None:

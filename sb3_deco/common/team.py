@@ -41,6 +41,7 @@ from sb3_deco.common.env_resolution import EnvSpec, check_graph, check_n_envs, e
 from sb3_deco.common.evaluation import EpisodeStats, run_episodes
 from sb3_deco.common.normalization import set_team_reward_scale
 from sb3_deco.common.persistence import load_team, save_team
+from sb3_deco.common.stacked_update import StackedActors, acting_obstacle, stacking_obstacle, train_stacked
 from sb3_deco.common.subproc_vec_env import SubprocJointVecEnv
 from sb3_deco.common.utils import joint_action_vector
 from sb3_deco.common.vec_env import (
@@ -105,6 +106,12 @@ class DecoTeam:
         the agents within ``κ`` hops on the graph, instead of the whole joint action (``estimator_neighbours`` of
         the algorithm; issue 9): the estimator's size and each agent's cost no longer grow with ``N``. None
         (default) is the paper's joint-action estimator
+    :param stack_agents: where the agents are alike (Discrete actions, MLPs, equal settings;
+        :mod:`~sb3_deco.common.stacked_update`), act with one batched pass of all actors per joint step, and run
+        their actor-critic updates as one stacked update: one batched pass per layer and one optimiser step for
+        all. The result is the same as agent by agent, bit for bit on CPU. Teams that do not qualify run agent by
+        agent (:func:`~sb3_deco.common.stacked_update.stacking_obstacle` says why; ``verbose`` prints it once).
+        False always runs agent by agent
     :param algo_kwargs: passed to every agent's ``algo_class`` (``policy`` included, default ``"MlpPolicy"``)
     """
 
@@ -133,6 +140,7 @@ class DecoTeam:
         env_workers: int = 0,
         rng_streams: str = "global",
         estimator_kappa: int | None = None,
+        stack_agents: bool = True,
         **algo_kwargs: Any,
     ):
         if not (isinstance(algo_class, type) and issubclass(algo_class, DecoOnPolicyAlgorithm)):
@@ -154,6 +162,7 @@ class DecoTeam:
         self.torch_threads = torch_threads
         self.rng_streams = check_rng_streams(rng_streams)
         self.estimator_kappa = estimator_kappa
+        self.stack_agents = bool(stack_agents)
         self._build_models(self.agents, seed, device, algo_kwargs)
         self._tie_critics()
 
@@ -442,9 +451,7 @@ class DecoTeam:
                     model._update_current_progress_remaining(model.num_timesteps, total)
                 if log_interval is not None and iteration % log_interval == 0:
                     self._dump_logs(iteration)
-                for model in self.models.values():
-                    with model.random_streams():
-                        model.train()
+                self._train_agents()
                 # Team callbacks see every agent updated (and may evaluate on the training env itself).
                 keep_going = all([team_cb.on_update() for team_cb in team_callbacks])
                 if self._obs is None:
@@ -462,6 +469,31 @@ class DecoTeam:
                 self._monitor_file.flush()
         return self
 
+    def _stacked_actors(self, models: list[DecoOnPolicyAlgorithm]) -> StackedActors | None:
+        """:return: the agents' actors stacked for this rollout, or None to act agent by agent"""
+        if self.stack_agents and acting_obstacle(models) is None:
+            return StackedActors(models)
+        return None
+
+    def _train_agents(self) -> None:
+        """Step 6 for every agent: one stacked update where the agents are alike, else one ``train()`` each."""
+        models = list(self.models.values())
+        if self.stack_agents:
+            for model in models:  # the rates this update uses, which stacking needs equal
+                model._update_learning_rate(model.policy.optimizer)
+            obstacle = stacking_obstacle(models)
+            if obstacle is None:
+                for model in models:
+                    model.policy.set_training_mode(True)
+                train_stacked(models)
+                return
+            if self.verbose >= 1 and obstacle != getattr(self, "_stacking_obstacle", None):
+                print(f"per-agent updates: {obstacle}")
+            self._stacking_obstacle = obstacle
+        for model in models:
+            with model.random_streams():
+                model.train()
+
     def _restart_episodes(self) -> None:
         self._obs, self._states = self.joint_env.reset()
         self._observe_inputs(self._obs, self._states)
@@ -477,11 +509,15 @@ class DecoTeam:
             cb.on_rollout_start()
         assert self._obs is not None and self._states is not None
         names = list(self.models)
+        actors = self._stacked_actors(models)
         for n_step in range(n_steps):
             # What the networks read (the raw arrays unless `normalize` is on).
             obs = {a: m.model_obs(self._obs[a]) for a, m in self.models.items()}
             states = {a: m.model_states(self._states) for a, m in self.models.items()}
-            sampled = [self._draw(m, obs[a]) for a, m in self.models.items()]
+            if actors is not None:
+                sampled = actors.act([obs[a] for a in names])
+            else:
+                sampled = [self._draw(m, obs[a]) for a, m in self.models.items()]
             own = {a: m.executed_actions(act) for (a, m), (act, _) in zip(self.models.items(), sampled, strict=True)}
             step = self.joint_env.step(self._env_actions(own, self._obs))
             dones = step.dones

@@ -1,0 +1,383 @@
+"""One actor-critic update for all of a team's alike agents at once (issue 9).
+
+A team of N agents runs N small updates per minibatch: N forward passes, N backward passes and N optimiser
+steps, each dominated by per-call overhead for these small networks. Where the agents are alike (same
+algorithm, same MLP architecture, same update settings) :func:`train_stacked` stacks their parameters along a
+leading agent dimension and runs, per minibatch:
+
+- one batched matrix product per layer (``baddbmm`` over the agent dimension),
+- one backward pass of the summed losses (the agents' parameters are disjoint, so each receives the gradient of
+  its own loss),
+- each agent's own gradient-norm clip, and one optimiser step over the stacked tensors.
+
+The agents stay separate SB3 learners: their parameters and optimiser states are stacked at the start of the
+update and written back at its end, so ``save``, ``load``, callbacks and loggers see them as before. Each
+agent's minibatch order is drawn from its random stream as its own ``train()`` draws it.
+
+Per agent the same floating-point operations run in the same order, so on CPU the result equals the per-agent
+``train()`` bit for bit (``tests/test_stacked_update.py``). Two exceptions are handled: a layer with a single
+output (V heads) and a small product run per agent, because there ``F.linear`` and the batched product round
+differently. Teams that do not qualify (:func:`stacking_obstacle` says why) train per agent.
+
+:class:`StackedActors` does the same for acting: one forward pass of all actors per joint step, and one
+``multinomial`` draw over all agents' rows, which takes the same numbers from the global stream in the same
+order as the agents' own draws one after the other.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import FlattenExtractor
+from torch import nn
+
+from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.losses import actor_critic_loss
+from sb3_deco.common.policies import DecoPolicy
+
+#: Optimisers whose step is elementwise, so that one step over stacked tensors is each agent's own step.
+ELEMENTWISE_OPTIMIZERS = (th.optim.Adam, th.optim.AdamW, th.optim.SGD, th.optim.RMSprop, th.optim.Adagrad)
+#: Settings of ``train()`` that must be equal across the agents.
+UPDATE_SETTINGS = (
+    "n_epochs",
+    "batch_size",
+    "n_steps",
+    "n_envs",
+    "normalize_advantage",
+    "ent_coef",
+    "vf_coef",
+    "max_grad_norm",
+    "critic_kind",
+    "joint_critic",
+    "critic_input",
+)
+_UPDATE_METHODS: dict[type, tuple[str, ...]] = {
+    DecoOnPolicyAlgorithm: ("train", "q_values", "_critic_batch_input"),
+    DecoPolicy: ("evaluate_actions", "critic_values", "extract_features"),
+}
+_ACTING_METHODS: dict[type, tuple[str, ...]] = {
+    DecoOnPolicyAlgorithm: ("act",),
+    DecoPolicy: ("forward", "extract_features"),
+}
+
+
+def _is_mlp(module: nn.Module) -> bool:
+    """:return: whether ``module`` is a ``Sequential`` of ``Linear`` layers and parameter-free modules"""
+    return isinstance(module, nn.Sequential) and all(
+        isinstance(layer, nn.Linear) or not any(True for _ in layer.parameters()) for layer in module
+    )
+
+
+def _optimizer_options(optimizer: th.optim.Optimizer) -> list[dict[str, Any]]:
+    return [{k: v for k, v in group.items() if k != "params"} for group in optimizer.param_groups]
+
+
+def _network_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
+    """:return: why the agents' actors cannot be stacked (None if they can)"""
+    if len(models) < 2:
+        return "a single learner"
+    first = models[0]
+    for model in models:
+        policy = model.policy
+        if type(model) is not type(first) or type(policy) is not type(first.policy):
+            return "agents of different classes"
+        if not isinstance(model.action_space, spaces.Discrete) or not policy._fast_categorical():
+            return f"{model.action_space} actions (stacked updates cover Discrete actions)"
+        if not isinstance(policy.features_extractor, FlattenExtractor):
+            return f"the features extractor {type(policy.features_extractor).__name__} (stacked updates need MLPs)"
+        if not (_is_mlp(policy.actor_net) and _is_mlp(policy.critic) and isinstance(policy.action_net, nn.Linear)):
+            return "networks other than MLPs"
+        if model.device != first.device:
+            return "agents on different devices"
+        if [p.shape for p in _parameters(model)] != [p.shape for p in _parameters(first)]:
+            return "networks of different shapes"
+    return None
+
+
+def _own_method_obstacle(models: list[DecoOnPolicyAlgorithm], methods: dict[type, tuple[str, ...]]) -> str | None:
+    for owner, names in methods.items():
+        for model in models:
+            obj = model if owner is DecoOnPolicyAlgorithm else model.policy
+            for name in names:
+                if getattr(type(obj), name) is not getattr(owner, name):
+                    return f"{type(obj).__name__} has its own {name}()"
+    return None
+
+
+def stacking_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
+    """
+    :param models: a team's learners, after their learning rates are set for this update
+    :return: why their update cannot be stacked (None if it can): the first difference found
+    """
+    first = models[0]
+    obstacle = _network_obstacle(models) or _own_method_obstacle(models, _UPDATE_METHODS)
+    if obstacle is not None:
+        return obstacle
+    if not all(m.trains_critic for m in models):
+        return "a shared critic (trained by one agent only)"
+    for model in models:
+        for name in UPDATE_SETTINGS:
+            if getattr(model, name) != getattr(first, name):
+                return f"different {name}"
+        if _clip_range(model) != _clip_range(first):
+            return "different clip_range"
+        optimizer = model.policy.optimizer
+        if type(optimizer) is not type(first.policy.optimizer) or not isinstance(optimizer, ELEMENTWISE_OPTIMIZERS):
+            return f"the optimiser {type(optimizer).__name__} (stacked updates need an elementwise one)"
+        if _optimizer_options(optimizer) != _optimizer_options(first.policy.optimizer):
+            return "different optimiser settings or learning rates"
+        if not _scalar_states_equal(optimizer, first.policy.optimizer):
+            return "optimiser states at different steps"
+    return None
+
+
+def acting_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
+    """:return: why the agents cannot act in one stacked pass (None if they can)"""
+    obstacle = _network_obstacle(models) or _own_method_obstacle(models, _ACTING_METHODS)
+    if obstacle is None and any(m.random_state is not None for m in models):
+        return "each agent draws from its own random streams"
+    return obstacle
+
+
+def _clip_range(model: DecoOnPolicyAlgorithm) -> float | None:
+    schedule = model.clip_range_schedule
+    return None if schedule is None else float(schedule(model._current_progress_remaining))
+
+
+def _parameters(model: DecoOnPolicyAlgorithm) -> list[th.Tensor]:
+    return [p for group in model.policy.optimizer.param_groups for p in group["params"]]
+
+
+def _scalar_states_equal(optimizer: th.optim.Optimizer, reference: th.optim.Optimizer) -> bool:
+    """Whether the non-stacked parts of the states (Adam's ``step``) agree, and both have state or neither."""
+    for group, ref_group in zip(optimizer.param_groups, reference.param_groups, strict=True):
+        for p, q in zip(group["params"], ref_group["params"], strict=True):
+            state, ref = optimizer.state.get(p, {}), reference.state.get(q, {})
+            if state.keys() != ref.keys():
+                return False
+            for key, value in state.items():
+                if isinstance(value, th.Tensor) and value.shape == p.shape:
+                    continue
+                if isinstance(value, th.Tensor) != isinstance(ref[key], th.Tensor):
+                    return False
+                if isinstance(value, th.Tensor) and not th.equal(value, ref[key]):
+                    return False
+                if not isinstance(value, th.Tensor) and value != ref[key]:
+                    return False
+    return True
+
+
+class _Stack:
+    """Agents' parameters stacked along a leading agent dimension, run through agent 0's network structure."""
+
+    #: agent 0's parameter -> the agents' parameters stacked, ``(N, *shape)``
+    stacked: dict[th.Tensor, th.Tensor]
+
+    def linear(self, layer: nn.Linear, x: th.Tensor) -> th.Tensor:
+        """:return: each agent's ``layer`` on its ``x[i]``"""
+        return _linear(x, self.stacked[layer.weight], None if layer.bias is None else self.stacked[layer.bias])
+
+    def mlp(self, sequential: nn.Sequential, x: th.Tensor) -> th.Tensor:
+        for layer in sequential:
+            x = self.linear(layer, x) if isinstance(layer, nn.Linear) else layer(x)
+        return x
+
+    def logits(self, policy: DecoPolicy, obs: th.Tensor) -> th.Tensor:
+        """
+        :param obs: ``(N, B, *obs_shape)`` each agent's observations
+        :return: ``(N, B, n_actions)`` the logits of ``π^i(· | o)`` normalised by their log-sum-exp, as
+            :meth:`DecoPolicy._categorical_logits` gives them
+        """
+        n_agents, size = obs.shape[:2]
+        features = policy.extract_features(obs.reshape(n_agents * size, *obs.shape[2:]), policy.features_extractor)
+        latent = self.mlp(policy.actor_net, features.reshape(n_agents, size, -1))  # type: ignore[arg-type]
+        logits = self.linear(policy.action_net, latent)  # type: ignore[arg-type]
+        return logits - logits.logsumexp(dim=-1, keepdim=True)
+
+
+class _StackedParameters(_Stack):
+    """The agents' parameters and optimiser state, stacked for one update (leaves that replace them during it)."""
+
+    def __init__(self, models: list[DecoOnPolicyAlgorithm]):
+        self.models = models
+        self.per_agent = [_parameters(m) for m in models]
+        self.stacked = {
+            p0: th.stack([params[k].detach() for params in self.per_agent]).requires_grad_()
+            for k, p0 in enumerate(self.per_agent[0])
+        }
+        reference = models[0].policy.optimizer
+        groups = [
+            {**options, "params": [self.stacked[p] for p in group["params"]]}
+            for options, group in zip(_optimizer_options(reference), reference.param_groups, strict=True)
+        ]
+        if isinstance(reference, (th.optim.Adam, th.optim.AdamW)) and not reference.defaults.get("fused"):
+            # Adam's multi-tensor step equals its per-tensor loop bit for bit on CPU (tested), in fewer calls.
+            for group in groups:
+                group["foreach"] = True
+        self.optimizer = type(reference)(groups, **reference.defaults)
+        for k, p0 in enumerate(self.per_agent[0]):
+            states = [
+                m.policy.optimizer.state.get(params[k], {}) for m, params in zip(models, self.per_agent, strict=True)
+            ]
+            if states[0]:
+                self.optimizer.state[self.stacked[p0]] = {
+                    key: th.stack([s[key] for s in states])
+                    if isinstance(value, th.Tensor) and value.shape == p0.shape
+                    else (value.clone() if isinstance(value, th.Tensor) else value)
+                    for key, value in states[0].items()
+                }
+
+    def clip_gradients(self, max_norm: float) -> None:
+        """Each agent's ``clip_grad_norm_`` over its own parameters, with torch's own norm and scaling."""
+        grads = [leaf.grad for leaf in self.stacked.values() if leaf.grad is not None]
+        # Each tensor's norm per agent, then the norm of those: clip_grad_norm_'s two stages.
+        per_tensor = th.stack([th.linalg.vector_norm(g.flatten(1), dim=1) for g in grads])
+        norms = th.linalg.vector_norm(per_tensor, dim=0)
+        coef = th.clamp(float(max_norm) / (norms + 1e-6), max=1.0)
+        for g in grads:
+            g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
+
+    def write_back(self) -> None:
+        """Copy the stacked parameters and optimiser state back into every agent's own tensors."""
+        with th.no_grad():
+            for k, p0 in enumerate(self.per_agent[0]):
+                leaf = self.stacked[p0]
+                state = self.optimizer.state.get(leaf, {})
+                for i, (model, params) in enumerate(zip(self.models, self.per_agent, strict=True)):
+                    params[k].copy_(leaf[i])
+                    if state:
+                        model.policy.optimizer.state[params[k]] = {
+                            key: value[i].clone()
+                            if isinstance(value, th.Tensor) and value.shape == leaf.shape
+                            else (value.clone() if isinstance(value, th.Tensor) else value)
+                            for key, value in state.items()
+                        }
+
+
+#: ATen runs a batched product whose ``contraction × rows × columns`` is below this in its own small-size loop,
+#: whose rounding differs from ``F.linear``'s matrix product; from it up, the two agree bit for bit.
+SMALL_PRODUCT = 400
+
+
+def _linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None) -> th.Tensor:
+    """:return: ``F.linear`` of each agent's ``x[i]`` with its ``weight[i]`` and ``bias[i]``, ``(N, B, out)``"""
+    out_features, in_features = weight.shape[1:]
+    if out_features == 1 or x.shape[1] * out_features * in_features < SMALL_PRODUCT:
+        # F.linear's matrix-vector path (one output) and small products: per agent, to keep F.linear's rounding.
+        return th.stack([F.linear(x[i], weight[i], None if bias is None else bias[i]) for i in range(len(x))])
+    if bias is None:
+        return th.bmm(x, weight.transpose(1, 2))
+    return th.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+
+
+class StackedActors(_Stack):
+    """
+    The agents' actors stacked for one rollout, during which their parameters do not change: one forward pass and
+    one draw per joint step (:meth:`DecoOnPolicyAlgorithm.act` for all agents). Check :func:`acting_obstacle`
+    first.
+
+    :param models: alike learners that draw from the global streams
+    """
+
+    def __init__(self, models: list[DecoOnPolicyAlgorithm]):
+        self.policy = models[0].policy
+        per_agent = [m.policy.actor_parameters() for m in models]
+        self.stacked = {p0: th.stack([params[k].detach() for params in per_agent]) for k, p0 in enumerate(per_agent[0])}
+
+    def act(self, obs: list[np.ndarray]) -> list[tuple[np.ndarray, th.Tensor]]:
+        """
+        :param obs: each agent's ``(n_envs, *obs_shape)`` observations, as its networks read them
+        :return: each agent's actions and log-probabilities, as its own :meth:`~DecoOnPolicyAlgorithm.act` gives them
+        """
+        policy = self.policy
+        n_agents, n = len(obs), len(obs[0])
+        with th.no_grad():
+            logits = self.logits(policy, th.as_tensor(np.stack(obs), device=policy.device))
+            probs = th.softmax(logits, dim=-1)
+            # Row after row: agent 0's copies first, as N calls of multinomial one after the other draw them.
+            actions = th.multinomial(probs.reshape(n_agents * n, -1), 1, True).reshape(n_agents, n)
+            log_probs = logits.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        numpy_actions = actions.cpu().numpy()
+        return [(numpy_actions[i], log_probs[i]) for i in range(n_agents)]
+
+
+def _training_data(models: list[DecoOnPolicyAlgorithm]) -> tuple[dict[str, th.Tensor], list[list[th.Tensor]]]:
+    """:return: the agents' rollouts stacked, ``(N, n_samples, ...)`` per field, and each agent's sample order per
+    epoch, drawn as its own ``get()`` draws them"""
+    samples, orders = [], []
+    for model in models:
+        buf = model.rollout_buffer
+        buf.prepare_training()
+        with model.random_streams():
+            orders.append([th.as_tensor(buf.permutation()) for _ in range(model.n_epochs)])
+        everything = buf._get_samples(np.arange(buf.buffer_size * buf.n_envs))
+        samples.append((everything, model._critic_batch_input(everything)))
+    fields = {
+        "obs": th.stack([s[0].observations for s in samples]),
+        "actions": th.stack([s[0].actions.long().flatten() for s in samples]),
+        "old_log_prob": th.stack([s[0].old_log_prob for s in samples]),
+        "advantages": th.stack([s[0].advantages for s in samples]),
+        "returns": th.stack([s[0].returns for s in samples]),
+        "critic_x": th.stack([s[1] for s in samples]),
+    }
+    return fields, orders
+
+
+def train_stacked(models: list[DecoOnPolicyAlgorithm]) -> None:
+    """
+    Run every agent's ``train()`` (step 6 of DESIGN.md §2) as one stacked update. The caller checks
+    :func:`stacking_obstacle` first.
+
+    :param models: alike learners whose rollout buffers are ready for training
+    """
+    first = models[0]
+    policy = first.policy
+    n_agents = len(models)
+    clip_range = _clip_range(first)
+    # Like train(), which flattens the buffer in its first get(): with no epochs, nothing is touched.
+    fields, orders = _training_data(models) if first.n_epochs > 0 else ({}, [])
+    agent_rows = th.arange(n_agents, device=first.device).unsqueeze(1)
+    stack = _StackedParameters(models)
+    stats: list[list[th.Tensor]] = [[], [], [], []]  # policy, entropy, value losses, clip fractions: (N,) each
+    for epoch in range(first.n_epochs):
+        order = th.stack([agent_orders[epoch] for agent_orders in orders])
+        for start in range(0, order.shape[1], first.batch_size):
+            index = order[:, start : start + first.batch_size]
+            mini = {name: data[agent_rows, index] for name, data in fields.items()}  # agent i's rows index[i]
+            logits = stack.logits(policy, mini["obs"])
+            actions = mini["actions"]
+            log_prob = logits.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+            probs = th.softmax(logits, dim=-1)
+            entropy = -(th.clamp(logits, min=th.finfo(logits.dtype).min) * probs).sum(-1)
+            values = stack.mlp(policy.critic, mini["critic_x"])  # type: ignore[arg-type]
+            if first.critic_kind == "q" and not first.joint_critic:
+                values = values.gather(-1, actions.unsqueeze(-1))
+            terms = actor_critic_loss(
+                log_prob,
+                entropy,
+                mini["old_log_prob"],
+                mini["advantages"],
+                values.squeeze(-1),
+                mini["returns"],
+                clip_range,
+                first.normalize_advantage,
+                first.ent_coef,
+                first.vf_coef,
+            )
+            stack.optimizer.zero_grad()
+            terms.loss.sum().backward()
+            stack.clip_gradients(first.max_grad_norm)
+            stack.optimizer.step()
+            for sink, value in zip(
+                stats, (terms.policy_loss, terms.entropy_loss, terms.value_loss, terms.clip_fraction), strict=True
+            ):
+                if value is not None:
+                    sink.append(value.detach())
+    stack.write_back()
+    per_agent = [th.stack(s).T.tolist() if s else [[] for _ in models] for s in stats]
+    for i, model in enumerate(models):
+        model._record_train(per_agent[0][i], per_agent[2][i], per_agent[1][i], per_agent[3][i], clip_range)

@@ -1,0 +1,126 @@
+"""Alike agents stacked: one batched pass for acting and one update for all, equal to agent by agent (issue 9)."""
+
+from __future__ import annotations
+
+import itertools
+
+import networkx as nx
+import pytest
+import torch as th
+import torch.nn.functional as F
+
+import sb3_deco.common.team as team_module
+from envs import spread
+from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, VDeco
+from sb3_deco.common.stacked_update import StackedActors, _linear, stacking_obstacle
+
+SETTINGS = dict(n_envs=4, seed=3, n_steps=32, n_epochs=2, batch_size=48)  # 128 samples: minibatches 48, 48, 32
+
+
+def make_team(algo: type, continuous: bool = False, **kwargs) -> DecoTeam:
+    env = lambda: spread.parallel_env(N=3, max_cycles=25, reward_mode="private", continuous_actions=continuous)  # noqa: E731
+    return DecoTeam(algo, env, nx.cycle_graph(3), **SETTINGS, **kwargs)
+
+
+def state_of(team: DecoTeam) -> list[th.Tensor]:
+    """Every agent's parameters and optimiser state, in a fixed order."""
+    out: list[th.Tensor] = []
+    for model in team.models.values():
+        out += [p.detach() for p in model.policy.parameters()]
+        for group in model.policy.optimizer.param_groups:
+            for p in group["params"]:
+                out += [v for v in model.policy.optimizer.state[p].values()]
+    return out
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    """Counts the stacked updates and stacked acting steps the team runs."""
+    calls = {"train": 0, "act": 0}
+    train, act = team_module.train_stacked, StackedActors.act
+
+    def counting_train(models):
+        calls["train"] += 1
+        return train(models)
+
+    def counting_act(self, obs):
+        calls["act"] += 1
+        return act(self, obs)
+
+    monkeypatch.setattr(team_module, "train_stacked", counting_train)
+    monkeypatch.setattr(StackedActors, "act", counting_act)
+    return calls
+
+
+@pytest.mark.parametrize(
+    "algo, kwargs, stacked_acting",
+    [
+        (QDeco, {}, True),
+        (QDecentral, {}, True),  # a critic on the joint action
+        (VDeco, {}, True),  # V heads: one output, run per agent inside the stacked update
+        (QDeco, {"clip_range": None, "normalize_advantage": False, "max_grad_norm": 0.05}, True),
+        (QDeco, {"rng_streams": "agent"}, False),  # own streams: the update is stacked, acting is not
+    ],
+)
+def test_stacked_agents_equal_agent_by_agent_bit_for_bit(algo, kwargs, stacked_acting, counted):
+    reference = make_team(algo, stack_agents=False, **kwargs)
+    reference.learn(256)
+    assert counted == {"train": 0, "act": 0}
+    team = make_team(algo, **kwargs)
+    team.learn(256)
+    # Two rollouts: the second update starts from the optimiser state the first one wrote back.
+    assert counted["train"] == 2
+    assert counted["act"] == (64 if stacked_acting else 0)
+    ours, theirs = state_of(team), state_of(reference)
+    assert len(ours) == len(theirs) > 0
+    assert all(th.equal(a, b) for a, b in zip(ours, theirs, strict=True))
+    for agent in team.agents:
+        logged = {k: v for k, v in team.models[agent].logger.name_to_value.items() if k.startswith("train/")}
+        expected = {k: v for k, v in reference.models[agent].logger.name_to_value.items() if k.startswith("train/")}
+        assert logged == expected and "train/value_loss" in logged
+
+
+def test_a_mutated_stacked_update_is_caught(monkeypatch):
+    """The equality above is not vacuous: the same comparison fails once the stacked clip is skipped."""
+    import sb3_deco.common.stacked_update as stacked
+
+    reference = make_team(QDeco, stack_agents=False, max_grad_norm=0.05)
+    reference.learn(128)
+    monkeypatch.setattr(stacked._StackedParameters, "clip_gradients", lambda self, max_norm: None)
+    team = make_team(QDeco, max_grad_norm=0.05)
+    team.learn(128)
+    assert not all(th.equal(a, b) for a, b in zip(state_of(team), state_of(reference), strict=True))
+
+
+def test_the_batched_product_rule_keeps_f_linear_rounding():
+    th.manual_seed(0)
+    for rows, n_in, n_out in itertools.product((1, 3, 8, 256), (2, 4, 18, 64), (1, 3, 5, 64)):
+        weight, bias, x = th.randn(4, n_out, n_in), th.randn(4, n_out), th.randn(4, rows, n_in)
+        expected = th.stack([F.linear(x[i], weight[i], bias[i]) for i in range(4)])
+        assert th.equal(_linear(x, weight, bias), expected), (rows, n_in, n_out)
+
+
+def test_teams_that_do_not_qualify_say_why_and_train_agent_by_agent(counted, capsys):
+    box = make_team(VDeco, continuous=True, verbose=1)
+    box.learn(128)
+    assert "per-agent updates: Box" in capsys.readouterr().out
+    central = make_team(QCentral)
+    central.learn(128)
+    assert central._stacking_obstacle.startswith("a shared critic")
+    assert counted["train"] == 0
+    # A setting changed on one agent is noticed, and that team falls back too.
+    team = make_team(QDeco)
+    team.models[team.agents[1]].ent_coef = 0.02
+    assert stacking_obstacle(list(team.models.values())) == "different ent_coef"
+    team.learn(128)
+    assert counted["train"] == 0
+
+
+def test_a_stacked_team_saves_and_loads(tmp_path):
+    team = make_team(QDeco)
+    team.learn(128)
+    team.save(tmp_path / "team")
+    loaded = DecoTeam.load(tmp_path / "team", lambda: spread.parallel_env(N=3, max_cycles=25, reward_mode="private"))
+    assert loaded.stack_agents
+    for a, b in zip(state_of(team), state_of(loaded), strict=True):
+        assert th.equal(a, b)
