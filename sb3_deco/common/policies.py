@@ -210,13 +210,7 @@ class DecoPolicy(BasePolicy):
             their log-probabilities
         """
         if self._fast_categorical():
-            logits = self._categorical_logits(obs)
-            probs = th.softmax(logits, dim=-1)
-            if deterministic:
-                actions = th.argmax(probs, dim=1)
-            else:
-                actions = th.multinomial(probs.reshape(-1, probs.shape[-1]), 1, True).T.reshape(probs.shape[:-1])
-            return actions, logits.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+            return sample_categorical(self._categorical_logits(obs), deterministic)
         distribution = self.get_distribution(obs)
         actions = distribution.get_actions(deterministic=deterministic)
         return actions, distribution.log_prob(actions)
@@ -270,12 +264,7 @@ class DecoPolicy(BasePolicy):
         :return: their log-probabilities and the distribution's entropy
         """
         if self._fast_categorical():
-            logits = self._categorical_logits(obs)
-            log_prob = logits.gather(-1, actions.long().reshape(-1, 1)).squeeze(-1)
-            # The softmax after the gather, as Categorical's lazy probs: autograd then sums in the same order.
-            probs = th.softmax(logits, dim=-1)
-            entropy = -(th.clamp(logits, min=th.finfo(logits.dtype).min) * probs).sum(-1)
-            return log_prob, entropy
+            return categorical_log_prob_entropy(self._categorical_logits(obs), actions.reshape(-1))
         distribution = self.get_distribution(obs)
         return distribution.log_prob(actions), distribution.entropy()
 
@@ -285,6 +274,35 @@ class DecoPolicy(BasePolicy):
         :return: ``(batch, critic_output_dim)`` critic outputs
         """
         return self.critic(critic_input)
+
+
+def sample_categorical(logits: th.Tensor, deterministic: bool = False) -> tuple[th.Tensor, th.Tensor]:
+    """
+    What ``Categorical(logits=...)`` does to sample, without building it (:meth:`DecoPolicy._fast_categorical`).
+
+    :param logits: ``(..., n_actions)`` logits normalised by their log-sum-exp; the leading dimensions are rows,
+        drawn one after the other in memory order (a stacked team's ``(N, n_envs)``: agent after agent)
+    :return: the actions (the argmax if ``deterministic``) and their log-probabilities, ``(...)`` each
+    """
+    probs = th.softmax(logits, dim=-1)
+    if deterministic:
+        actions = th.argmax(probs, dim=-1)
+    else:
+        actions = th.multinomial(probs.reshape(-1, probs.shape[-1]), 1, True).T.reshape(probs.shape[:-1])
+    return actions, logits.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+
+
+def categorical_log_prob_entropy(logits: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+    """
+    :param logits: ``(..., n_actions)`` logits normalised by their log-sum-exp
+    :param actions: ``(...)`` the actions taken
+    :return: their log-probabilities and the entropy, ``(...)`` each, as ``Categorical`` computes them
+    """
+    log_prob = logits.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    # The softmax after the gather, as Categorical's lazy probs: autograd then sums in the same order.
+    probs = th.softmax(logits, dim=-1)
+    entropy = -(th.clamp(logits, min=th.finfo(logits.dtype).min) * probs).sum(-1)
+    return log_prob, entropy
 
 
 class SmallCNN(BaseFeaturesExtractor):

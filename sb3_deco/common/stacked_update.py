@@ -37,7 +37,7 @@ from torch import nn
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.losses import actor_critic_loss
-from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.policies import DecoPolicy, categorical_log_prob_entropy, sample_categorical
 
 #: Optimisers whose step is elementwise, so that one step over stacked tensors is each agent's own step.
 ELEMENTWISE_OPTIMIZERS = (th.optim.Adam, th.optim.AdamW, th.optim.SGD, th.optim.RMSprop, th.optim.Adagrad)
@@ -160,7 +160,7 @@ def _scalar_states_equal(optimizer: th.optim.Optimizer, reference: th.optim.Opti
             if state.keys() != ref.keys():
                 return False
             for key, value in state.items():
-                if isinstance(value, th.Tensor) and value.shape == p.shape:
+                if _per_element(value, p.shape):
                     continue
                 if isinstance(value, th.Tensor) != isinstance(ref[key], th.Tensor):
                     return False
@@ -169,6 +169,15 @@ def _scalar_states_equal(optimizer: th.optim.Optimizer, reference: th.optim.Opti
                 if not isinstance(value, th.Tensor) and value != ref[key]:
                     return False
     return True
+
+
+def _per_element(value: Any, shape: th.Size) -> bool:
+    """:return: whether an optimiser-state entry holds one value per parameter element (Adam's moments)"""
+    return isinstance(value, th.Tensor) and value.shape == shape
+
+
+def _copy(value: Any) -> Any:
+    return value.clone() if isinstance(value, th.Tensor) else value
 
 
 class _Stack:
@@ -225,9 +234,7 @@ class _StackedParameters(_Stack):
             ]
             if states[0]:
                 self.optimizer.state[self.stacked[p0]] = {
-                    key: th.stack([s[key] for s in states])
-                    if isinstance(value, th.Tensor) and value.shape == p0.shape
-                    else (value.clone() if isinstance(value, th.Tensor) else value)
+                    key: th.stack([s[key] for s in states]) if _per_element(value, p0.shape) else _copy(value)
                     for key, value in states[0].items()
                 }
 
@@ -251,9 +258,7 @@ class _StackedParameters(_Stack):
                     params[k].copy_(leaf[i])
                     if state:
                         model.policy.optimizer.state[params[k]] = {
-                            key: value[i].clone()
-                            if isinstance(value, th.Tensor) and value.shape == leaf.shape
-                            else (value.clone() if isinstance(value, th.Tensor) else value)
+                            key: value[i].clone() if _per_element(value, leaf.shape) else _copy(value)
                             for key, value in state.items()
                         }
 
@@ -294,15 +299,13 @@ class StackedActors(_Stack):
         :return: each agent's actions and log-probabilities, as its own :meth:`~DecoOnPolicyAlgorithm.act` gives them
         """
         policy = self.policy
-        n_agents, n = len(obs), len(obs[0])
         with th.no_grad():
-            logits = self.logits(policy, th.as_tensor(np.stack(obs), device=policy.device))
-            probs = th.softmax(logits, dim=-1)
             # Row after row: agent 0's copies first, as N calls of multinomial one after the other draw them.
-            actions = th.multinomial(probs.reshape(n_agents * n, -1), 1, True).reshape(n_agents, n)
-            log_probs = logits.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+            actions, log_probs = sample_categorical(
+                self.logits(policy, th.as_tensor(np.stack(obs), device=policy.device))
+            )
         numpy_actions = actions.cpu().numpy()
-        return [(numpy_actions[i], log_probs[i]) for i in range(n_agents)]
+        return [(numpy_actions[i], log_probs[i]) for i in range(len(obs))]
 
 
 def _training_data(models: list[DecoOnPolicyAlgorithm]) -> tuple[dict[str, th.Tensor], list[list[th.Tensor]]]:
@@ -348,11 +351,8 @@ def train_stacked(models: list[DecoOnPolicyAlgorithm]) -> None:
         for start in range(0, order.shape[1], first.batch_size):
             index = order[:, start : start + first.batch_size]
             mini = {name: data[agent_rows, index] for name, data in fields.items()}  # agent i's rows index[i]
-            logits = stack.logits(policy, mini["obs"])
             actions = mini["actions"]
-            log_prob = logits.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
-            probs = th.softmax(logits, dim=-1)
-            entropy = -(th.clamp(logits, min=th.finfo(logits.dtype).min) * probs).sum(-1)
+            log_prob, entropy = categorical_log_prob_entropy(stack.logits(policy, mini["obs"]), actions)
             values = stack.mlp(policy.critic, mini["critic_x"])  # type: ignore[arg-type]
             if first.critic_kind == "q" and not first.joint_critic:
                 values = values.gather(-1, actions.unsqueeze(-1))
