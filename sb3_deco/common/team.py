@@ -238,6 +238,8 @@ class DecoTeam:
         self._monitor_writer: Any = None
         self._t_start = time.time()
         self.last_metrics: dict[str, float] = {}
+        #: Why the last update ran agent by agent (None: stacked, or not tried).
+        self._stacking_obstacle: str | None = None
 
     def _check_action_spaces(self) -> None:
         for agent in self.agents:
@@ -487,7 +489,7 @@ class DecoTeam:
                     model.policy.set_training_mode(True)
                 train_stacked(models)
                 return
-            if self.verbose >= 1 and obstacle != getattr(self, "_stacking_obstacle", None):
+            if self.verbose >= 1 and obstacle != self._stacking_obstacle:
                 print(f"per-agent updates: {obstacle}")
             self._stacking_obstacle = obstacle
         for model in models:
