@@ -20,14 +20,16 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python examples/train_spread.py
 
+# Two test processes (pytest-xdist); TEST_WORKERS=0 runs them in this process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
-	$(BIN)/mypy sb3_deco envs
+	$(BIN)/mypy sb3_deco sb3_deco_envs
 
 format: $(STAMP)
 	$(BIN)/ruff format .

@@ -13,11 +13,11 @@ samples per agent, the same total of joint env steps):
   its own private reward), all ``DecoTeam`` on mpe2 copies with the library's defaults (``torch_threads=1``);
 - **Q-Deco, agent by agent**: Q-Deco with ``stack_agents=False``, each agent acting and updating on its own
   (:mod:`sb3_deco.common.stacked_update` stacks them by default; the results are equal to rounding);
-- **Q-Deco, batched env**: the same on :class:`envs.spread_vec.VectorSpread`, which steps all copies at once;
+- **Q-Deco, batched env**: the same on :class:`sb3_deco_envs.spread_vec.VectorSpread`, which steps all copies at once;
 - **2 env procs**: the recipe with SuperSuit's ``num_cpus=2`` and Q-Deco with ``env_workers=2``, the copies
   stepped in two worker processes;
-- **recipe, one-pass step**: the recipe on :class:`envs.spread.PrivateSpread` with ``reward_mode="shared"`` (mpe2's
-  rewards), whose ``fast_step`` steps mpe2 in one pass as the Deco learners' copies do: the recipe with the same
+- **recipe, one-pass step**: the recipe on :class:`sb3_deco_envs.spread.PrivateSpread` with ``reward_mode="shared"``
+  (mpe2's rewards), whose ``fast_step`` steps mpe2 in one pass as the Deco learners' copies do: the recipe with the same
   env stepping, to separate what the learners cost from what the env costs;
 - **the paper's setting** (Sec. 5.2: Box actions, nearest-landmark rewards): Q-Deco, V-Deco and IPPO with
   ``continuous_actions=True`` and ``reward_mode="nearest"``; the recipe with Box actions on mpe2 (SB3's clipped
@@ -52,10 +52,10 @@ import networkx as nx  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 
-from envs import spread  # noqa: E402
-from envs.spread_vec import VectorSpread  # noqa: E402
 from sb3_deco import DecoTeam, QDeco, VDeco, VIndependent  # noqa: E402
 from sb3_deco.common.evaluation import run_episodes  # noqa: E402
+from sb3_deco_envs import spread  # noqa: E402
+from sb3_deco_envs.spread_vec import VectorSpread  # noqa: E402
 
 N_AGENTS, MAX_CYCLES, N_STEPS, EPOCHS, BATCH_PER_AGENT = 4, 30, 128, 10, 256
 LEARNERS = (
@@ -196,7 +196,7 @@ def run_team(
     rollouts = team.num_timesteps // (N_STEPS * args.n_envs)
     minibatches = -(-N_STEPS * args.n_envs // BATCH_PER_AGENT)
     steps = team.num_timesteps * N_AGENTS
-    obstacle = team._stacking_obstacle
+    obstacle = team.loop.stacking_obstacle
     row = _row(
         args,
         steps,

@@ -1,6 +1,6 @@
 """CACC platoons (Chu et al., ICLR 2020): every learner of the library, and the field's answers, over seeds.
 
-The test bed is :mod:`envs.cacc` (8 vehicles, 4 OVM settings per vehicle, private rewards on each vehicle's own
+The test bed is :mod:`sb3_deco_envs.cacc` (8 vehicles, 4 OVM settings per vehicle, private rewards on each vehicle's own
 headway, speed and acceleration, a collision penalty, 60 s episodes of 0.1 s steps) in its two scenarios::
 
     python examples/cacc_study.py --budget 300000 --seeds 0 1 2                 # everything, both scenarios
@@ -9,15 +9,15 @@ headway, speed and acceleration, a collision penalty, 60 s episodes of 0.1 s ste
 
 Learners: Q-Deco and V-Deco, their Decentral, Central and Independent counterparts, independent learners on
 spatially discounted neighbourhood rewards ``r^i + alpha * sum_{j in N(i)} r^j`` (Chu et al.'s cooperation factor;
-``--alpha``, :mod:`envs.neighbourhood_reward`) and Deco with a kappa-hop reward estimator (``estimator_kappa``,
+``--alpha``, :mod:`sb3_deco_envs.neighbourhood_reward`) and Deco with a kappa-hop reward estimator (``estimator_kappa``,
 ``--kappa``). Non-learning references on the same evaluation episodes: each constant OVM setting (``ovm(0.5,
 0.5)`` is the full optimal-velocity model) and the uniform random policy.
 
-Every learner trains with one preset (below) on the batched :class:`envs.cacc_vec.VectorCACC` (equal to the
+Every learner trains with one preset (below) on the batched :class:`sb3_deco_envs.cacc_vec.VectorCACC` (equal to the
 ``ParallelEnv`` step by step; ``--backend parallel`` steps ``CACCEnv`` copies), rewards scaled by
-``--reward-scale`` (the published learners divide by 800), graph :func:`envs.cacc.cacc_graph` (``--hops``). It is
-then evaluated with its policies' modes on ``--eval-episodes`` episodes of the unscaled env, reset with seeds
-``eval_seed + k`` for every learner and reference, so comparisons are paired. Per episode:
+``--reward-scale`` (the published learners divide by 800), graph :func:`sb3_deco_envs.cacc.cacc_graph`
+(``--hops``). It is then evaluated with its policies' modes on ``--eval-episodes`` episodes of the unscaled env, reset
+with seeds ``eval_seed + k`` for every learner and reference, so comparisons are paired. Per episode:
 
 - *team return*: ``sum_t mean_i r^i`` as trained (soft penalty included), unscaled;
 - *collided*: whether the platoon crashed;
@@ -49,9 +49,9 @@ import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 
 import sb3_deco  # noqa: E402
-from envs import cacc  # noqa: E402
-from envs.cacc_vec import VectorCACC  # noqa: E402
-from envs.neighbourhood_reward import neighbourhood_reward  # noqa: E402
+from sb3_deco_envs import cacc  # noqa: E402
+from sb3_deco_envs.cacc_vec import VectorCACC  # noqa: E402
+from sb3_deco_envs.neighbourhood_reward import neighbourhood_reward  # noqa: E402
 
 #: key -> (label, algorithm class name, reward wrapper?, kappa-hop estimator?)
 VARIANTS: dict[str, tuple[str, str, bool, bool]] = {
@@ -107,7 +107,7 @@ def env_kwargs(job: dict, train: bool) -> dict[str, Any]:
 
 def episode_metrics(kwargs: dict[str, Any], act: Any, n_episodes: int, seed: int) -> dict[str, list[float]]:
     """
-    Run ``n_episodes`` whole episodes at once on :class:`~envs.cacc_vec.VectorCACC` (copy ``k`` reset with
+    Run ``n_episodes`` whole episodes at once on :class:`~sb3_deco_envs.cacc_vec.VectorCACC` (copy ``k`` reset with
     ``seed + k``, the episode ``cacc.parallel_env(**kwargs).reset(seed=seed + k)`` gives, tested equal) and return
     the per-episode metrics (module doc).
 

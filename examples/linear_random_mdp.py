@@ -5,7 +5,7 @@ N=10 agents, |S|=10, binary actions; Boltzmann policies linear in f(s, a^i) (L=6
 drawn i.i.d. each iteration (each edge of a random connected graph drops with probability 0.3, Metropolis
 weights on the rest, so C_t stays doubly stochastic). Online: one env step per iteration, α_t = cα/t^0.85 for the
 critic, μ and λ, β_t = cβ/t^0.95 for the actor, through the algorithm classes' batched linear path
-(:class:`envs.linear_experiment.BatchedLinearTeam`, tested equal to the per-agent SB3 path)::
+(:class:`sb3_deco.contrib.linear.batched_team.BatchedLinearTeam`, tested equal to the per-agent SB3 path)::
 
     python examples/linear_random_mdp.py --setting paper --seeds 0 1 2 3 4 --out results/linear_paper
     python examples/linear_random_mdp.py --setting tuned --seeds 0 1 2 3 4 --out results/linear_tuned
@@ -36,9 +36,6 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 
-from envs import random_mdp  # noqa: E402
-from envs import random_mdp_exact as mdp_exact  # noqa: E402
-from envs.linear_experiment import BatchedLinearTeam, squared_error_rate  # noqa: E402
 from sb3_deco import (  # noqa: E402
     QCentral,
     QDecentral,
@@ -51,6 +48,9 @@ from sb3_deco import (  # noqa: E402
     VIndependent,
 )
 from sb3_deco.common.schedules import StepDecay  # noqa: E402
+from sb3_deco.contrib.linear.batched_team import BatchedLinearTeam, squared_error_rate  # noqa: E402
+from sb3_deco_envs import random_mdp  # noqa: E402
+from sb3_deco_envs import random_mdp_exact as mdp_exact  # noqa: E402
 
 VARIANTS = {
     "Q-Deco": QDeco,

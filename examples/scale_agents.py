@@ -3,9 +3,9 @@
     python examples/scale_agents.py                       # N = 10, 20, 50, 100; ring and random graphs; ~15 min
     python examples/scale_agents.py --sizes 10 20 --iterations 3 --learn-steps 0   # a smoke run
 
-The env is :class:`envs.factored_mdp.FactoredNetworkedMDP` (nothing in it enumerates joint actions), the learner
-Q-Deco with the library's defaults except a short rollout (``n_steps`` 32, one env copy, 2 epochs). For each size,
-graph (a ring, or a random connected graph of mean degree about 4) and estimator (the paper's joint-action
+The env is :class:`sb3_deco_envs.factored_mdp.FactoredNetworkedMDP` (nothing in it enumerates joint actions),
+the learner Q-Deco with the library's defaults except a short rollout (``n_steps`` 32, one env copy, 2 epochs). For
+each size, graph (a ring, or a random connected graph of mean degree about 4) and estimator (the paper's joint-action
 ``R(s, a; λ)``, or ``estimator_kappa=1``: own action and the mean of the 1-hop neighbours'), it reports the median
 wall time of one iteration (a rollout of 32 joint steps, the estimator fits, one consensus round, every agent's
 update) and of one consensus round alone, the estimator's size, and the growth from the smallest to the largest
@@ -30,9 +30,9 @@ import networkx as nx  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 
-from envs.factored_mdp import FactoredNetworkedMDP  # noqa: E402
-from envs.random_mdp import random_connected_graph  # noqa: E402
 from sb3_deco import DecoTeam, QDeco  # noqa: E402
+from sb3_deco_envs.factored_mdp import FactoredNetworkedMDP  # noqa: E402
+from sb3_deco_envs.random_mdp import random_connected_graph  # noqa: E402
 
 ESTIMATORS: dict[str, int | None] = {"joint": None, "kappa=1": 1}
 TRAIN = {"n_steps": 32, "batch_size": 32, "n_epochs": 2}

@@ -1,12 +1,13 @@
 """Traffic-signal control on RESCO's networks (sumo-rl): Deco against its counterparts and two references.
 
-Every learner trains on sumo-rl's defaults (``envs.sumo``: 16 signals on ``grid4x4``, 5 s per step, each signal's
-reward the change in its incoming vehicles' accumulated waiting time) with the library's default hyperparameters,
-on the road network's signal graph (``envs.sumo_graph``). The learners are Q-/V-Deco, their Decentral, Central and
-Independent counterparts, independent learners on spatially discounted neighbourhood rewards
-``r^i + α Σ_{j∈N(i)} r^j`` (``envs.neighbourhood_reward``; Chu et al., ICLR 2020, α = 0.9 as their traffic-grid
-configuration ``config_ia2c_cu_grid.ini``), and Deco with κ-hop estimators (``estimator_kappa``). The references
-are SUMO running the network's own fixed programme and max pressure (``envs.sumo_control``)::
+Every learner trains on sumo-rl's defaults (``sb3_deco_envs.sumo``: 16 signals on ``grid4x4``, 5 s per step, each
+signal's reward the change in its incoming vehicles' accumulated waiting time) with the library's default
+hyperparameters, on the road network's signal graph (``sb3_deco_envs.sumo_graph``). The learners are
+Q-/V-Deco, their Decentral, Central and Independent counterparts, independent learners on spatially discounted
+neighbourhood rewards ``r^i + α Σ_{j∈N(i)} r^j`` (``sb3_deco_envs.neighbourhood_reward``; Chu et al., ICLR 2020, α =
+0.9 as their traffic-grid configuration ``config_ia2c_cu_grid.ini``), and Deco with κ-hop estimators
+(``estimator_kappa``). The references are SUMO running the network's own fixed programme and max pressure
+(``sb3_deco_envs.sumo_control``)::
 
     python examples/traffic_study.py --net grid4x4 --budget 72000 --seeds 0 1 2 --jobs 2 --out results/traffic
     python examples/traffic_study.py --num-seconds 300 --budget 240 --seeds 0 --eval-episodes 1 --out /tmp/t
@@ -112,7 +113,7 @@ class TripLog(BaseParallelWrapper):
         agents = list(rewards)
         self.team_return += float(np.mean([infos[a].get("private_reward", rewards[a]) for a in agents]))
         if agents and all(terms[a] or truncs[a] for a in agents):
-            from envs.sumo import TRIP_KEYS
+            from sb3_deco_envs.sumo import TRIP_KEYS
 
             row = {k: infos[agents[0]][k] for k in TRIP_KEYS if k in infos[agents[0]]}
             with open(self.path, "a") as f:
@@ -122,9 +123,9 @@ class TripLog(BaseParallelWrapper):
 
 def make_env(net: str, num_seconds: int, alpha: float | None = None, log: str | None = None) -> Any:
     """The study's env: RESCO network ``net``, optionally on neighbourhood rewards and logging its episodes."""
-    from envs import sumo
-    from envs.neighbourhood_reward import NeighbourhoodReward
-    from envs.sumo_graph import env_graph
+    from sb3_deco_envs import sumo
+    from sb3_deco_envs.neighbourhood_reward import NeighbourhoodReward
+    from sb3_deco_envs.sumo_graph import env_graph
 
     env: Any = sumo.resco_env(net, num_seconds=num_seconds, sumo_warnings=False)  # output only: same dynamics
     if alpha is not None:
@@ -133,7 +134,7 @@ def make_env(net: str, num_seconds: int, alpha: float | None = None, log: str | 
 
 
 def evaluate(env: Any, act: Any, episodes: int) -> dict[str, list[float]]:
-    from envs.sumo_control import evaluate_trips
+    from sb3_deco_envs.sumo_control import evaluate_trips
 
     stats = evaluate_trips(env, act, episodes, seed=EVAL_SEED)
     env.close()
@@ -149,8 +150,8 @@ def one_run(job: dict) -> dict:
             return json.load(f)
     os.makedirs(out, exist_ok=True)
     import sb3_deco
-    from envs import sumo, sumo_control
-    from envs.sumo_graph import signal_graph
+    from sb3_deco_envs import sumo, sumo_control
+    from sb3_deco_envs.sumo_graph import signal_graph
 
     net, seconds = job["net"], job["num_seconds"]
     cpu, wall = time.process_time(), time.time()

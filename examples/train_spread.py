@@ -11,8 +11,8 @@ This is the README's ``make demo``::
     python examples/train_spread.py --continuous --reward-mode nearest --preset paper   # Sec. 5.2 as written
 
 Each agent sees only its own reward (``reward_mode="private"`` by default) and talks only to its two neighbours on
-a ring. Training steps :class:`envs.spread_vec.VectorSpread`, which equals mpe2 step by step (tested) and is ~20×
-faster; ``--env-backend mpe2`` steps mpe2 copies instead. The script evaluates the reloaded team on mpe2's own env,
+a ring. Training steps :class:`sb3_deco_envs.spread_vec.VectorSpread`, which equals mpe2 step by step (tested) and is
+~20× faster; ``--env-backend mpe2`` steps mpe2 copies instead. The script evaluates the reloaded team on mpe2's own env,
 with the uniform random policy (and, for Box actions, the stand-still policy) on the same 100 reset seeds (paired
 comparisons), reports how well every agent's reward estimator ``R(s, a; λ^i)`` predicts the team reward ``r̄`` on
 fresh steps, and writes ``summary_<tag>.json`` and ``learning_curve_<tag>.png`` to ``--out``.
@@ -38,10 +38,10 @@ import torch as th  # noqa: E402
 from torch import nn  # noqa: E402
 
 import sb3_deco  # noqa: E402
-from envs import spread  # noqa: E402
-from envs.spread_vec import VectorSpread  # noqa: E402
 from sb3_deco import DecoTeam  # noqa: E402
 from sb3_deco.common.evaluation import EpisodeStats, random_policy, run_episodes, stand_still_policy  # noqa: E402
+from sb3_deco_envs import spread  # noqa: E402
+from sb3_deco_envs.spread_vec import VectorSpread  # noqa: E402
 
 ALGOS = {
     name.lower(): getattr(sb3_deco, name)
@@ -96,7 +96,7 @@ class Args:
     """private (landmark i's coverage term), nearest (the paper's: own distance to the closest landmark, -1 per
     collision) or shared"""
     env_backend: str = "vector"
-    """vector (envs.spread_vec, equal to mpe2 and faster) or mpe2"""
+    """vector (sb3_deco_envs.spread_vec, equal to mpe2 and faster) or mpe2"""
     eval_episodes: int = 100
     eval_seed: int = 10_000
     """episode k of the evaluation is reset with eval_seed + k, for both policies"""

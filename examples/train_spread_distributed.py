@@ -54,12 +54,12 @@ import torch.multiprocessing as mp
 from stable_baselines3.common.callbacks import BaseCallback
 
 import sb3_deco
-from envs import spread
-from envs.spread_vec import VectorSpread
 from sb3_deco import DecoTeam
 from sb3_deco.cli import load_hyperparams
 from sb3_deco.common.distributed_team import DistributedDecoTeam, NullPolicy
 from sb3_deco.common.evaluation import random_policy, run_episodes
+from sb3_deco_envs import spread
+from sb3_deco_envs.spread_vec import VectorSpread
 
 #: The algorithms whose agents can live apart (the Central ones share one critic object).
 ALGOS = {

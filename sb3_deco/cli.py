@@ -8,7 +8,7 @@
     sb3-deco render logs/qdeco_spread_1 --out episode.gif
     sb3-deco plot logs/qdeco_spread_1 logs/qdeco_spread_2 --out curves.png
 
-``train`` writes a run folder ``<log folder>/<algo>_<env>_<n>/`` (``<env>``: the built-in name, or the env's module,
+``train`` writes a run folder ``<log folder>/<algo>_<env>_<n>/`` (``<env>``: the registered name, or the env's module,
 e.g. ``qdeco_simple_reference_v3_1`` for ``mpe2.simple_reference_v3:parallel_env``): ``config.yml`` (what was run),
 ``team/`` (the final team), ``checkpoints/`` (crash-safe, every ``--save-freq`` steps), ``best/`` and ``eval/`` (with
 ``--eval-freq``), and ``team.monitor.csv``. The other commands take a run folder, or any team folder inside one.
@@ -55,6 +55,7 @@ from sb3_deco.common.env_resolution import probe_agents
 from sb3_deco.common.evaluation import random_policy, run_episodes
 from sb3_deco.common.persistence import TEAM_FILE, team_folder
 from sb3_deco.common.team import DecoTeam
+from sb3_deco.env_registry import current_module, registered_envs
 
 ALGOS: dict[str, type[DecoOnPolicyAlgorithm]] = {
     "qdeco": sb3_deco.QDeco,
@@ -67,8 +68,8 @@ ALGOS: dict[str, type[DecoOnPolicyAlgorithm]] = {
     "vindependent": sb3_deco.VIndependent,
     "qcentral_peragent": sb3_deco.baselines.QCentralPerAgent,
 }
-#: Built-in envs: name -> ``module:factory``.
-ENVS = {"spread": "envs.spread:parallel_env", "random_mdp": "envs.random_mdp:parallel_env"}
+#: Envs by name: name -> ``module:factory``, from the installed packages' ``sb3_deco.envs`` entry points.
+ENVS = registered_envs()
 GRAPHS = ("ring", "star", "complete", "path", "random")
 CONFIG_FILE = "config.yml"
 MONITOR_FILE = "team.monitor.csv"
@@ -77,15 +78,16 @@ __all__ = ["CLIError", "build_parser", "load_hyperparams", "main", "make_graph",
 
 # ------------------------------------------------------------------ parsing helpers
 def resolve_env(name: str) -> tuple[str, Callable[..., ParallelEnv]]:
-    """:return: the ``module:factory`` spec and the factory, for a built-in name or a ``module:factory``"""
+    """:return: the ``module:factory`` spec and the factory, for a registered name or a ``module:factory``"""
     spec = ENVS.get(name, name)
     if ":" not in spec:
         raise CLIError(
             f"argument --env: unknown env {name!r}: use one of {sorted(ENVS)} or module:factory (a ParallelEnv factory)"
         )
     module, _, attr = spec.partition(":")
+    spec = f"{current_module(module)}:{attr}"  # a run configured before a rename names the old module
     try:
-        factory = getattr(importlib.import_module(module), attr)
+        factory = getattr(importlib.import_module(current_module(module)), attr)
     except (ImportError, AttributeError) as exc:
         raise CLIError(f"argument --env: cannot load env factory {spec!r}: {exc}; check the module and name") from exc
     return spec, factory
@@ -132,7 +134,7 @@ def make_graph(kind: str, agents: Sequence[str], seed: int | None = None) -> nx.
 
 def load_hyperparams(env_name: str, algo: str, path: str | None) -> dict[str, Any]:
     """
-    :return: the algorithm's entry of ``path`` (or of the shipped file for a built-in env; ``default`` when the
+    :return: the algorithm's entry of ``path`` (or of the shipped file for a registered env; ``default`` when the
         algorithm has none), empty for an env without a file
     """
     if path is not None:
@@ -141,7 +143,7 @@ def load_hyperparams(env_name: str, algo: str, path: str | None) -> dict[str, An
                 table = yaml.safe_load(f) or {}
         except (OSError, yaml.YAMLError) as exc:
             raise CLIError(f"argument --hyperparams: cannot read {path!r}: {' '.join(str(exc).split())}") from exc
-    elif env_name in ENVS:
+    elif env_name in ENVS and resources.files("sb3_deco.hyperparams").joinpath(f"{env_name}.yml").is_file():
         text = resources.files("sb3_deco.hyperparams").joinpath(f"{env_name}.yml").read_text()
         table = yaml.safe_load(text)
     else:

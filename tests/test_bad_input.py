@@ -10,9 +10,9 @@ import pytest
 import torch as th
 from gymnasium import spaces
 
-from envs.spread import mpe_spread as simple_spread_v3
 from sb3_deco import DecoTeam, QDecentral, QDeco, VDeco
 from sb3_deco.common.base_algorithm import TrainingDivergedError
+from sb3_deco_envs.spread import mpe_spread as simple_spread_v3
 from tests.conftest import TinyTeamEnv
 
 SMALL = dict(n_steps=8, batch_size=16, n_epochs=1, estimator_batch_size=16)

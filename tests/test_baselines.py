@@ -135,7 +135,7 @@ def test_mixed_critics_start_from_one_shared_initialisation(algo):
 
 @pytest.mark.parametrize("algo", [QCentral, VCentral])
 def test_central_trains_on_the_mean_of_the_private_rewards_in_nearest_mode(algo):
-    from envs import spread
+    from sb3_deco_envs import spread
 
     team = DecoTeam(
         algo, lambda: spread.parallel_env(N=3, reward_mode="nearest"), nx.cycle_graph(3), n_envs=2, seed=0, **SMALL

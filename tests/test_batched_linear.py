@@ -8,13 +8,13 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 
-from envs import random_mdp
-from envs import random_mdp_exact as mdp_exact
-from envs.linear_experiment import BatchedLinearTeam, online_linear_kwargs
 from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, QDecoJointCritic, VCentral, VDecentral, VDeco
 from sb3_deco.common.linear_features import FeatureTableRegressor, JointFeatureCritic
 from sb3_deco.common.schedules import StepDecay
 from sb3_deco.common.utils import flatten_batch
+from sb3_deco.contrib.linear.batched_team import BatchedLinearTeam, online_linear_kwargs
+from sb3_deco_envs import random_mdp
+from sb3_deco_envs import random_mdp_exact as mdp_exact
 
 ENV_KWARGS = dict(n_agents=5, n_states=6, seed=3)
 VARIANTS = [QDeco, VDeco, QCentral, VCentral, QDecentral, VDecentral]

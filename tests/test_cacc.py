@@ -1,4 +1,4 @@
-"""The CACC platoon (:mod:`envs.cacc`), its batched twin and the neighbourhood-reward wrappers.
+"""The CACC platoon (:mod:`sb3_deco_envs.cacc`), its batched twin and the neighbourhood-reward wrappers.
 
 The dynamics and rewards are checked against steps written out here from the published formulas (optimal-velocity
 model, Chu et al., ICLR 2020), with plain Python floats and a per-vehicle loop, independent of the env's arrays.
@@ -13,16 +13,16 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from envs import cacc
-from envs.cacc_vec import VectorCACC
-from envs.neighbourhood_reward import (
+from sb3_deco import DecoTeam, QDeco
+from sb3_deco.common.batched_env import BatchedJointEnv
+from sb3_deco_envs import cacc
+from sb3_deco_envs.cacc_vec import VectorCACC
+from sb3_deco_envs.neighbourhood_reward import (
     BatchedNeighbourhoodReward,
     NeighbourhoodReward,
     neighbourhood_reward,
     neighbourhood_weights,
 )
-from sb3_deco import DecoTeam, QDeco
-from sb3_deco.common.batched_env import BatchedJointEnv
 
 AGENTS = [f"vehicle_{i}" for i in range(8)]
 # Published constants, written out again: h_s, h_g, v_max, dt, u range, h*, v*, a, b, G.

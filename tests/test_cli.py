@@ -72,7 +72,7 @@ def test_train_on_the_random_mdp_with_a_graph_file(tmp_path):
     ("args", "message"),
     [
         (["--algo", "qdeko"], r"unknown algorithm 'qdeko': use one of \['qcentral'"),
-        (["--env", "sprad"], r"unknown env 'sprad': use one of \['random_mdp', 'spread'\]"),
+        (["--env", "sprad"], r"unknown env 'sprad': use one of \['cacc', 'factored_mdp', 'random_mdp', 'spread'\]"),
         (["--graph", "rng"], r"unknown graph 'rng': use one of \['ring'"),
         (["-params", "n_step:64"], r"QDeco does not accept the hyperparameter\(s\) \['n_step'\]"),
     ],
@@ -157,9 +157,9 @@ def test_plot_never_averages_runs_of_different_envs(tmp_path, capsys):
     fake_run(tmp_path / "qdeco_parallel_env_1", "qdeco", "mpe2.simple_speaker_listener_v4:parallel_env", {}, [1, 2])
     fake_run(tmp_path / "qdeco_parallel_env_2", "qdeco", "mpe2.simple_reference_v3:parallel_env", {}, [3, 4])
     fake_run(tmp_path / "qdeco_simple_reference_v3_1", "qdeco", "mpe2.simple_reference_v3:parallel_env", {}, [5, 6])
-    fake_run(tmp_path / "other" / "qdeco_spread_1", "qdeco", "envs.spread:parallel_env", {"N": 3}, [1, 1])
-    fake_run(tmp_path / "other" / "qdeco_spread_2", "qdeco", "envs.spread:parallel_env", {"N": 4}, [1, 1])
-    fake_run(tmp_path / "other" / "vdeco_spread_1", "vdeco", "envs.spread:parallel_env", {"N": 3}, [1, 1])
+    fake_run(tmp_path / "other" / "qdeco_spread_1", "qdeco", "sb3_deco_envs.spread:parallel_env", {"N": 3}, [1, 1])
+    fake_run(tmp_path / "other" / "qdeco_spread_2", "qdeco", "sb3_deco_envs.spread:parallel_env", {"N": 4}, [1, 1])
+    fake_run(tmp_path / "other" / "vdeco_spread_1", "vdeco", "sb3_deco_envs.spread:parallel_env", {"N": 3}, [1, 1])
     png = tmp_path / "curves.png"
     assert main(["plot", str(tmp_path), "--out", str(png), "--bins", "2"]) == 0
     assert "5 curve(s) from 6 run(s)" in capsys.readouterr().out
@@ -174,3 +174,14 @@ def test_run_folders_are_named_after_the_env_module(tmp_path):
     args = ["train", "--algo", "qindependent", "--env", "mpe2.simple_reference_v3:parallel_env", "-f", str(tmp_path)]
     assert main([*args, "--timesteps", "32", "--n-envs", "1", "-params", "n_steps:32", "batch_size:32"]) == 0
     assert os.listdir(tmp_path) == ["qindependent_simple_reference_v3_1"]
+
+
+def test_envs_are_found_by_their_entry_points_and_a_renamed_module_still_resolves():
+    import sb3_deco_envs.spread
+    from sb3_deco.cli import resolve_env
+    from sb3_deco.env_registry import registered_envs
+
+    assert registered_envs()["spread"] == "sb3_deco_envs.spread:parallel_env"
+    # A run configured before the test beds' package was renamed names the old module.
+    spec, factory = resolve_env("envs.spread:parallel_env")
+    assert spec == "sb3_deco_envs.spread:parallel_env" and factory is sb3_deco_envs.spread.parallel_env

@@ -78,8 +78,8 @@ PRELOAD = [
     "torch._dynamo",
     "sb3_deco",
     "sb3_deco.common.distributed_team",
-    "envs.spread",
-    "envs.spread_vec",
+    "sb3_deco_envs.spread",
+    "sb3_deco_envs.spread_vec",
 ]
 
 

@@ -15,8 +15,8 @@ import torch as th
 import torch.distributed as dist
 from stable_baselines3.common.callbacks import BaseCallback
 
-from envs import spread
 from sb3_deco import DecoTeam, QDeco
+from sb3_deco_envs import spread
 from tests.test_distributed import free_port
 from tests.test_distributed import run as run_ranks
 

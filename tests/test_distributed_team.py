@@ -15,9 +15,9 @@ import torch as th
 import torch.distributed as dist
 from stable_baselines3.common.callbacks import BaseCallback
 
-from envs import spread
 from sb3_deco import DecoTeam, QDeco
 from sb3_deco.baselines import QDecentral
+from sb3_deco_envs import spread
 from tests.test_distributed import run as run_ranks
 
 pytestmark = pytest.mark.distributed

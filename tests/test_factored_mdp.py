@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
 
-from envs.factored_mdp import FactoredNetworkedMDP
 from sb3_deco import DecoTeam, QDeco, VDeco
+from sb3_deco_envs.factored_mdp import FactoredNetworkedMDP
 
 TRAIN = {"n_steps": 16, "batch_size": 16, "n_epochs": 1}
 

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import torch as th
 
-from envs import spread
-from envs.spread_vec import VectorSpread
 from sb3_deco import DecoTeam, QDeco, VDeco
 from sb3_deco.common.evaluation import evaluate_team, random_policy, run_episodes, stand_still_policy
+from sb3_deco_envs import spread
+from sb3_deco_envs.spread_vec import VectorSpread
 
 
 @pytest.mark.slow

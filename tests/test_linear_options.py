@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 import torch as th
 
-from envs import random_mdp
-from envs.linear_experiment import online_linear_kwargs
 from sb3_deco import DecoTeam, QDeco, QIndependent, VDeco
 from sb3_deco.common.linear_features import FeatureTableRegressor
 from sb3_deco.common.reward_estimators import RewardEstimator, fit_regression
 from sb3_deco.common.schedules import StepDecay
+from sb3_deco.contrib.linear.batched_team import online_linear_kwargs
+from sb3_deco_envs import random_mdp
 
 KW = dict(n_agents=5, n_states=6, seed=3)
 

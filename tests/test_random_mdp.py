@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from envs import random_mdp
-from envs.random_mdp import RandomNetworkedMDP, random_connected_graph
-from envs.random_mdp_exact import (
+from sb3_deco_envs import random_mdp
+from sb3_deco_envs.random_mdp import RandomNetworkedMDP, random_connected_graph
+from sb3_deco_envs.random_mdp_exact import (
     agent_average_rewards,
     average_reward,
     average_reward_joint,

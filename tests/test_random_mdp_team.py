@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch as th
 
-from envs import random_mdp
-from envs import random_mdp_exact as mdp_exact
 from sb3_deco import DecoTeam, QDeco, VDeco
+from sb3_deco_envs import random_mdp
+from sb3_deco_envs import random_mdp_exact as mdp_exact
 
 
 @pytest.mark.parametrize("algo", [QDeco, VDeco])

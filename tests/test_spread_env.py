@@ -1,4 +1,4 @@
-"""Tests for :mod:`envs.spread`: PettingZoo API, reward modes against mpe2 and hand-computed values, infos."""
+"""Tests for :mod:`sb3_deco_envs.spread`: PettingZoo API, reward modes against mpe2 and hand-computed values, infos."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
-from envs.spread import REWARD_MODES, PrivateSpread, parallel_env
-from envs.spread import mpe_spread as simple_spread_v3
+from sb3_deco_envs.spread import REWARD_MODES, PrivateSpread, parallel_env
+from sb3_deco_envs.spread import mpe_spread as simple_spread_v3
 
 MODES = list(REWARD_MODES)
 

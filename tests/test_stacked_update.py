@@ -8,11 +8,11 @@ import torch as th
 import torch.nn.functional as F
 from torch.testing import assert_close
 
-import sb3_deco.common.team as team_module
-from envs import spread
+import sb3_deco.common.team_loop as loop_module
 from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, VDeco
 from sb3_deco.common.policies import DecoPolicy
 from sb3_deco.common.stacked_update import StackedActors, _linear, stacking_obstacle
+from sb3_deco_envs import spread
 
 SETTINGS = dict(n_envs=4, seed=3, n_steps=32, n_epochs=2, batch_size=48)  # 128 samples: minibatches 48, 48, 32
 
@@ -43,7 +43,7 @@ def state_of(team: DecoTeam) -> list[th.Tensor]:
 def counted(monkeypatch):
     """Counts the stacked updates and stacked acting steps the team runs."""
     calls = {"train": 0, "act": 0}
-    train, act = team_module.train_stacked, StackedActors.act
+    train, act = loop_module.train_stacked, StackedActors.act
 
     def counting_train(models):
         calls["train"] += 1
@@ -53,7 +53,7 @@ def counted(monkeypatch):
         calls["act"] += 1
         return act(self, obs)
 
-    monkeypatch.setattr(team_module, "train_stacked", counting_train)
+    monkeypatch.setattr(loop_module, "train_stacked", counting_train)
     monkeypatch.setattr(StackedActors, "act", counting_act)
     return calls
 
@@ -141,7 +141,7 @@ def test_teams_that_do_not_qualify_say_why_and_train_agent_by_agent(counted, cap
     assert counted == {"train": 0, "act": 0}
     central = make_team(QCentral)
     central.learn(128)
-    assert central._stacking_obstacle.startswith("a shared critic")
+    assert central.loop.stacking_obstacle.startswith("a shared critic")
     assert counted["train"] == 0
     # A setting changed on one agent is noticed, and that team falls back too.
     team = make_team(QDeco)

@@ -4,9 +4,9 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from envs import spread
 from sb3_deco import DecoTeam, QDeco, VDeco
 from sb3_deco.common.subproc_vec_env import SubprocJointVecEnv
+from sb3_deco_envs import spread
 from tests.conftest import TinyTeamEnv
 
 SETTINGS = dict(n_envs=4, seed=3, n_steps=16, batch_size=32, n_epochs=2, estimator_batch_size=32)

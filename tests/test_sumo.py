@@ -9,10 +9,10 @@ import networkx as nx
 import numpy as np
 import pytest
 
-sumo = pytest.importorskip("envs.sumo", reason="needs sumo-rl and SUMO: pip install sb3_deco[sumo]")
+sumo = pytest.importorskip("sb3_deco_envs.sumo", reason="needs sumo-rl and SUMO: pip install sb3_deco[sumo]")
 
-from envs import sumo_control, sumo_graph  # noqa: E402
 from sb3_deco import DecoTeam, QDeco  # noqa: E402
+from sb3_deco_envs import sumo_control, sumo_graph  # noqa: E402
 
 GRID_NET = os.path.join(sumo.NETS, "RESCO", "grid4x4", "grid4x4.net.xml")
 #: sumo-rl's 2x2 grid (4 signals): cheap episodes for the tests that need several

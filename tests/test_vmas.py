@@ -6,10 +6,10 @@ import pytest
 import torch as th
 from pettingzoo.test import parallel_api_test
 
-from envs.vmas_env import VmasEnv, VmasParallelEnv
 from sb3_deco import DecoTeam, QDeco, VDeco
 from sb3_deco.cli import main
 from sb3_deco.common.batched_env import BatchedJointEnv
+from sb3_deco_envs.vmas_env import VmasEnv, VmasParallelEnv
 from tests.test_spread_vec import assert_final_observation_contract
 
 #: The scenarios a VMAS user tries first (``simple_spread`` is VMAS's port of MPE's Spread).
@@ -107,7 +107,15 @@ def test_a_vmas_team_renders_to_a_gif_through_the_command_line(tmp_path):
     """VMAS draws headless (EGL) where no display is set; the CLI writes its frames into a GIF."""
     from PIL import Image
 
-    args = ["train", "--algo", "vdeco", "--env", "envs.vmas_env:VmasParallelEnv", "--env-kwargs", "scenario:balance"]
+    args = [
+        "train",
+        "--algo",
+        "vdeco",
+        "--env",
+        "sb3_deco_envs.vmas_env:VmasParallelEnv",
+        "--env-kwargs",
+        "scenario:balance",
+    ]
     args += ["max_steps:10", "--timesteps", "32", "-f", str(tmp_path), "--save-freq", "32", "--verbose", "0"]
     assert main([*args, "-params", "n_steps:16", "batch_size:16", "n_epochs:1"]) == 0
     (run,) = tmp_path.iterdir()

@@ -73,7 +73,7 @@ class ZooEnv:
     def make(self) -> Any:
         """:return: a factory of the ParallelEnv, or a batched env (VMAS)"""
         if self.module.startswith("vmas:"):
-            from envs.vmas_env import VmasEnv
+            from sb3_deco_envs.vmas_env import VmasEnv
 
             return VmasEnv(self.module.split(":", 1)[1], **self.env_kwargs)
         module = importlib.import_module(self.module)

@@ -1,6 +1,6 @@
 """The team's joint env over a *batched* env: one object that steps all its copies at once with arrays.
 
-A batched env (such as :class:`envs.spread_vec.VectorSpread`) declares ``is_batched = True`` and has
+A batched env (such as :class:`sb3_deco_envs.spread_vec.VectorSpread`) declares ``is_batched = True`` and has
 ``num_envs``, ``possible_agents``, ``observation_space(agent)`` / ``action_space(agent)``, and
 
 - ``reset(seed=None) -> (obs, infos)``: ``obs`` agent -> ``(num_envs, *obs_shape)``; copy ``k`` seeded with

@@ -14,51 +14,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sb3_deco.common.persistence import save_checkpoint, team_folder
+from sb3_deco.common.team_callback import TeamCallback
 
 if TYPE_CHECKING:
-    from sb3_deco.common.team import DecoTeam
+    pass
 
 #: The best team's record in its version folder: step, mean return and the evaluation seeds.
 BEST_FILE = "best.json"
-
-
-class TeamCallback:
-    """
-    Base class of team-level callbacks: override :meth:`_on_update` (and the other hooks as needed).
-
-    :param verbose: 1 prints what the callback does
-    """
-
-    def __init__(self, verbose: int = 0):
-        self.verbose = verbose
-        self.team: DecoTeam | None = None
-
-    def init_callback(self, team: DecoTeam) -> None:
-        """Called by :meth:`DecoTeam.learn` before training starts."""
-        self.team = team
-        self._on_training_start()
-
-    def on_update(self) -> bool:
-        """Called after every rollout's update; returning False stops training."""
-        return self._on_update()
-
-    def on_training_end(self, interrupted: bool) -> None:
-        """Called when ``learn`` returns or is interrupted (``interrupted``: by an exception, e.g. Ctrl-C)."""
-        self._on_training_end(interrupted)
-
-    def _on_training_start(self) -> None:
-        pass
-
-    def _on_update(self) -> bool:
-        return True
-
-    def _on_training_end(self, interrupted: bool) -> None:
-        pass
-
-    @property
-    def num_timesteps(self) -> int:
-        assert self.team is not None
-        return self.team.num_timesteps
 
 
 def _due(steps: int, last: int, every: int) -> bool:

@@ -43,7 +43,6 @@ replaces it with equal content), so a folder with ``team.json`` has every live a
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 from typing import Any
@@ -60,8 +59,9 @@ from sb3_deco.common.callbacks import TeamCallback
 from sb3_deco.common.distributed import DistributedConsensus
 from sb3_deco.common.env_resolution import EnvSpec
 from sb3_deco.common.normalization import normalize_config
-from sb3_deco.common.persistence import TEAM_FILE, save_agents, save_team_file
+from sb3_deco.common.persistence import TEAM_FILE, save_agents, write_team_file
 from sb3_deco.common.team import DecoTeam
+from sb3_deco.common.team_config import DEFAULT_MEMORY_LIMIT
 
 #: The consensus options a split team accepts (Metropolis weights only: both ends compute them from degrees).
 DISTRIBUTED_CONSENSUS_KEYS = ("rounds", "fit_blocks", "edge_drop_prob", "allow_disconnected", "aggregation", "trim")
@@ -126,6 +126,7 @@ class DistributedDecoTeam(DecoTeam):
     """
 
     logs_disagreement = False
+    consensus: DistributedConsensus  # type: ignore[assignment]
 
     def __init__(
         self,
@@ -172,46 +173,53 @@ class DistributedDecoTeam(DecoTeam):
                 f"consensus_kwargs {unknown} are not available across processes (Metropolis weights only); "
                 f"the options are {list(DISTRIBUTED_CONSENSUS_KEYS)}"
             )
-        self.rng_streams = "agent"
-        self.estimator_kappa = algo_kwargs.pop("estimator_kappa", None)
-        self.stack_agents = bool(algo_kwargs.pop("stack_agents", True))  # this rank's own agents
-        self.memory_limit = algo_kwargs.pop("memory_limit", 8.0)
-        self.torch_threads = torch_threads
         self.group = group
         self.rank = dist.get_rank(group)
         self.world_size = dist.get_world_size(group)
-        self._init_runtime(
+        self._owners, self._timeout, self._on_peer_failure = owners, timeout, on_peer_failure
+        self._verbose = verbose
+        super().__init__(
             algo_class,
             env,
             graph,
-            n_envs,
-            seed,
-            consensus_kwargs,
-            verbose,
-            tensorboard_log,
-            monitor_dir,
+            n_envs=n_envs,
+            seed=seed,
+            consensus_kwargs=consensus_kwargs,
+            verbose=verbose,
+            tensorboard_log=tensorboard_log,
+            device=device,
+            monitor_dir=monitor_dir,
+            torch_threads=torch_threads,
             fixed_policies=fixed_policies,
             env_workers=env_workers,
+            rng_streams="agent",
+            estimator_kappa=algo_kwargs.pop("estimator_kappa", None),
+            stack_agents=algo_kwargs.pop("stack_agents", True),  # this rank's own agents
+            memory_limit=algo_kwargs.pop("memory_limit", DEFAULT_MEMORY_LIMIT),
+            **algo_kwargs,
         )
-        self._check_action_spaces()
-        self.consensus: DistributedConsensus = DistributedConsensus(  # type: ignore[assignment]
+        self._action_tag = self.consensus.free_tag  # the tags below it are consensus's
+
+    def _make_consensus(self, graph: nx.Graph) -> DistributedConsensus:  # type: ignore[override]
+        consensus = DistributedConsensus(
             graph,
             self.agents,
-            owners=owners,
-            seed=seed,
-            timeout=timeout,
-            on_peer_failure=on_peer_failure,
-            group=group,
-            **consensus_kwargs,
+            owners=self._owners,
+            seed=self.seed,
+            timeout=self._timeout,
+            on_peer_failure=self._on_peer_failure,
+            group=self.group,
+            **self.config.consensus_kwargs,
         )
-        self.owners = self.consensus.owners
+        self.owners = consensus.owners
         empty = sorted(set(range(self.world_size)) - set(self.owners))
         if empty:
+            consensus.close()
             raise ValueError(f"rank(s) {empty} hold no agent: use at most {len(self.agents)} processes, or owners=")
-        self._verbose = verbose
-        local = [a for i, a in enumerate(self.agents) if self.owners[i] == self.rank]
-        self._build_models(local, seed, device, algo_kwargs)
-        self._action_tag = self.consensus.free_tag  # the tags below it are consensus's
+        return consensus
+
+    def _local_agents(self) -> list[str]:
+        return self._agents_of(self.rank)
 
     # ------------------------------------------------------------------ who is where
     def _live_peers(self) -> list[int]:
@@ -318,31 +326,27 @@ class DistributedDecoTeam(DecoTeam):
         Each rank writes its agents' files; the live ranks agree on the failed ones, and each writes ``team.json``
         (the module doc has what it holds after a drop).
         """
-        save_agents(self, path, include_replay)
+        save_agents(self.models, path, include_replay)
         self.consensus.agree()
-        self._write_team_file(path)
-
-    def _write_team_file(self, path: str) -> None:
-        dead = [self.agents[i] for i in sorted(self.consensus.dead)]
+        # Every live rank writes the same file: each writes its own under a temporary name, then renames it.
         with tempfile.TemporaryDirectory(prefix=f".team-rank{self.rank}-", dir=path) as tmp:
-            save_team_file(self, tmp)
-            file = os.path.join(tmp, TEAM_FILE)
-            with open(file) as f:
-                meta = json.load(f)
-            if "verbose" in meta:  # the team's, not this rank's (learn() silences all but the lead)
-                meta["verbose"] = self._verbose
-            if dead:
-                live = [a for a in meta["agents"] if a not in dead]
-                edges = [e for e in meta["graph_edges"] if not set(e) & set(dead)]
-                graph = nx.Graph(edges)
-                graph.add_nodes_from(live)
-                meta.update(agents=live, graph_edges=edges, dropped_agents=dead)
-                meta["fixed_agents"] = sorted({*meta["fixed_agents"], *dead})
-                if not nx.is_connected(graph):  # each component went on alone
-                    meta["consensus"]["allow_disconnected"] = True
-            with open(file, "w") as f:
-                json.dump(meta, f, indent=2)
-            os.replace(file, os.path.join(path, TEAM_FILE))
+            write_team_file(tmp, self._team_file_data())
+            os.replace(os.path.join(tmp, TEAM_FILE), os.path.join(path, TEAM_FILE))
+
+    def _team_file_data(self) -> dict[str, Any]:
+        meta = super()._team_file_data()
+        meta["verbose"] = self._verbose  # the team's, not this rank's (learn() silences all but the lead)
+        dead = [self.agents[i] for i in sorted(self.consensus.dead)]
+        if dead:
+            live = [a for a in meta["agents"] if a not in dead]
+            edges = [e for e in meta["graph_edges"] if not set(e) & set(dead)]
+            graph = nx.Graph(edges)
+            graph.add_nodes_from(live)
+            meta.update(agents=live, graph_edges=edges, dropped_agents=dead)
+            meta["fixed_agents"] = sorted({*meta["fixed_agents"], *dead})
+            if not nx.is_connected(graph):  # each component went on alone
+                meta["consensus"]["allow_disconnected"] = True
+        return meta
 
     def close(self) -> None:
         """Close the env copies and stop the heartbeats (on every rank, before ``destroy_process_group``)."""

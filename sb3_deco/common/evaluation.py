@@ -52,8 +52,9 @@ class EpisodeStats:
         return out
 
 
-#: Numeric per-step infos that :func:`run_episodes` accumulates when the env reports them (Spread does).
-DEFAULT_INFO_KEYS = ("occupied_landmarks", "collisions")
+def env_info_keys(env: ParallelEnv) -> tuple[str, ...]:
+    """:return: the numeric per-step infos ``env`` declares worth recording (its ``info_keys``; none if it has none)"""
+    return tuple(getattr(getattr(env, "unwrapped", env), "info_keys", ()))
 
 
 def run_episodes(
@@ -62,7 +63,7 @@ def run_episodes(
     n_episodes: int = 100,
     seed: int | None = None,
     max_steps: int = 100_000,
-    info_keys: Sequence[str] = DEFAULT_INFO_KEYS,
+    info_keys: Sequence[str] | None = None,
     team_agents: Sequence[str] | None = None,
 ) -> EpisodeStats:
     """
@@ -73,11 +74,13 @@ def run_episodes(
     :param n_episodes: number of episodes
     :param seed: episode ``k`` is reset with ``seed + k``, so that two policies can be compared paired
     :param max_steps: safety cap on the length of an episode of a continuing env
-    :param info_keys: numeric per-step info values to sum and to read at the last step, where present
+    :param info_keys: numeric per-step info values to sum and to read at the last step, where present (None: the
+        env's own ``info_keys``, :func:`env_info_keys`)
     :param team_agents: the agents whose mean reward is ``r̄`` (all of them by default)
     :return: the per-episode statistics
     """
     agents = list(env.possible_agents)
+    info_keys = env_info_keys(env) if info_keys is None else tuple(info_keys)
     team = list(team_agents) if team_agents is not None else agents
     returns, scores, lengths = np.zeros(n_episodes), np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
     sums: dict[str, np.ndarray] = {}

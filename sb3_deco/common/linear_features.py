@@ -10,7 +10,7 @@ looks its features up in a table:
   (:class:`FeatureTableRegressor`, ``estimator_kwargs={"architecture": "features", ...}``).
 
 All parameters start at zero (the uniform policy). The paper leaves the features' use open; these are the
-choices of docs/algorithms.md. :mod:`envs.linear_experiment` runs the same models batched over agents.
+choices of docs/algorithms.md. :mod:`sb3_deco.contrib.linear.batched_team` runs the same models batched over agents.
 """
 
 from __future__ import annotations

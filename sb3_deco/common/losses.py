@@ -1,7 +1,7 @@
 """The update maths of one agent, written once for the per-agent learners and the batched linear path.
 
 Each function returns per-sample terms. A per-agent learner averages them over its minibatch; the batched
-path (:mod:`envs.linear_experiment`, one sample per agent per step) sums them over agents, which gives
+path (:mod:`sb3_deco.contrib.linear.batched_team`, one sample per agent per step) sums them over agents, which gives
 every agent the gradient of its own loss because the agents' parameters are disjoint.
 """
 

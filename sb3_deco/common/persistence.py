@@ -8,7 +8,7 @@ A **checkpoint folder** holds versions ``v<num_timesteps>/`` (each a saved team;
 ``v<num_timesteps>-<k>/``) and a pointer file ``LATEST`` naming the newest complete one. A version is written under a
 temporary name and renamed to a name no other version has, and only then is the pointer replaced (``os.replace``,
 atomic); older versions are removed last. A process killed at any moment leaves ``LATEST`` naming a complete
-version, the old one or the new one. :func:`load_team` accepts either kind of folder.
+version, the old one or the new one. :meth:`DecoTeam.load` accepts either kind of folder.
 
 What loading executes: ``team.json`` is read as JSON data; the algorithm class it names is imported only if it is one
 of sb3_deco's own (pass ``algo_class`` for others). The agent zips are SB3 model files, whose ``data`` entry holds
@@ -22,6 +22,7 @@ naming it.
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import pickle
@@ -29,22 +30,20 @@ import re
 import shutil
 import tempfile
 import zipfile
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import networkx as nx
 import numpy as np
 import torch as th
 
+from sb3_deco.common.agent_vec_env import AgentVecEnv
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import is_batched_env
 from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.env_resolution import EnvSpec, env_factory, is_parallel_env
 from sb3_deco.common.policies import DecoPolicy
-from sb3_deco.common.vec_env import AgentVecEnv
 from sb3_deco.version import __version__
-
-if TYPE_CHECKING:
-    from sb3_deco.common.team import DecoTeam
 
 TEAM_FILE = "team.json"
 TEAM_FORMAT = "sb3_deco.team/1"
@@ -107,18 +106,20 @@ def team_folder(path: str) -> str:
     raise FileNotFoundError(f"no {TEAM_FILE} in {path!r}: not a saved DecoTeam or a team checkpoint folder")
 
 
-def save_team(team: DecoTeam, path: str, include_replay: bool = False) -> None:
-    """Write ``team`` into folder ``path`` (see the module doc); :meth:`DecoTeam.save` calls this."""
-    save_agents(team, path, include_replay)
-    if team.writes_team_file:
-        save_team_file(team, path)
+class SavableTeam(Protocol):
+    """What :func:`save_checkpoint` needs of a team: its step count and a way to save itself into a folder."""
+
+    @property
+    def num_timesteps(self) -> int: ...  # pragma: no cover
+
+    def save(self, path: str, include_replay: bool = False) -> None: ...  # pragma: no cover
 
 
-def save_agents(team: DecoTeam, path: str, include_replay: bool = False) -> None:
-    """Write the files of the team's agents in this process (zips, replays, random streams) into ``path``."""
+def save_agents(models: dict[str, DecoOnPolicyAlgorithm], path: str, include_replay: bool = False) -> None:
+    """Write the files of ``models`` (agent -> learner): zips, replays, random streams, into folder ``path``."""
     check_save_path(path)
     os.makedirs(path, exist_ok=True)
-    for agent, model in team.models.items():
+    for agent, model in models.items():
         model.save(os.path.join(path, f"{agent}.zip"))
         replay = getattr(model, "_reward_replay", None)
         if include_replay and replay is not None:
@@ -128,30 +129,18 @@ def save_agents(team: DecoTeam, path: str, include_replay: bool = False) -> None
             th.save(encode_random_state(model.random_state), os.path.join(path, agent + RNG_SUFFIX))
 
 
-def save_team_file(team: DecoTeam, path: str) -> None:
-    """Write ``team.json``: the agents, graph, consensus settings and state, spaces and step count."""
-    meta = {
+def team_file_header(algo_class: type) -> dict[str, Any]:
+    """:return: the first keys of ``team.json``: its format, the library's version and the algorithm class"""
+    return {
         "format": TEAM_FORMAT,
         "sb3_deco_version": __version__,
-        "algorithm": team.algo_class.__name__,
-        "algorithm_class": f"{team.algo_class.__module__}:{team.algo_class.__qualname__}",
-        "agents": team.agents,
-        "fixed_agents": sorted(team.fixed_policies),
-        "graph_edges": [list(e) for e in team.consensus.edges()],
-        "consensus": team.consensus.config(),
-        # The edge-drop draws go on where they stopped after a reload.
-        "consensus_rng_state": team.consensus.rng_state(),
-        "n_envs": team.n_envs,
-        "seed": team.seed,
-        "verbose": team.verbose,
-        "rng_streams": team.rng_streams,
-        "estimator_kappa": getattr(team, "estimator_kappa", None),
-        "stack_agents": getattr(team, "stack_agents", True),
-        "num_timesteps": team.num_timesteps,
-        "observation_spaces": [repr(sp) for sp in team.joint_env.observation_spaces],
-        "action_spaces": [repr(sp) for sp in team.joint_env.action_spaces],
-        "state_dim": team.joint_env.state_dim,
+        "algorithm": algo_class.__name__,
+        "algorithm_class": f"{algo_class.__module__}:{algo_class.__qualname__}",
     }
+
+
+def write_team_file(path: str, meta: dict[str, Any]) -> None:
+    """Write ``meta`` as ``team.json`` into folder ``path``."""
     with open(os.path.join(path, TEAM_FILE), "w") as f:
         json.dump(meta, f, indent=2)
 
@@ -206,7 +195,7 @@ def _remove_version(root: str, name: str) -> None:
 
 
 def save_checkpoint(
-    team: DecoTeam,
+    team: SavableTeam,
     root: str,
     include_replay: bool = True,
     keep: int | None = 2,
@@ -231,7 +220,7 @@ def save_checkpoint(
     os.makedirs(root, exist_ok=True)
     steps = team.num_timesteps
     tmp = tempfile.mkdtemp(prefix=f".tmp-v{steps:012d}-", dir=root)
-    save_team(team, tmp, include_replay)
+    team.save(tmp, include_replay)
     for name, data in (extra_json or {}).items():
         with open(os.path.join(tmp, name), "w") as f:
             json.dump(data, f, indent=2)
@@ -330,11 +319,22 @@ def zip_problem(path: str) -> str | None:
     return f"damaged entry {bad!r}" if bad else None
 
 
-def known_algorithm_classes() -> dict[str, type[DecoOnPolicyAlgorithm]]:
-    """:return: ``"module:Name"`` -> class, for every Deco algorithm class sb3_deco defines"""
-    import sb3_deco  # noqa: F401  (imports every algorithm module)
-
-    return {k: c for k, c in _subclasses(DecoOnPolicyAlgorithm).items() if c.__module__.startswith("sb3_deco.")}
+def known_algorithm_class(name: str) -> type[DecoOnPolicyAlgorithm] | None:
+    """
+    :param name: ``"module:Name"``, as ``team.json`` records it
+    :return: that class if it is one of sb3_deco's algorithm classes, else None (only a module of the ``sb3_deco``
+        package is imported from a name read in a file)
+    """
+    module, _, qualname = name.partition(":")
+    if not module.startswith("sb3_deco.") or not qualname.isidentifier():
+        return None
+    try:
+        cls = getattr(importlib.import_module(module), qualname, None)
+    except ImportError:
+        return None
+    if isinstance(cls, type) and issubclass(cls, DecoOnPolicyAlgorithm):
+        return cls
+    return None
 
 
 def resolve_algorithm_class(name: str, algo_class: type[DecoOnPolicyAlgorithm] | None) -> type[DecoOnPolicyAlgorithm]:
@@ -347,31 +347,37 @@ def resolve_algorithm_class(name: str, algo_class: type[DecoOnPolicyAlgorithm] |
         if f"{algo_class.__module__}:{algo_class.__qualname__}" != name:
             raise ValueError(f"the team was saved by {name}, not by the algo_class {algo_class.__qualname__}")
         return algo_class
-    known = known_algorithm_classes()
-    if name not in known:
+    known = known_algorithm_class(name)
+    if known is None:
         raise ValueError(
             f"{name} is not one of sb3_deco's algorithm classes; pass algo_class=<that class> to load a team of a "
             "class defined elsewhere"
         )
-    return known[name]
+    return known
 
 
-def load_team(
-    cls: type[DecoTeam],
-    path: str,
-    env: EnvSpec,
-    n_envs: int | None = None,
-    device: th.device | str = "auto",
-    verbose: int | None = None,
-    tensorboard_log: str | None = None,
-    monitor_dir: str | None = None,
-    torch_threads: int | None = 1,
-    fixed_policies: dict[str, Any] | None = None,
-    algo_class: type[DecoOnPolicyAlgorithm] | None = None,
-    safe: bool = False,
-    env_workers: int = 0,
-) -> DecoTeam:
-    """Rebuild a saved team on ``env``; the parameters are :meth:`DecoTeam.load`'s (``verbose=None``: the saved one)."""
+@dataclass
+class SavedTeam:
+    """A ``team.json``, read and checked: what :meth:`DecoTeam.load` rebuilds a team from."""
+
+    #: The folder holding ``team.json`` and the agents' files.
+    path: str
+    meta: dict[str, Any]
+    algo_class: type[DecoOnPolicyAlgorithm]
+    agents: list[str]
+    graph: nx.Graph
+    #: The consensus manager's options, its seed apart.
+    consensus_kwargs: dict[str, Any]
+    consensus_seed: int | None
+
+
+def read_team_file(path: str, algo_class: type[DecoOnPolicyAlgorithm] | None = None) -> SavedTeam:
+    """
+    :param path: a saved team's folder, or a checkpoint folder (its latest complete version is read)
+    :param algo_class: the algorithm class, for one defined outside sb3_deco
+    :return: the saved team's record
+    :raises ValueError: on a corrupted ``team.json``
+    """
     path = team_folder(path)
     meta_path = os.path.join(path, TEAM_FILE)
     try:
@@ -387,50 +393,32 @@ def load_team(
     graph.add_nodes_from(agents)
     graph.add_edges_from(tuple(e) for e in edges)
     seed = consensus.pop("seed", None)
-    if verbose is None:
-        verbose = int(meta.get("verbose", 0))
-    team = cls.__new__(cls)
-    team.torch_threads = torch_threads
-    team.rng_streams = meta.get("rng_streams", "global")
-    team.estimator_kappa = meta.get("estimator_kappa")  # a record: each agent's zip holds its neighbours
-    team.stack_agents = bool(meta.get("stack_agents", True))
+    return SavedTeam(path, meta, algo, list(agents), graph, consensus, seed)
+
+
+def saved_n_envs(meta: dict[str, Any], env: EnvSpec, n_envs: int | None) -> int:
+    """
+    :return: the env copies of a reloaded team: the batched env's, ``n_envs``, or the saved number (1 for an
+        env instance that cannot be copied)
+    """
     if is_batched_env(env):
-        n = int(env.num_envs)  # type: ignore[union-attr]
-    elif n_envs is None:
-        # The saved number of copies, unless the env is an instance that cannot be copied.
-        n = int(meta.get("n_envs", 1))
-        if is_parallel_env(env) and env_factory(env, 1)[0] is None:
-            n = 1
-    else:
-        n = n_envs
+        return int(env.num_envs)  # type: ignore[union-attr]
+    if n_envs is not None:
+        return n_envs
+    n = int(meta.get("n_envs", 1))
+    if is_parallel_env(env) and env_factory(env, 1)[0] is None:
+        n = 1
+    return n
+
+
+def check_fixed_agents(meta: dict[str, Any], fixed_policies: dict[str, Any] | None) -> None:
+    """:raises ValueError: unless ``fixed_policies`` names exactly the agents the team was saved with fixed"""
     fixed = sorted(meta.get("fixed_agents", []))
     if sorted(fixed_policies or {}) != fixed:
         raise ValueError(
             f"the team was saved with fixed policies for {fixed}; pass fixed_policies for exactly those agents "
             f"(got {sorted(fixed_policies or {})})"
         )
-    team._init_runtime(
-        algo,
-        env,
-        graph,
-        n,
-        seed,
-        consensus,
-        verbose,
-        tensorboard_log,
-        monitor_dir,
-        expected_agents=agents,
-        fixed_policies=fixed_policies,
-        env_workers=env_workers,
-    )
-    if meta.get("consensus_rng_state") is not None:
-        team.consensus.set_rng_state(meta["consensus_rng_state"])
-    team.seed = meta.get("seed")
-    team.models = {}
-    for agent in team.agents:
-        team.models[agent] = _load_agent(team, algo, path, agent, device, safe)
-    team._tie_critics()
-    return team
 
 
 def _reason(exc: BaseException) -> str:
@@ -444,10 +432,28 @@ def _reason(exc: BaseException) -> str:
     return " ".join(text.split()) or type(exc).__name__
 
 
-def _load_agent(
-    team: DecoTeam, algo: type[DecoOnPolicyAlgorithm], path: str, agent: str, device: th.device | str, safe: bool
+def load_agent(
+    joint_env: Any,
+    env_index: int,
+    algo: type[DecoOnPolicyAlgorithm],
+    path: str,
+    agent: str,
+    device: th.device | str,
+    safe: bool,
+    rng_streams: str,
 ) -> DecoOnPolicyAlgorithm:
-    view = AgentVecEnv(team.joint_env, team._env_index[agent])
+    """
+    :param joint_env: the team's joint env
+    :param env_index: the agent's index among the env's agents
+    :param algo: the algorithm class
+    :param path: the saved team's folder
+    :param agent: the agent's name
+    :param device: torch device
+    :param safe: unpickle nothing from the zip (module doc)
+    :param rng_streams: the team's ``rng_streams`` (``"agent"``: the agent's own streams are restored)
+    :return: the agent's learner, checked against the env
+    """
+    view = AgentVecEnv(joint_env, env_index)
     file = os.path.join(path, f"{agent}.zip")
     if not os.path.exists(file):
         raise FileNotFoundError(f"missing model file {file!r} of the saved team")
@@ -463,14 +469,14 @@ def _load_agent(
         ) from exc
     except (ValueError, AssertionError) as exc:
         raise ValueError(f"{agent}'s saved model does not match the env: {_reason(exc)}") from exc
-    if model.state_dim != team.joint_env.state_dim or [repr(s) for s in model.joint_action_spaces or []] != [
-        repr(s) for s in team.joint_env.action_spaces
+    if model.state_dim != joint_env.state_dim or [repr(s) for s in model.joint_action_spaces or []] != [
+        repr(s) for s in joint_env.action_spaces
     ]:
         raise ValueError(f"{agent}'s saved global state or joint action spaces do not match the env")
     replay_file = os.path.join(path, agent + REPLAY_SUFFIX)
     if os.path.exists(replay_file):
         model._reward_replay = th.load(replay_file, map_location=model.device, weights_only=True)
-    if team.rng_streams == "agent":
+    if rng_streams == "agent":
         rng_file = os.path.join(path, agent + RNG_SUFFIX)
         if not os.path.exists(rng_file):
             raise FileNotFoundError(f"missing random-stream file {rng_file!r} of a team saved with rng_streams='agent'")

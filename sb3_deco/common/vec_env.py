@@ -1,9 +1,8 @@
-"""The joint vector of ParallelEnv copies, and the per-agent VecEnv views SB3 models see.
+"""The joint vector of ParallelEnv copies, and the encodings of observations and states it applies.
 
 SuperSuit's vector wrappers lose PettingZoo's truncation flag (PettingZoo #1126) and cannot be
 seeded, so the team steps ``n_envs`` plain ``ParallelEnv`` copies itself. Each agent's SB3 model
-is given an :class:`AgentVecEnv`: it supplies the agent's spaces and ``num_envs`` (so callbacks, the
-logger and ``save``/``load`` work unchanged) but cannot be stepped on its own.
+is given a view of it (:class:`~sb3_deco.common.agent_vec_env.AgentVecEnv`).
 """
 
 from __future__ import annotations
@@ -11,21 +10,15 @@ from __future__ import annotations
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from pettingzoo import AECEnv, ParallelEnv
 from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
-from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_deco.common.utils import executed_box_action, flat_dim, flatten_batch, joint_action_vector
-
-if TYPE_CHECKING:
-    from sb3_deco.common.batched_env import BatchedJointEnv
-    from sb3_deco.common.subproc_vec_env import SubprocJointVecEnv
 
 
 @dataclass
@@ -228,7 +221,7 @@ class JointVecEnv(CopyAccess):
     ``n_envs`` copies of a PettingZoo ``ParallelEnv``, stepped together with auto-reset.
 
     The global state is ``env.state()`` where the env has one, except when it declares
-    ``state_is_concat_obs`` (as mpe2 and :mod:`envs.spread` do), or has no ``state_space``: then it is
+    ``state_is_concat_obs`` (as mpe2 and :mod:`sb3_deco_envs.spread` do), or has no ``state_space``: then it is
     built from the observations already at hand, concatenated in agent order. An image ``state()`` is
     average-pooled as image observations are (:func:`encode_states`).
 
@@ -419,54 +412,3 @@ class JointVecEnv(CopyAccess):
     def close(self) -> None:
         for env in self.envs:
             env.close()
-
-
-class AgentVecEnv(VecEnv):
-    """
-    Agent ``i``'s view of the joint env: its spaces and ``num_envs``, for SB3's machinery.
-
-    The view is stepped by :class:`~sb3_deco.common.team.DecoTeam`, never by the model: ``reset``
-    returns the agent's slice of the current joint observation, and ``seed`` is left to the team.
-
-    :param joint: the team's joint env (ParallelEnv copies or a batched env)
-    :param agent_index: the agent's index in ``possible_agents``
-    """
-
-    def __init__(self, joint: JointVecEnv | BatchedJointEnv | SubprocJointVecEnv, agent_index: int):
-        self.joint = joint
-        self.agent_index = agent_index
-        self.agent = joint.agents[agent_index]
-        self.state_space = joint.state_space
-        self.joint_action_spaces = list(joint.action_spaces)
-        super().__init__(joint.num_envs, joint.observation_spaces[agent_index], joint.action_spaces[agent_index])
-
-    def reset(self) -> np.ndarray:
-        if self.joint.obs is None:
-            self.joint.reset()
-        assert self.joint.obs is not None
-        return self.joint.obs[self.agent]
-
-    def step_async(self, actions: np.ndarray) -> None:
-        raise RuntimeError(f"{self.agent}'s view is stepped by its DecoTeam, not by the agent's model")
-
-    def step_wait(self) -> Any:
-        raise RuntimeError(f"{self.agent}'s view is stepped by its DecoTeam, not by the agent's model")
-
-    def seed(self, seed: int | None = None) -> list[int | None]:
-        # SB3 seeds each model's env; the team seeds the joint env once instead.
-        return [None] * self.num_envs
-
-    def close(self) -> None:
-        pass
-
-    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-        return self.joint.get_attr(attr_name, list(self._get_indices(indices)))
-
-    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-        self.joint.set_attr(attr_name, value, list(self._get_indices(indices)))
-
-    def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
-        return self.joint.env_method(method_name, method_args, method_kwargs, list(self._get_indices(indices)))
-
-    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: Any = None) -> list[bool]:
-        return [False for _ in self._get_indices(indices)]

@@ -18,9 +18,9 @@ import networkx as nx
 import numpy as np
 import torch as th
 
-from envs import spread
 from sb3_deco import DecoTeam, QDeco, VDeco
 from sb3_deco.common.callbacks import TeamCheckpointCallback
+from sb3_deco_envs import spread
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.join(HERE, "saved_teams")

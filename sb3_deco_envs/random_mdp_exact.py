@@ -1,9 +1,9 @@
-"""Exact analysis of :class:`envs.random_mdp.RandomNetworkedMDP`, vectorised over the ``A^N`` joint actions.
+"""Exact analysis of :class:`sb3_deco_envs.random_mdp.RandomNetworkedMDP`, vectorised over the ``A^N`` joint actions.
 
 For a set of per-agent policy tables: :func:`stationary_distribution`, :func:`average_reward` (``J(π)``),
 :func:`relative_values` (Eq. 2 of the paper), :func:`truncated_q` (Definition 1, Eq. 4); over all centralised
 policies :func:`optimal_average_reward` (``J*``); and :func:`boltzmann_policy_ceiling`, the best ``J`` of the linear
-Boltzmann class by exact gradient ascent. The env itself lives in :mod:`envs.random_mdp`; these functions
+Boltzmann class by exact gradient ascent. The env itself lives in :mod:`sb3_deco_envs.random_mdp`; these functions
 enumerate joint actions, so they are for the small instances the paper uses.
 """
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.random_mdp import PolicyTables, RandomNetworkedMDP
+from sb3_deco_envs.random_mdp import PolicyTables, RandomNetworkedMDP
 
 __all__ = [
     "OptimalSolution",

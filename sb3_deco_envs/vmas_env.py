@@ -21,7 +21,7 @@ Notes:
   like the team's other envs. VMAS keeps its own random state, apart from torch's and numpy's global streams.
 - :meth:`VmasEnv.make_parallel_env` is a one-copy PettingZoo ``ParallelEnv`` twin, for evaluation and rendering:
   ``render_mode="rgb_array"`` draws with VMAS's pyglet renderer, headless through EGL where no display is set.
-  The command line renders a team trained on the twin (``sb3-deco train --env envs.vmas_env:VmasParallelEnv
+  The command line renders a team trained on the twin (``sb3-deco train --env sb3_deco_envs.vmas_env:VmasParallelEnv
   --env-kwargs scenario:balance``, then ``sb3-deco render``).
 - Each agent's reward is its own VMAS reward; in scenarios with a shared reward all agents get the same one, and
   ``r̄`` is that reward.
@@ -40,7 +40,7 @@ from pettingzoo import ParallelEnv
 try:
     import vmas
 except ImportError as exc:  # pragma: no cover - only without the extra
-    raise ImportError("envs.vmas_env needs VMAS: pip install 'sb3_deco[vmas]' (or pip install vmas)") from exc
+    raise ImportError("sb3_deco_envs.vmas_env needs VMAS: pip install 'sb3_deco[vmas]' (or pip install vmas)") from exc
 
 
 def to_gymnasium(space: Any) -> spaces.Space:

@@ -7,7 +7,7 @@ vehicles on its incoming lanes (sumo-rl's ``"diff-waiting-time"``). All of sumo-
 RESCO networks (Ault & Sharon, "Reinforcement Learning Benchmarks for Traffic Signal Control", NeurIPS 2021
 Datasets and Benchmarks) that sumo-rl ships are :data:`RESCO_NETWORKS`::
 
-    from envs import sumo, sumo_graph
+    from sb3_deco_envs import sumo, sumo_graph
     make_env = sumo.resco_factory("grid4x4")            # 16 agents, Discrete(8), 33 floats, 720 steps of 5 s
     graph = sumo_graph.env_graph(make_env())            # the road network's signal graph (a 4x4 grid)
     team = DecoTeam(QDeco, make_env, graph)
@@ -130,7 +130,8 @@ def _check_libsumo_free(env: SumoParallelEnv | None) -> None:
         raise RuntimeError(
             "libsumo runs one SUMO simulation per process and another SumoParallelEnv's is running: close it first "
             "(env.close() or team.close()), give each copy its own worker process (DecoTeam(..., n_envs=k, "
-            "env_workers=k), see envs.sumo.copies_kwargs), or set LIBSUMO_AS_TRACI=0 before importing envs.sumo"
+            "env_workers=k), see sb3_deco_envs.sumo.copies_kwargs), or set LIBSUMO_AS_TRACI=0 before importing "
+            "sb3_deco_envs.sumo"
         )
 
 

@@ -90,6 +90,8 @@ class PrivateSpread(ParallelEnv, EzPickle):
 
     # The team code may then build the global state from the observations it already holds.
     state_is_concat_obs = True
+    #: The numeric infos evaluation records per episode (``sb3_deco.common.evaluation.run_episodes``).
+    info_keys = ("occupied_landmarks", "collisions")
 
     def __init__(
         self,

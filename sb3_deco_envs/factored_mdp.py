@@ -1,7 +1,7 @@
 """A factored networked MDP for many agents: nothing in it enumerates joint actions.
 
-The tabular :class:`envs.random_mdp.RandomNetworkedMDP` stores ``P(s'|s, a)`` and ``R^i(s, a)`` over all ``A^N``
-joint actions, which cannot exist at ``N = 100``. Here the joint action enters through per-agent effects only:
+The tabular :class:`sb3_deco_envs.random_mdp.RandomNetworkedMDP` stores ``P(s'|s, a)`` and ``R^i(s, a)`` over all
+``A^N`` joint actions, which cannot exist at ``N = 100``. Here the joint action enters through per-agent effects only:
 
 - transitions: ``P(s'|s, a) ∝ exp(Σ_i W_i[s, a^i, s'] / √N)``, so no single agent steers the state at large ``N``
   and the logits keep their scale as ``N`` grows;
@@ -12,7 +12,7 @@ joint actions, which cannot exist at ``N = 100``. Here the joint action enters t
 A step costs ``O(N · S + |E| )``; the tables hold ``N · S² · A + N · S · A + 2|E| · S · A²`` numbers. Observations
 and the global state are the state index ``Discrete(S)``, as in the tabular env, so every agent's observation and
 state features stay the same size whatever ``N``. The communication graph is part of the instance (the rewards
-follow its edges): pass it, or take the ring (the default) or :func:`envs.random_mdp.random_connected_graph`.
+follow its edges): pass it, or take the ring (the default) or :func:`sb3_deco_envs.random_mdp.random_connected_graph`.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
-from envs.random_mdp import step_output
+from sb3_deco_envs.random_mdp import step_output
 
 
 class FactoredNetworkedMDP(ParallelEnv, EzPickle):

@@ -1,9 +1,9 @@
-"""Cooperative Spread, ``num_envs`` copies stepped at once with numpy: a drop-in for :mod:`envs.spread`.
+"""Cooperative Spread, ``num_envs`` copies stepped at once with numpy: a drop-in for :mod:`sb3_deco_envs.spread`.
 
 :class:`VectorSpread` reimplements mpe2's ``simple_spread_v3`` (world physics, discrete and continuous
 action mapping, observations, rewards, truncation) on arrays of shape ``(n_agents, num_envs, ...)``, with
-the three reward modes and the infos of :class:`envs.spread.PrivateSpread`. Step for step it equals
-``num_envs`` mpe2-backed :class:`~envs.spread.PrivateSpread` copies reset with seeds ``seed + k``
+the three reward modes and the infos of :class:`sb3_deco_envs.spread.PrivateSpread`. Step for step it equals
+``num_envs`` mpe2-backed :class:`~sb3_deco_envs.spread.PrivateSpread` copies reset with seeds ``seed + k``
 (``tests/test_spread_vec.py`` checks observations, rewards, flags and infos, collisions included), at a
 fraction of their cost.
 
@@ -12,7 +12,7 @@ arrays over copies, and copies whose episode ended are reset automatically, thei
 in ``infos["final_obs"]``. :class:`sb3_deco.common.batched_env.BatchedJointEnv` adapts it to the team's
 joint env, so the team takes it in place of an env factory::
 
-    from envs.spread_vec import VectorSpread
+    from sb3_deco_envs.spread_vec import VectorSpread
 
     team = DecoTeam(QDeco, VectorSpread(num_envs=8, N=4, reward_mode="private"), graph, n_envs=8)
 
@@ -29,7 +29,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
-from envs.spread import REWARD_MODES, PrivateSpread
+from sb3_deco_envs.spread import REWARD_MODES, PrivateSpread
 
 # mpe2's constants for Spread (core.World, simple_env._set_action, simple_spread.Scenario).
 DT = 0.1
@@ -57,7 +57,7 @@ _NOOP_MPE_KWARGS: dict[str, Any] = {
 
 
 class VectorSpread:
-    """``num_envs`` copies of Cooperative Spread with :class:`envs.spread.PrivateSpread`'s rewards and infos.
+    """``num_envs`` copies of Cooperative Spread with :class:`sb3_deco_envs.spread.PrivateSpread`'s rewards and infos.
 
     Arrays of agent ``i`` are ``(num_envs, ...)``; internally the state is agent-major, float64 as in mpe2.
 
@@ -66,7 +66,7 @@ class VectorSpread:
     :param local_ratio: weight of the collision term; the coverage term gets ``1 - local_ratio``.
     :param max_cycles: steps per episode before every agent is truncated.
     :param continuous_actions: ``Box(0, 1, (5,))`` actions instead of ``Discrete(5)``.
-    :param reward_mode: ``"shared"``, ``"private"`` or ``"nearest"`` (see :mod:`envs.spread`).
+    :param reward_mode: ``"shared"``, ``"private"`` or ``"nearest"`` (see :mod:`sb3_deco_envs.spread`).
     :param dynamic_rescaling: mpe2's rendering option; kept for :meth:`make_parallel_env` only.
     :param mpe_kwargs: other mpe2 keywords, accepted only at their no-op values (``curriculum=False``, ...).
     :raises ValueError: for an unknown reward mode, bad sizes, or an mpe2 feature that is not implemented.
@@ -97,7 +97,8 @@ class VectorSpread:
         )
         if unsupported:
             raise ValueError(
-                f"VectorSpread does not support {', '.join(unsupported)}; use envs.spread.PrivateSpread for these"
+                f"VectorSpread does not support {', '.join(unsupported)}; "
+                "use sb3_deco_envs.spread.PrivateSpread for these"
             )
         if reward_mode not in REWARD_MODES:
             raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
@@ -185,8 +186,8 @@ class VectorSpread:
     def make_parallel_env(self, **overrides: Any) -> PrivateSpread:
         """The mpe2-backed env with the same settings, for evaluation and rendering.
 
-        :param overrides: keywords of :class:`~envs.spread.PrivateSpread` to change (e.g. ``render_mode``).
-        :return: one :class:`~envs.spread.PrivateSpread`.
+        :param overrides: keywords of :class:`~sb3_deco_envs.spread.PrivateSpread` to change (e.g. ``render_mode``).
+        :return: one :class:`~sb3_deco_envs.spread.PrivateSpread`.
         """
         kwargs: dict[str, Any] = {
             "N": self.n_agents,
@@ -232,7 +233,7 @@ class VectorSpread:
         :return: observations (of the new episode for copies that ended), rewards (float64), terminations
             (never, in Spread), truncations (at ``max_cycles``), each agent -> ``(num_envs, ...)``; and infos of
             per-copy arrays: ``"team_reward"``, ``"occupied_landmarks"``, ``"collisions"`` (as in
-            :mod:`envs.spread`), ``"done"``, and ``"final_obs"`` (agent -> last observations of the copies that
+            :mod:`sb3_deco_envs.spread`), ``"done"``, and ``"final_obs"`` (agent -> last observations of the copies that
             ended, zeros elsewhere).
         :raises ValueError: for a missing agent, a bad shape or an out-of-range discrete action.
         """
@@ -353,7 +354,7 @@ class VectorSpread:
             rewards = -n * (1.0 - lr) * cover + lr * local
         else:  # "nearest": each agent's distance to its own closest landmark
             rewards = -self._lm_dist.min(axis=1) + local
-        # Mean over agents along a contiguous last axis, as np.mean over envs.spread's list of rewards.
+        # Mean over agents along a contiguous last axis, as np.mean over sb3_deco_envs.spread's list of rewards.
         team_reward = np.ascontiguousarray(shared.T).mean(axis=1)
         occupied = (cover < CAPTURE_RADIUS).sum(axis=0)
         collisions = (touching & self._upper).sum(axis=(0, 1))

@@ -2,7 +2,7 @@
 
 After Chu, Chinchali & Katti, "Multi-agent reinforcement learning for networked system control", ICLR 2020
 (Sec. 5 and App. C), whose code is the public repository ``cts198859/deeprl_network``. The model and every
-default value below are those of that repository's ``envs/cacc_env.py`` (module constants ``COLLISION_WT``,
+default value below are those of that repository's ``sb3_deco_envs/cacc_env.py`` (module constants ``COLLISION_WT``,
 ``COLLISION_HEADWAY``, ``VDIFF``) and of the ``[ENV_CONFIG]`` sections of its ``config/config_*_catchup.ini``
 and ``config/config_*_slowdown.ini`` (identical in all CACC configs): ``control_interval_sec = 0.1``,
 ``episode_length_sec = 60``, ``headway_min = 1``, ``headway_st = 5``, ``headway_go = 35``, ``speed_max = 30``,

@@ -1,4 +1,4 @@
-"""The networked random MDP of the linear experiment (its exact analysis is :mod:`envs.random_mdp_exact`).
+"""The networked random MDP of the linear experiment (its exact analysis is :mod:`sb3_deco_envs.random_mdp_exact`).
 
 This is the test bed of Sec. 5.1 of "Decentralized Counterfactual Multi-Agent Actor-Critic
 Algorithms", which follows the setting of Zhang et al., "Fully Decentralized Multi-Agent
@@ -33,7 +33,7 @@ Tables, all drawn once at construction from ``np.random.default_rng(seed)`` in t
 
 Every agent observes the global state index (``Discrete(S)``); ``state()`` returns it too.
 
-:mod:`envs.random_mdp_exact` evaluates policies exactly (pure numpy, vectorised over the ``A^N`` joint
+:mod:`sb3_deco_envs.random_mdp_exact` evaluates policies exactly (pure numpy, vectorised over the ``A^N`` joint
 actions): ``J(π)``, ``J*``, relative values, the truncated Q of Eq. 4 and the linear-class ceiling.
 :func:`random_connected_graph` draws the communication network.
 """

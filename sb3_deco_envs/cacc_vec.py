@@ -1,17 +1,17 @@
-"""The CACC platoon of :mod:`envs.cacc`, ``num_envs`` copies stepped at once with numpy arrays.
+"""The CACC platoon of :mod:`sb3_deco_envs.cacc`, ``num_envs`` copies stepped at once with numpy arrays.
 
-:class:`VectorCACC` runs the same model functions as :class:`envs.cacc.CACCEnv` (``platoon_step``,
+:class:`VectorCACC` runs the same model functions as :class:`sb3_deco_envs.cacc.CACCEnv` (``platoon_step``,
 ``deviation_rewards``, ``vehicle_features``, ...) on ``(num_envs, n_vehicles)`` arrays. These are elementwise
-operations in the same order, so step for step it gives what ``num_envs`` :class:`~envs.cacc.CACCEnv` copies
+operations in the same order, so step for step it gives what ``num_envs`` :class:`~sb3_deco_envs.cacc.CACCEnv` copies
 reset with seeds ``seed + k`` give, bit for bit (``tests/test_cacc.py`` checks observations, rewards, flags,
 infos and auto-resets across collisions and episode ends). One numpy call covers all copies, so stepping 8
 copies costs about as much as stepping one.
 
-The interface is *batched* (``is_batched = True``, as :class:`envs.spread_vec.VectorSpread`): per-agent arrays
+The interface is *batched* (``is_batched = True``, as :class:`sb3_deco_envs.spread_vec.VectorSpread`): per-agent arrays
 over copies, and copies whose episode ended are reset automatically, their last observations kept in
 ``infos["final_obs"]``. The team takes it in place of an env factory::
 
-    from envs.cacc_vec import VectorCACC
+    from sb3_deco_envs.cacc_vec import VectorCACC
 
     team = DecoTeam(QDeco, VectorCACC(num_envs=8, scenario="catchup"), cacc_graph(8), n_envs=8)
 
@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from envs.cacc import (
+from sb3_deco_envs.cacc import (
     N_FEATURES,
     PUBLISHED_ACTIONS,
     CACCConfig,
@@ -43,13 +43,13 @@ from envs.cacc import (
     vehicle_features,
 )
 
-#: The per-agent infos of :class:`~envs.cacc.CACCEnv`, here ``(num_envs, n_vehicles)`` arrays.
+#: The per-agent infos of :class:`~sb3_deco_envs.cacc.CACCEnv`, here ``(num_envs, n_vehicles)`` arrays.
 OWN_INFOS = ("own_headway_error", "own_speed_error", "own_accel")
 
 
 class VectorCACC:
     """
-    ``num_envs`` copies of :class:`envs.cacc.CACCEnv`; the keywords are the same (no rendering).
+    ``num_envs`` copies of :class:`sb3_deco_envs.cacc.CACCEnv`; the keywords are the same (no rendering).
 
     :param num_envs: number of copies stepped together
     :param scenario: ``"catchup"`` or ``"slowdown"``
@@ -61,7 +61,7 @@ class VectorCACC:
     :param random_init: draw the initial condition (else the deterministic case)
     :param reward_scale: every reward is multiplied by it
     :param actions: the ``(alpha, beta)`` settings of the discrete actions
-    :param config: :class:`~envs.cacc.CACCConfig` field overrides
+    :param config: :class:`~sb3_deco_envs.cacc.CACCConfig` field overrides
     """
 
     is_batched = True
@@ -144,7 +144,7 @@ class VectorCACC:
 
     def make_parallel_env(self, **overrides: Any) -> CACCEnv:
         """
-        :param overrides: :class:`~envs.cacc.CACCEnv` keywords to change (e.g. ``render_mode="rgb_array"``)
+        :param overrides: :class:`~sb3_deco_envs.cacc.CACCEnv` keywords to change (e.g. ``render_mode="rgb_array"``)
         :return: the ``ParallelEnv`` with the same settings
         """
         return CACCEnv(**{**self._kwargs, **overrides})
@@ -174,7 +174,8 @@ class VectorCACC:
 
         :param actions: agent -> ``(num_envs,)`` action indices
         :return: observations (of the new episode for copies that ended), rewards, terminations, truncations, each
-            agent -> ``(num_envs,)``; and infos: the platoon metrics of :mod:`envs.cacc` as ``(num_envs,)`` arrays,
+            agent -> ``(num_envs,)``; and infos: the platoon metrics of :mod:`sb3_deco_envs.cacc` as ``(num_envs,)``
+            arrays,
             the per-agent ones as ``(num_envs, n_vehicles)`` arrays, ``"done"`` and ``"final_obs"``
         """
         if self._needs_reset:

@@ -38,7 +38,7 @@ from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, NLMS_EPSILON
 from sb3_deco.common.schedules import StepDecay, rate_at
 
 if TYPE_CHECKING:
-    from envs.random_mdp import RandomNetworkedMDP
+    from sb3_deco_envs.random_mdp import RandomNetworkedMDP
 
 #: ``sampler(probs, kind)``: draws one action per agent from ``(N, A)`` probabilities; ``kind`` is ``"act"`` for
 #: the executed action and ``"bootstrap"`` for the joint critics' draw at ``s'``.
@@ -109,7 +109,7 @@ def online_linear_kwargs(
 
 class BatchedLinearTeam:
     """
-    All N agents of one Deco algorithm class on a :class:`~envs.random_mdp.RandomNetworkedMDP`, online, with
+    All N agents of one Deco algorithm class on a :class:`~sb3_deco_envs.random_mdp.RandomNetworkedMDP`, online, with
     the linear models of :mod:`sb3_deco.common.linear_features` (all parameters start at zero).
 
     :param algo_class: QDeco, VDeco or one of the baselines

@@ -13,7 +13,7 @@ episodes by that *score*, so the team objective stays visible while the returns 
 
 - :class:`NeighbourhoodReward` wraps a PettingZoo ``ParallelEnv``;
 - :class:`BatchedNeighbourhoodReward` wraps a batched env (``is_batched = True``, e.g.
-  :class:`envs.cacc_vec.VectorCACC`);
+  :class:`sb3_deco_envs.cacc_vec.VectorCACC`);
 - :func:`neighbourhood_reward` picks the right one.
 """
 

@@ -86,7 +86,7 @@ def signal_graph(
 
 def env_graph(env: Any, max_length: float | None = None) -> nx.Graph:
     """
-    :param env: an :class:`envs.sumo.SumoParallelEnv` (anything with ``net_file`` and ``possible_agents``)
+    :param env: an :class:`sb3_deco_envs.sumo.SumoParallelEnv` (anything with ``net_file`` and ``possible_agents``)
     :param max_length: as for :func:`signal_graph`
     :return: :func:`signal_graph` of its network, with its agents as nodes
     """

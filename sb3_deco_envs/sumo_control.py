@@ -1,4 +1,5 @@
-"""Non-learning reference controllers for :class:`envs.sumo.SumoParallelEnv`, and evaluation on trip statistics.
+"""Non-learning reference controllers for :class:`sb3_deco_envs.sumo.SumoParallelEnv`, and evaluation on trip
+statistics.
 
 - **Fixed time**: the network's own signal programmes, run by SUMO itself (sumo-rl's ``fixed_ts=True``: the
   programme in the ``.net.xml`` is left in place and the agents' actions are ignored); :func:`fixed_time_env`
@@ -20,12 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from envs.sumo import TRIP_KEYS, SumoParallelEnv, resco_env
 from sb3_deco.common.evaluation import EpisodeStats, run_episodes
+from sb3_deco_envs.sumo import TRIP_KEYS, SumoParallelEnv, resco_env
 
 
 def fixed_time_env(name: str, **kwargs: Any) -> SumoParallelEnv:
-    """:return: RESCO network ``name`` (:func:`envs.sumo.resco_env`) running its own fixed signal programmes"""
+    """:return: RESCO network ``name`` (:func:`sb3_deco_envs.sumo.resco_env`) running its own fixed signal programmes"""
     return resco_env(name, fixed_ts=True, **kwargs)
 
 
@@ -111,7 +112,7 @@ def evaluate_trips(
     :param act: observations -> actions (a reference policy, or ``lambda o: team.predict(o, deterministic=True)[0]``)
     :param n_episodes: number of episodes
     :param seed: the first episode's seed
-    :return: per-episode statistics; ``info_final[key]`` holds :data:`envs.sumo.TRIP_KEYS`
+    :return: per-episode statistics; ``info_final[key]`` holds :data:`sb3_deco_envs.sumo.TRIP_KEYS`
     """
     return run_episodes(env, act, n_episodes, seed, info_keys=TRIP_KEYS)
 
