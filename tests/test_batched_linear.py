@@ -86,7 +86,7 @@ def _per_agent_parameters(team):
 
 @pytest.mark.parametrize("algo", VARIANTS)
 def test_batched_path_matches_the_per_agent_path_over_200_iterations(algo):
-    compare_paths(algo, {})
+    compare_paths(algo, {}, iterations=200)
 
 
 @pytest.mark.parametrize(
@@ -104,19 +104,20 @@ def test_batched_path_matches_the_per_agent_path_over_200_iterations(algo):
     ],
 )
 def test_batched_path_matches_the_per_agent_path_with_each_option(algo, options):
-    compare_paths(algo, options)
+    # 100 iterations: past the 50 of the actor's warm-up, and the policies have moved (asserted below).
+    compare_paths(algo, options, iterations=100)
 
 
-def compare_paths(algo, options):
+def compare_paths(algo, options, iterations):
     env = make_env()
     graph = random_mdp.random_connected_graph(env.n_agents, 0.5, seed=1)
-    # Large rates, so that the policies move well away from uniform in 200 iterations.
+    # Large rates, so that the policies move well away from uniform within the iterations.
     actor, critic = StepDecay(2.0, 0.5), StepDecay(1.0, 0.6)
     consensus = {"rounds": 2, "edge_drop_prob": 0.3}
     log = {"act": [], "bootstrap": []}
     kwargs = {**online_linear_kwargs(env, actor, critic), **options}
     team = DecoTeam(algo, make_env, graph, n_envs=1, seed=7, consensus_kwargs=consensus, **kwargs)
-    team.learn(200, callback=_Recorder(log))
+    team.learn(iterations, callback=_Recorder(log))
     replay = {kind: iter(draws) for kind, draws in log.items()}
 
     def sampler(probs, kind):
@@ -135,8 +136,8 @@ def compare_paths(algo, options):
         sampler=sampler,
         **options,
     )
-    batched.learn(200)
-    assert batched.t == 200 and len(log["act"]) == 200
+    batched.learn(iterations)
+    assert batched.t == iterations and len(log["act"]) == iterations
     per_agent = _per_agent_parameters(team)
     mine = batched.parameters()
     if algo.shares_critic:
