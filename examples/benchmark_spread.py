@@ -187,7 +187,7 @@ def run_team(
         stack_agents=stack_agents,
     )
     # Collection is the rollout loop; the per-rollout estimator fits and consensus rounds at its end are learning.
-    collect, fits = Timer(team, "_collect_rollout"), Timer(team, "_end_rollout")
+    collect, fits = Timer(team.loop, "collect_rollout"), Timer(team.loop, "end_rollout")
     start = time.perf_counter()
     team.learn(args.budget)
     seconds = time.perf_counter() - start

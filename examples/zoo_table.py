@@ -125,7 +125,8 @@ def markdown(rows: list[dict]) -> str:
             continue
         lines.append(
             f"| {r['env']} | {r['learner']} (seed {r['seed']}) | {r['agents']} | {r['budget']:,} | "
-            f"{r['steps_per_s']:,.0f} | {r['cpu_s']:,.0f} | {r['peak_rss_gib']:.2f} | "
+            f"{r['steps_per_s']:,.{0 if r['steps_per_s'] >= 10 else 2}f} | {r['cpu_s']:,.0f} | "
+            f"{r['peak_rss_gib']:.2f} | "
             f"{r['gain']:+.2f} ± {r['gain_se']:.2f} |"
         )
     return "\n".join(lines)

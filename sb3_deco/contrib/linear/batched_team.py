@@ -276,7 +276,7 @@ class BatchedLinearTeam:
             rate["actor"] = 0.0
         phi_sa = self.estimator_features[s, (actions * self._place).sum()]  # (K',)
 
-        # 2–3. Local fits interleaved with the consensus rounds, as DecoTeam._end_rollout does them.
+        # 2–3. Local fits interleaved with the consensus rounds, as the team loop's end_rollout does them.
         rounds = self.consensus.rounds if algo.uses_consensus() else 0
         blocks = self.consensus.fit_blocks if rounds > 0 else 1
         for r in range(max(rounds, 1)):
