@@ -196,7 +196,7 @@ def run_team(
     rollouts = team.num_timesteps // (N_STEPS * args.n_envs)
     minibatches = -(-N_STEPS * args.n_envs // BATCH_PER_AGENT)
     steps = team.num_timesteps * N_AGENTS
-    obstacle = team.loop.stacking_obstacle
+    obstacle = team.loop.stacking_obstacle if team.stack_agents else "stack_agents=False"
     row = _row(
         args,
         steps,
