@@ -1,0 +1,327 @@
+"""Eq. 5 where its effect is known: the counterfactual advantage against the return on the credit bed.
+
+On :class:`sb3_deco_envs.credit_bed.CreditBed` the truncated counterfactual advantage of Eq. 5 is known in closed
+form, so Q-Deco's actor can follow three advantages on the same team:
+
+- ``exact``: Eq. 5 with the exact ``Q̃^i`` (:meth:`CreditBed.own_terms`; the other agents' terms cancel);
+- ``critic``: Eq. 5 with the learned critic, ``Q̂^i(s, a^i) − Σ_b π^i(b | s^i) Q̂^i(s, b)`` (``q_advantage="critic"``);
+- ``return``: the critic's TD(λ) target in place of ``Q̂^i(s, a^i)`` (``q_advantage="return"``), which keeps the
+  other agents' reward terms;
+- ``return_exact`` (bandits only): the return with the exact baseline, ``r̄ − E[r̄ | s]``, which on the noise-free
+  bed is the sum of every agent's exact Eq. 5 advantage: what the return costs when nothing is learned.
+
+For every agent count N the script trains one Q-Deco team per advantage and seed, and records
+
+- the per-sample policy-gradient variance of each advantage on the same rollouts (every team computes all three at
+  every rollout end, for agent 0's actor parameters): ``tr Cov(∇ log π · A) / (E[∇ log π · A] · u)²``, the noise
+  over the squared signal along the true gradient's direction ``u`` (exact for Discrete actions, the exact
+  advantage's mean gradient for Box): about the samples a gradient estimate needs for a relative error of 1; lower
+  is better, and no rescaling of ``A`` (advantage normalisation) changes it;
+- the correlation of the learned critic's advantage with the exact one;
+- the normalised score ``(J − J_random) / (J* − J_random)`` of the stochastic policies, exact (Box: a Monte-Carlo
+  mean over draws), after every rollout, and the joint steps to the first score of 0.9.
+
+::
+
+    python examples/credit_assignment.py --agents 2 4 8 16 32 --seeds 0 1 2 --budget 40000 --out results/credit
+    python examples/credit_assignment.py --agents 2 4 --seeds 0 --budget 2048 --out /tmp/credit   # a smoke run
+
+Writes ``credit_<action>_<coupling>_h<horizon>.json`` and ``.png`` to ``--out``, and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import networkx as nx  # noqa: E402
+import numpy as np  # noqa: E402
+import torch as th  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+
+from sb3_deco import DecoTeam, QDeco  # noqa: E402
+from sb3_deco.common.team_callback import TeamCallback  # noqa: E402
+from sb3_deco_envs.credit_bed import CreditBed  # noqa: E402
+
+MODES = ("exact", "critic", "return", "return_exact")
+#: The library's defaults but for a shorter rollout (a bandit's episodes are one step).
+PRESET: dict[str, Any] = dict(n_steps=64, batch_size=256, n_epochs=4)
+BOX_DRAWS = 64  # Monte-Carlo draws per state for Box baselines and scores
+
+
+class BedQDeco(QDeco):
+    """Q-Deco whose actor follows ``mode``'s advantage; it computes all three and keeps their gradient statistics."""
+
+    bed: CreditBed
+    index: int
+    mode: str = "critic"
+    statistics: list[dict[str, float]]
+    team_models: list[BedQDeco]
+
+    def finish_rollout(self) -> None:
+        buf = self.rollout_buffer
+        found = {}
+        for source in ("critic", "return"):
+            self.q_advantage = source
+            super().finish_rollout()
+            found[source] = buf.advantages.copy()
+        states = buf.flat("states").reshape(-1, self.bed.n_agents, self.bed.n_states).argmax(axis=2)
+        obs, actions = buf.flat("observations").reshape(-1), buf.flat("actions")
+        found["exact"] = self.exact_advantages(states, obs, actions).reshape(found["critic"].shape)
+        if self.bed.horizon == 1 and (self.index == 0 or self.mode == "return_exact"):
+            # r̄ − E[r̄ | s] = Σ_j Ã^j(s, a^j) on the noise-free bed (every reward term belongs to one agent's action).
+            found["return_exact"] = sum(
+                m.exact_advantages(states, m.rollout_buffer.flat("observations").reshape(-1),
+                                   m.rollout_buffer.flat("actions"))
+                for m in self.team_models
+            ).reshape(found["critic"].shape)  # fmt: skip
+        buf.advantages = found[self.mode].astype(np.float32)
+        if self.index == 0:
+            self.statistics.append(gradient_statistics(self, obs, actions, found))
+
+    def exact_advantages(self, states: np.ndarray, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """:return: ``(n,)`` Eq. 5's advantage with the exact ``Q̃^i`` (the other agents' terms cancel)"""
+        with th.no_grad():
+            distribution = self.policy.get_distribution(self.policy.obs_to_tensor(obs)[0])
+            if isinstance(self.action_space, spaces.Discrete):
+                k = int(self.action_space.n)
+                g = np.stack([self.bed.own_terms(self.index, states, np.full(len(obs), b)) for b in range(k)], 1)
+                probs = distribution.distribution.probs.cpu().numpy()  # type: ignore[union-attr]
+                taken = g[np.arange(len(obs)), actions.reshape(-1).astype(np.int64)]
+                return (taken - (probs * g).sum(axis=1)) / self.bed.n_agents
+            taken = self.bed.own_terms(self.index, states, self.executed_actions(actions))
+            draws = [self.policy.env_action(distribution.sample()).cpu().numpy() for _ in range(BOX_DRAWS)]
+            baseline = np.mean([self.bed.own_terms(self.index, states, d) for d in draws], axis=0)
+            return (taken - baseline) / self.bed.n_agents
+
+
+def per_sample_scores(model: QDeco, obs: np.ndarray, actions: np.ndarray) -> th.Tensor:
+    """:return: ``(n, P)`` the gradients of ``log π(a_k | o_k)`` in the actor's parameters"""
+    params = [p for p in model.policy.actor_parameters() if p.requires_grad]
+    rows = []
+    for k in range(len(obs)):
+        o = model.policy.obs_to_tensor(obs[k : k + 1])[0]
+        a = th.as_tensor(np.asarray(actions[k : k + 1]), dtype=th.float32)
+        log_prob, _ = model.policy.evaluate_actions(o, a)
+        grads = th.autograd.grad(log_prob.sum(), params, allow_unused=True)
+        flat = [(g if g is not None else th.zeros_like(p)).reshape(-1) for g, p in zip(grads, params, strict=True)]
+        rows.append(th.cat(flat))
+    return th.stack(rows).double()
+
+
+def true_gradient(model: BedQDeco) -> th.Tensor:
+    """:return: ``∇_θ J`` of agent i's actor, exact for Discrete actions (a sum over its states and actions)"""
+    bed, n_actions = model.bed, int(model.action_space.n)  # type: ignore[attr-defined]
+    obs = np.repeat(np.arange(bed.n_states), n_actions)
+    actions = np.tile(np.arange(n_actions), bed.n_states)
+    scores = per_sample_scores(model, obs, actions)
+    with th.no_grad():
+        probs = model.policy.action_probabilities(model.policy.obs_to_tensor(np.arange(bed.n_states))[0]).numpy()
+    index = np.full(n_actions, model.index)
+    weights = []
+    for s in range(bed.n_states):
+        g = bed._term("own", index, np.full(n_actions, s), np.arange(n_actions))
+        g = g + bed.expected_neighbour_term(model.index, np.arange(n_actions))
+        weights.append(bed.stationary[model.index, s] * probs[s] * (g - probs[s] @ g) / bed.n_agents)
+    return (scores * th.as_tensor(np.concatenate(weights))[:, None]).sum(dim=0)
+
+
+def gradient_statistics(
+    model: BedQDeco, obs: np.ndarray, actions: np.ndarray, advantages: dict[str, np.ndarray]
+) -> dict[str, float]:
+    """
+    :return: per advantage, the per-sample noise over the signal along the true gradient ``u = ∇J / |∇J|``,
+        ``tr Cov(score · A) / (E[score · A] · u)²`` (infinite where the signal is not above its noise), which no
+        rescaling of ``A`` changes; the learned critic's correlation with the exact advantage
+    """
+    rng = np.random.default_rng(len(model.statistics))
+    discrete = isinstance(model.action_space, spaces.Discrete)
+    rows = rng.permutation(len(obs))[: len(obs) if discrete else 256]
+    if discrete:  # only S x A distinct scores
+        n_actions = int(model.action_space.n)  # type: ignore[attr-defined]
+        pairs = obs[rows].astype(np.int64) * n_actions + actions.reshape(-1)[rows].astype(np.int64)
+        table = per_sample_scores(model, np.repeat(np.arange(model.bed.n_states), n_actions),
+                                  np.tile(np.arange(n_actions), model.bed.n_states))  # fmt: skip
+        scores = table[th.as_tensor(pairs)]
+    else:
+        scores = per_sample_scores(model, obs[rows], actions[rows])
+    flat = {mode: th.as_tensor(a.reshape(-1)[rows], dtype=th.float64) for mode, a in advantages.items()}
+    truth = true_gradient(model) if discrete else (scores * flat["exact"][:, None]).mean(dim=0)
+    u = truth / truth.norm().clamp_min(1e-30)
+    out: dict[str, float] = {"timesteps": float(model.num_timesteps)}
+    for mode, adv in flat.items():
+        g = scores * adv[:, None]
+        noise = float(((g - g.mean(dim=0)) ** 2).sum(dim=1).mean())
+        along = g @ u  # the signal's square, less the sample mean's own noise (unbiased)
+        signal = float(along.mean()) ** 2 - float(along.var()) / len(along)
+        out[f"relvar_{mode}"] = noise / signal if signal > 0 else float("inf")
+    out["critic_corr"] = float(np.corrcoef(flat["critic"].numpy(), flat["exact"].numpy())[0, 1])
+    return out
+
+
+class ScoreCallback(TeamCallback):
+    """The normalised exact score of the team's stochastic policies after every rollout."""
+
+    def __init__(self, bed: CreditBed):
+        super().__init__()
+        self.bed = bed
+        self.best, self.random = bed.best_team_reward(), bed.random_team_reward()
+        self.curve: list[tuple[int, float]] = []
+
+    def _on_update(self) -> bool:
+        self.curve.append((self.num_timesteps, score(self.team, self.bed, self.best, self.random)))
+        return True
+
+
+def score(team: DecoTeam, bed: CreditBed, best: float, random: float) -> float:
+    """:return: ``(J − J_random) / (J* − J_random)`` of the team's stochastic policies"""
+    models = list(team.models.values())
+    states = np.arange(bed.n_states)
+    with th.no_grad():
+        if bed.action_type == "discrete":
+            probs = [m.policy.action_probabilities(m.policy.obs_to_tensor(states)[0]).numpy() for m in models]
+            value = bed.expected_team_reward(lambda i, s, _: probs[i][s])
+        else:
+            draws = [m.predict(np.repeat(states, BOX_DRAWS), deterministic=False)[0].reshape(bed.n_states, -1)
+                     for m in models]  # fmt: skip
+            value = bed.expected_team_reward(lambda i, s: draws[i][s])
+    return (value - random) / (best - random)
+
+
+def run(bed_kwargs: dict[str, Any], mode: str, seed: int, budget: int, n_envs: int) -> dict[str, Any]:
+    """Train one team; :return: its score curve, gradient statistics and CPU time"""
+    bed = CreditBed(**bed_kwargs)
+    team = DecoTeam(BedQDeco, lambda: CreditBed(**bed_kwargs), nx.cycle_graph(bed.n_agents), n_envs=n_envs,
+                    seed=seed, **PRESET)  # fmt: skip
+    for i, model in enumerate(team.models.values()):
+        model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
+        model.team_models = list(team.models.values())
+    callback = ScoreCallback(bed)
+    start = time.process_time()
+    team.learn(budget, callback=[callback])
+    steps = [t for t, s in callback.curve if s >= 0.9]
+    return {
+        "mode": mode, "seed": seed, "n_agents": bed.n_agents, "curve": callback.curve,
+        "steps_to_90": steps[0] if steps else None, "final_score": callback.curve[-1][1],
+        "statistics": team.models["agent_0"].statistics, "cpu_s": time.process_time() - start,
+    }  # fmt: skip
+
+
+def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
+    """
+    :return: one row per N: medians of the gradient statistics (all teams, all rollouts), and per trained
+        advantage the median joint steps to a score of 0.9 (a run that never got there counts as the budget, so
+        the median is then a lower bound) and the final score, mean ± SE over seeds
+    """
+    rows = []
+    for n in sorted({r["n_agents"] for r in runs}):
+        mine = [r for r in runs if r["n_agents"] == n]
+        stats = [s for r in mine for s in r["statistics"]]
+        row: dict[str, Any] = {"n_agents": n, "critic_corr": float(np.median([s["critic_corr"] for s in stats]))}
+        for mode in MODES:
+            measured = [s[f"relvar_{mode}"] for s in stats if f"relvar_{mode}" in s]
+            row[f"relvar_{mode}"] = float(np.median(measured)) if measured else None
+            trained = [r for r in mine if r["mode"] == mode]
+            if not trained:
+                continue
+            reached = [r["steps_to_90"] for r in trained]
+            finals = np.array([r["final_score"] for r in trained])
+            row[f"steps_{mode}"] = float(np.median([budget if t is None else t for t in reached]))
+            row[f"reached_{mode}"] = f"{sum(t is not None for t in reached)}/{len(reached)}"
+            row[f"final_{mode}"] = [float(finals.mean()), float(finals.std(ddof=1) / np.sqrt(len(finals)))
+                                    if len(finals) > 1 else float("nan")]  # fmt: skip
+        rows.append(row)
+    return rows
+
+
+def print_table(rows: list[dict[str, Any]], title: str) -> None:
+    print(f"\n{title}")
+    print("per-sample gradient noise over squared signal, tr Cov / (E[g].u)^2 (median over teams and rollouts)")
+    print(f"{'N':>3} " + "".join(f"{m:>14}" for m in MODES) + f"{'corr(critic, exact)':>21}")
+    for r in rows:
+        cells = "".join(f"{r[f'relvar_{m}']:>14.4g}" if r[f"relvar_{m}"] is not None else f"{'-':>14}" for m in MODES)
+        print(f"{r['n_agents']:>3} {cells}{r['critic_corr']:>21.2f}")
+    print("joint steps to a score of 0.9 (median; runs that got there), final score mean ± SE")
+    for r in rows:
+        cells = [
+            f"{m}: {r[f'steps_{m}']:.0f} ({r[f'reached_{m}']}), {r[f'final_{m}'][0]:.3f} ± {r[f'final_{m}'][1]:.3f}"
+            for m in MODES
+            if f"steps_{m}" in r
+        ]
+        print(f"{r['n_agents']:>3}  " + "; ".join(cells))
+
+
+def plot(runs: list[dict[str, Any]], rows: list[dict[str, Any]], path: str, title: str) -> None:
+    agents = [r["n_agents"] for r in rows]
+    fig, axes = plt.subplots(1, 1 + len(agents), figsize=(4 * (1 + len(agents)), 3.4))
+    for mode, colour in zip(MODES, ("C2", "C0", "C3", "C1"), strict=True):
+        values = [np.nan if r[f"relvar_{mode}"] is None else r[f"relvar_{mode}"] for r in rows]
+        axes[0].plot(agents, values, "o-", color=colour, label=mode)
+        for ax, n in zip(axes[1:], agents, strict=True):
+            for r in runs:
+                if r["n_agents"] == n and r["mode"] == mode:
+                    t, s = np.array(r["curve"]).T
+                    ax.plot(t, s, color=colour, alpha=0.7, lw=1)
+            ax.set_title(f"N = {n}")
+            ax.axhline(0.9, color="grey", ls=":", lw=1)
+            ax.set_xlabel("joint steps")
+    axes[0].set(xscale="log", yscale="log", xlabel="agents N", ylabel="tr Cov / |∇J|²", title="gradient variance")
+    axes[0].legend()
+    axes[1].set_ylabel("normalised score")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--agents", type=int, nargs="+", default=[2, 4, 8, 16, 32])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
+    parser.add_argument("--budget", type=int, default=40_000, help="joint env steps per run")
+    parser.add_argument("--action-type", choices=["discrete", "box"], default="discrete")
+    parser.add_argument("--coupling", choices=["own", "neighbour"], default="own")
+    parser.add_argument("--horizon", type=int, default=1, help="1: the bandit")
+    parser.add_argument("--n-envs", type=int, default=8)
+    parser.add_argument("--out", default="results/credit")
+    args = parser.parse_args()
+    if args.horizon > 1 and "return_exact" in args.modes:
+        args.modes.remove("return_exact")  # the exact return is written for bandits only
+    th.set_num_threads(1)
+    os.makedirs(args.out, exist_ok=True)
+    name = f"credit_{args.action_type}_{args.coupling}_h{args.horizon}"
+    path = os.path.join(args.out, f"{name}.json")
+    done: list[dict[str, Any]] = json.load(open(path))["runs"] if os.path.exists(path) else []
+    runs = list(done)
+    for n in args.agents:
+        bed_kwargs = dict(n_agents=n, action_type=args.action_type, coupling=args.coupling, horizon=args.horizon)
+        for seed in args.seeds:
+            for mode in args.modes:
+                if any(r["n_agents"] == n and r["seed"] == seed and r["mode"] == mode for r in done):
+                    continue
+                record = run(bed_kwargs, mode, seed, args.budget, args.n_envs)
+                runs.append(record)
+                print(f"N={n} seed={seed} {mode}: final score {record['final_score']:.3f}, steps to 0.9 "
+                      f"{record['steps_to_90']}, {record['cpu_s']:.0f} s CPU", flush=True)  # fmt: skip
+                with open(path, "w") as f:
+                    json.dump({"runs": runs, "budget": args.budget, "bed": bed_kwargs, "preset": PRESET}, f)
+    rows = summarise([r for r in runs if r["n_agents"] in args.agents], args.budget)
+    title = f"credit bed: {args.action_type} actions, {args.coupling} terms, horizon {args.horizon}"
+    print_table(rows, title)
+    cpu = sum(r["cpu_s"] for r in runs)
+    with open(path, "w") as f:
+        json.dump({"runs": runs, "rows": rows, "budget": args.budget, "preset": PRESET, "cpu_s": cpu}, f)
+    plot(runs, rows, os.path.join(args.out, f"{name}.png"), title)
+    print(f"\nCPU time of all runs {cpu / 60:.1f} min; wrote {path} and {name}.png")
+
+
+if __name__ == "__main__":
+    main()
