@@ -85,8 +85,10 @@ def _per_agent_parameters(team):
 
 
 @pytest.mark.parametrize("algo", VARIANTS)
-def test_batched_path_matches_the_per_agent_path_over_200_iterations(algo):
-    compare_paths(algo, {}, iterations=200)
+def test_batched_path_matches_the_per_agent_path_over_many_iterations(algo):
+    # The paper's two algorithms over 200 iterations, where rounding has had longest to drift; the baselines,
+    # which share their steps, over 100.
+    compare_paths(algo, {}, iterations=200 if algo in (QDeco, VDeco) else 100)
 
 
 @pytest.mark.parametrize(

@@ -148,7 +148,7 @@ def test_sigkill_during_a_checkpoint_save_leaves_a_complete_version(tmp_path):
     script = tmp_path / "saver.py"
     script.write_text(SAVER.format(root=ROOT))
     rng = np.random.default_rng(0)
-    for trial in range(4):
+    for trial in range(2):  # the crash at every single step of a save is tested below, without a process
         root = tmp_path / f"ckpt{trial}"
         proc = subprocess.Popen([sys.executable, str(script), str(root)], stdout=subprocess.PIPE, cwd=ROOT)
         assert proc.stdout.readline().strip() == b"ready"

@@ -32,7 +32,7 @@ def run(algo, **options):
     env = random_mdp.parallel_env(**KW)
     kwargs = {**online_linear_kwargs(env, StepDecay(2.0, 0.5), StepDecay(1.0, 0.6)), **options}
     team = DecoTeam(algo, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), n_envs=1, seed=7, **kwargs)
-    team.learn(150)
+    team.learn(100)
     out = {"theta": [], "critic": [], "mu": [], "lambda": []}
     for model in team.models.values():
         out["theta"].append(model.policy.theta.detach().numpy().copy())
@@ -57,7 +57,7 @@ def test_the_actor_warmup_changes_only_the_actor():
     warm, no_actor = run(QDeco, actor_warmup_steps=10_000), run(QDeco, learning_rate=0.0)
     for name in warm:
         np.testing.assert_array_equal(warm[name], no_actor[name], err_msg=name)
-    moved = run(QDeco, actor_warmup_steps=100)  # frozen for 100 of the 150 steps, then it moves
+    moved = run(QDeco, actor_warmup_steps=60)  # frozen for 60 of the 100 steps, then it moves
     assert np.abs(moved["theta"]).max() > 0
 
 

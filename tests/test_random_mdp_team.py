@@ -26,7 +26,7 @@ def test_consensus_mu_tracks_the_exact_average_reward(algo):
         estimator_kwargs={"net_arch": []},
         consensus_kwargs={"rounds": 3},
     )
-    team.learn(200 * 80)
+    team.learn(200 * 50)  # 50 rollouts: the error is then about a third of the tolerance
     env = random_mdp.parallel_env(**env_kwargs)
     states = th.arange(env.n_states)
     with th.no_grad():

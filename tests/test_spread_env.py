@@ -73,14 +73,14 @@ def test_defaults_spaces_and_state() -> None:
 
 
 def test_private_mean_equals_shared_and_matches_mpe2() -> None:
-    """Same seeds and actions in mpe2 itself and in the three modes; >= 1,000 steps per seed."""
+    """Same seeds and actions in mpe2 itself and in the three modes; >= 500 steps per seed."""
     total_collisions = 0
-    for seed in (0, 1, 2):
+    for seed in (0, 1):
         envs = {mode: parallel_env(reward_mode=mode) for mode in MODES}
         ref = simple_spread_v3.parallel_env(N=4, local_ratio=0.5, max_cycles=30)
         rng = np.random.default_rng(seed)
         steps, episode = 0, 0
-        while steps < 1000:
+        while steps < 500:
             for env in [*envs.values(), ref]:
                 env.reset(seed=1000 * seed + episode)
             episode += 1

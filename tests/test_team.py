@@ -303,8 +303,9 @@ def test_box_actions_train_and_round_trip(algo, tmp_path):
 
 
 def test_q_deco_box_baseline_is_the_mean_q_under_the_policy():
-    team = make_team(QDeco, env_kwargs={"continuous": True}, n_baseline_samples=4000, n_epochs=0).learn(16)
+    team = make_team(QDeco, env_kwargs={"continuous": True}, n_epochs=0).learn(16)
     model = team.models["agent_1"]
+    model.n_baseline_samples = 4000  # for the five rows checked, not for the whole rollout
     buf = model.rollout_buffer
     states, obs, joint = buf.flat("states")[:5], buf.flat("observations")[:5], buf.flat("joint_actions")[:5]
     _, baseline = model._q_and_baseline(states, obs, joint, None)
