@@ -5,6 +5,8 @@ form, so Q-Deco's actor can follow three advantages on the same team:
 
 - ``exact``: Eq. 5 with the exact ``Q̃^i`` (:meth:`CreditBed.own_terms`; the other agents' terms cancel);
 - ``critic``: Eq. 5 with the learned critic, ``Q̂^i(s, a^i) − Σ_b π^i(b | s^i) Q̂^i(s, b)`` (``q_advantage="critic"``);
+- ``critic_team``: the same with the critic trained on the true ``r̄`` instead of the consensus estimate ``r̂``,
+  which tells the critic's share of the gap from the estimator's;
 - ``return``: the critic's TD(λ) target in place of ``Q̂^i(s, a^i)`` (``q_advantage="return"``), which keeps the
   other agents' reward terms;
 - ``return_exact`` (bandits only): the return with the exact baseline, ``r̄ − E[r̄ | s]``, which on the noise-free
@@ -50,7 +52,7 @@ from sb3_deco import DecoTeam, QDeco  # noqa: E402
 from sb3_deco.common.team_callback import TeamCallback  # noqa: E402
 from sb3_deco_envs.credit_bed import CreditBed  # noqa: E402
 
-MODES = ("exact", "critic", "return", "return_exact")
+MODES = ("exact", "critic", "critic_team", "return", "return_exact")
 #: The library's defaults but for a shorter rollout (a bandit's episodes are one step).
 PRESET: dict[str, Any] = dict(n_steps=64, batch_size=256, n_epochs=4)
 BOX_DRAWS = 64  # Monte-Carlo draws per state for Box baselines and scores
@@ -72,16 +74,19 @@ class BedQDeco(QDeco):
             self.q_advantage = source
             super().finish_rollout()
             found[source] = buf.advantages.copy()
+        if self.reward_source == "team":  # this team's critic learns from r̄ itself
+            found = {"critic_team": found["critic"]}
         states = buf.flat("states").reshape(-1, self.bed.n_agents, self.bed.n_states).argmax(axis=2)
         obs, actions = buf.flat("observations").reshape(-1), buf.flat("actions")
-        found["exact"] = self.exact_advantages(states, obs, actions).reshape(found["critic"].shape)
+        shape = (self.n_steps, self.n_envs)
+        found["exact"] = self.exact_advantages(states, obs, actions).reshape(shape)
         if self.bed.horizon == 1 and (self.index == 0 or self.mode == "return_exact"):
             # r̄ − E[r̄ | s] = Σ_j Ã^j(s, a^j) on the noise-free bed (every reward term belongs to one agent's action).
             found["return_exact"] = sum(
                 m.exact_advantages(states, m.rollout_buffer.flat("observations").reshape(-1),
                                    m.rollout_buffer.flat("actions"))
                 for m in self.team_models
-            ).reshape(found["critic"].shape)  # fmt: skip
+            ).reshape(shape)  # fmt: skip
         buf.advantages = found[self.mode].astype(np.float32)
         if self.index == 0:
             self.statistics.append(gradient_statistics(self, obs, actions, found))
@@ -100,6 +105,12 @@ class BedQDeco(QDeco):
             draws = [self.policy.env_action(distribution.sample()).cpu().numpy() for _ in range(BOX_DRAWS)]
             baseline = np.mean([self.bed.own_terms(self.index, states, d) for d in draws], axis=0)
             return (taken - baseline) / self.bed.n_agents
+
+
+class BedQDecoOnTeamReward(BedQDeco):
+    """:class:`BedQDeco` whose critic learns from the team reward ``r̄`` (as the Central baselines' do)."""
+
+    reward_source = "team"
 
 
 def per_sample_scores(model: QDeco, obs: np.ndarray, actions: np.ndarray) -> th.Tensor:
@@ -162,7 +173,9 @@ def gradient_statistics(
         along = g @ u  # the signal's square, less the sample mean's own noise (unbiased)
         signal = float(along.mean()) ** 2 - float(along.var()) / len(along)
         out[f"relvar_{mode}"] = noise / signal if signal > 0 else float("inf")
-    out["critic_corr"] = float(np.corrcoef(flat["critic"].numpy(), flat["exact"].numpy())[0, 1])
+    for mode in ("critic", "critic_team"):
+        if mode in flat:
+            out[f"corr_{mode}"] = float(np.corrcoef(flat[mode].numpy(), flat["exact"].numpy())[0, 1])
     return out
 
 
@@ -198,7 +211,8 @@ def score(team: DecoTeam, bed: CreditBed, best: float, random: float) -> float:
 def run(bed_kwargs: dict[str, Any], mode: str, seed: int, budget: int, n_envs: int) -> dict[str, Any]:
     """Train one team; :return: its score curve, gradient statistics and CPU time"""
     bed = CreditBed(**bed_kwargs)
-    team = DecoTeam(BedQDeco, lambda: CreditBed(**bed_kwargs), nx.cycle_graph(bed.n_agents), n_envs=n_envs,
+    algo = BedQDecoOnTeamReward if mode == "critic_team" else BedQDeco
+    team = DecoTeam(algo, lambda: CreditBed(**bed_kwargs), nx.cycle_graph(bed.n_agents), n_envs=n_envs,
                     seed=seed, **PRESET)  # fmt: skip
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
@@ -207,10 +221,12 @@ def run(bed_kwargs: dict[str, Any], mode: str, seed: int, budget: int, n_envs: i
     start = time.process_time()
     team.learn(budget, callback=[callback])
     steps = [t for t, s in callback.curve if s >= 0.9]
+    r2 = team.estimator_r2(n_steps=1024, seed=seed)  # how well R(s, a; λ^i) knows r̄ at the end
     return {
         "mode": mode, "seed": seed, "n_agents": bed.n_agents, "curve": callback.curve,
         "steps_to_90": steps[0] if steps else None, "final_score": callback.curve[-1][1],
         "statistics": team.models["agent_0"].statistics, "cpu_s": time.process_time() - start,
+        "estimator_r2": float(np.median(list(r2.values()))),
     }  # fmt: skip
 
 
@@ -224,7 +240,12 @@ def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
     for n in sorted({r["n_agents"] for r in runs}):
         mine = [r for r in runs if r["n_agents"] == n]
         stats = [s for r in mine for s in r["statistics"]]
-        row: dict[str, Any] = {"n_agents": n, "critic_corr": float(np.median([s["critic_corr"] for s in stats]))}
+        row: dict[str, Any] = {"n_agents": n}
+        for mode in ("critic", "critic_team"):
+            corr = [s[f"corr_{mode}"] for s in stats if f"corr_{mode}" in s]
+            row[f"corr_{mode}"] = float(np.median(corr)) if corr else float("nan")
+        r2 = [r["estimator_r2"] for r in mine if r.get("estimator_r2") is not None]
+        row["estimator_r2"] = float(np.median(r2)) if r2 else float("nan")
         for mode in MODES:
             measured = [s[f"relvar_{mode}"] for s in stats if f"relvar_{mode}" in s]
             row[f"relvar_{mode}"] = float(np.median(measured)) if measured else None
@@ -244,10 +265,11 @@ def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
 def print_table(rows: list[dict[str, Any]], title: str) -> None:
     print(f"\n{title}")
     print("per-sample gradient noise over squared signal, tr Cov / (E[g].u)^2 (median over teams and rollouts)")
-    print(f"{'N':>3} " + "".join(f"{m:>14}" for m in MODES) + f"{'corr(critic, exact)':>21}")
+    print(f"{'N':>3} " + "".join(f"{m:>14}" for m in MODES) + "  corr(critic | critic_team, exact)  R2 of r_hat")
     for r in rows:
         cells = "".join(f"{r[f'relvar_{m}']:>14.4g}" if r[f"relvar_{m}"] is not None else f"{'-':>14}" for m in MODES)
-        print(f"{r['n_agents']:>3} {cells}{r['critic_corr']:>21.2f}")
+        corr = f"{r['corr_critic']:>9.2f} | {r['corr_critic_team']:<9.2f}"
+        print(f"{r['n_agents']:>3} {cells}  {corr}{r['estimator_r2']:>18.3f}")
     print("joint steps to a score of 0.9 (median; runs that got there), final score mean ± SE")
     for r in rows:
         cells = [
@@ -261,7 +283,7 @@ def print_table(rows: list[dict[str, Any]], title: str) -> None:
 def plot(runs: list[dict[str, Any]], rows: list[dict[str, Any]], path: str, title: str) -> None:
     agents = [r["n_agents"] for r in rows]
     fig, axes = plt.subplots(1, 1 + len(agents), figsize=(4 * (1 + len(agents)), 3.4))
-    for mode, colour in zip(MODES, ("C2", "C0", "C3", "C1"), strict=True):
+    for mode, colour in zip(MODES, ("C2", "C0", "C4", "C3", "C1"), strict=True):
         values = [np.nan if r[f"relvar_{mode}"] is None else r[f"relvar_{mode}"] for r in rows]
         axes[0].plot(agents, values, "o-", color=colour, label=mode)
         for ax, n in zip(axes[1:], agents, strict=True):
