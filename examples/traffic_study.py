@@ -141,13 +141,25 @@ def evaluate(env: Any, act: Any, episodes: int) -> dict[str, list[float]]:
     return {"return": stats.returns.tolist(), **{k: stats.info_final[k].tolist() for k in METRICS if k != "return"}}
 
 
+#: What a run's record must have been run with to be read back instead of rerun (references: the first three).
+RUN_SETTINGS = ("net", "num_seconds", "eval_episodes", "budget", "n_envs", "n_steps", "alpha", "kappa")
+
+
 def one_run(job: dict) -> dict:
     """Train and evaluate one (variant, seed), or evaluate one reference; returns its record."""
-    out = os.path.join(job["out"], "runs", f"{job['name']}_seed{job['seed']}")
+    out = os.path.join(job["out"], "runs", f"{job['net']}_{job['name']}_seed{job['seed']}")
     record_path = os.path.join(out, "record.json")
+    settings = {
+        k: job[k] for k in RUN_SETTINGS if job["name"] in VARIANTS or k in ("net", "num_seconds", "eval_episodes")
+    }
     if os.path.exists(record_path):
         with open(record_path) as f:
-            return json.load(f)
+            saved = json.load(f)
+        if saved.get("settings") != settings:
+            raise ValueError(
+                f"{record_path} was run with {saved.get('settings')}, not {settings}: pass another --out, or remove it"
+            )
+        return saved
     os.makedirs(out, exist_ok=True)
     import sb3_deco
     from sb3_deco_envs import sumo, sumo_control
@@ -155,7 +167,9 @@ def one_run(job: dict) -> dict:
 
     net, seconds = job["net"], job["num_seconds"]
     cpu, wall = time.process_time(), time.time()
-    record: dict[str, Any] = {"name": job["name"], "seed": job["seed"], "net": net, "num_seconds": seconds}
+    record: dict[str, Any] = {
+        "name": job["name"], "seed": job["seed"], "net": net, "num_seconds": seconds, "settings": settings
+    }  # fmt: skip
     if job["name"] in REFERENCES:
         if job["name"] == "fixed_time":
             env = sumo_control.fixed_time_env(net, num_seconds=seconds, sumo_warnings=False)
@@ -312,7 +326,7 @@ def main() -> None:
     parser.add_argument("--budget", type=int, default=72_000, help="joint env steps per run (720 per hour)")
     parser.add_argument("--num-seconds", type=int, default=3600, help="simulated seconds per episode")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--references", nargs="*", choices=list(REFERENCES), default=list(REFERENCES))
     parser.add_argument("--alpha", type=float, default=0.9, help="spatial discount of the neighbourhood rewards")
     parser.add_argument("--kappa", type=int, default=1, help="hops of the κ-hop estimators")
