@@ -165,7 +165,14 @@ def one_run(job: dict) -> dict:
     path = os.path.join(out, "record.json")
     if os.path.exists(path):
         with open(path) as f:
-            return json.load(f)
+            saved = json.load(f)
+        ran = (saved["budget"], len(saved["episodes"]["team_return"]))
+        if ran != (job["budget"], job["eval_episodes"]):
+            raise ValueError(
+                f"{path} was run with budget {ran[0]} and {ran[1]} evaluation episodes, not {job['budget']} and "
+                f"{job['eval_episodes']}: pass another --out, or remove it"
+            )
+        return saved
     # One torch thread: these networks are small, and evaluation's batched predict otherwise spreads each tiny
     # matrix product over threads (100x slower on a loaded 2-core machine).
     th.set_num_threads(1)
