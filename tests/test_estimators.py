@@ -63,11 +63,14 @@ def _estimator_team(rounds: int, fit_blocks: int = 1, **estimator_kwargs) -> Dec
 def test_consensus_makes_every_estimator_predict_the_team_reward(rounds, fit_blocks):
     # Linear estimators on shared inputs: the network average of the agents' fits is the fit of the team reward.
     with_consensus = _estimator_team(rounds, fit_blocks).learn(64 * 30)
-    without = _estimator_team(0).learn(64 * 30)
     r2_with = with_consensus.estimator_r2(n_steps=400, seed=1)
-    r2_without = without.estimator_r2(n_steps=400, seed=1)
     assert min(r2_with.values()) > 0.95, r2_with
-    # Alone, each estimator only learns its own reward, a poor predictor of the team's.
+
+
+def test_without_consensus_each_estimator_learns_only_its_own_reward():
+    # The same team as above with no mixing: each fit of an own reward is a poor predictor of the team's.
+    without = _estimator_team(0).learn(64 * 30)
+    r2_without = without.estimator_r2(n_steps=400, seed=1)
     assert max(r2_without.values()) < 0.5, r2_without
 
 
