@@ -14,11 +14,12 @@ form, so Q-Deco's actor can follow three advantages on the same team:
 
 For every agent count N the script trains one Q-Deco team per advantage and seed, and records
 
-- the per-sample policy-gradient variance of each advantage on the same rollouts (every team computes all three at
+- the per-sample policy-gradient noise of each advantage on the same rollouts (every team computes them all at
   every rollout end, for agent 0's actor parameters): ``tr Cov(∇ log π · A) / (E[∇ log π · A] · u)²``, the noise
   over the squared signal along the true gradient's direction ``u`` (exact for Discrete actions, the exact
-  advantage's mean gradient for Box): about the samples a gradient estimate needs for a relative error of 1; lower
-  is better, and no rescaling of ``A`` (advantage normalisation) changes it;
+  advantage's mean gradient for Box), about the samples a gradient estimate needs for a relative error of 1; no
+  rescaling of ``A`` (advantage normalisation) changes it. It is reported for the exact advantage, and for the
+  others as a multiple of the exact one's on the same rollout;
 - the correlation of the learned critic's advantage with the exact one;
 - the normalised score ``(J − J_random) / (J* − J_random)`` of the stochastic policies, exact (Box: a Monte-Carlo
   mean over draws), after every rollout, and the joint steps to the first score of 0.9.
@@ -56,6 +57,7 @@ MODES = ("exact", "critic", "critic_team", "return", "return_exact")
 #: The library's defaults but for a shorter rollout (a bandit's episodes are one step).
 PRESET: dict[str, Any] = dict(n_steps=64, batch_size=256, n_epochs=4)
 BOX_DRAWS = 64  # Monte-Carlo draws per state for Box baselines and scores
+EARLY = 5120  # joint steps: the first ten rollouts, where the exact advantage's noise is quoted
 
 
 class BedQDeco(QDeco):
@@ -232,9 +234,11 @@ def run(bed_kwargs: dict[str, Any], mode: str, seed: int, budget: int, n_envs: i
 
 def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
     """
-    :return: one row per N: medians of the gradient statistics (all teams, all rollouts), and per trained
-        advantage the median joint steps to a score of 0.9 (a run that never got there counts as the budget, so
-        the median is then a lower bound) and the final score, mean ± SE over seeds
+    :return: one row per N: the exact advantage's gradient noise (median over the rollouts of the first
+        ``EARLY`` joint steps, while the gradient is large), every advantage's noise as a multiple of the exact
+        one's on the same rollout (median over all teams and rollouts), and per trained advantage the median joint
+        steps to a score of 0.9 (a run that never got there counts as the budget, so the median is then a lower
+        bound) and the final score, mean ± SE over seeds
     """
     rows = []
     for n in sorted({r["n_agents"] for r in runs}):
@@ -246,9 +250,12 @@ def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
             row[f"corr_{mode}"] = float(np.median(corr)) if corr else float("nan")
         r2 = [r["estimator_r2"] for r in mine if r.get("estimator_r2") is not None]
         row["estimator_r2"] = float(np.median(r2)) if r2 else float("nan")
+        early = [s["relvar_exact"] for s in stats if s["timesteps"] <= EARLY]
+        row["relvar_exact"] = float(np.median(early)) if early else float("nan")
         for mode in MODES:
-            measured = [s[f"relvar_{mode}"] for s in stats if f"relvar_{mode}" in s]
-            row[f"relvar_{mode}"] = float(np.median(measured)) if measured else None
+            ratios = [s[f"relvar_{mode}"] / s["relvar_exact"] for s in stats
+                      if f"relvar_{mode}" in s and np.isfinite(s["relvar_exact"])]  # fmt: skip
+            row[f"ratio_{mode}"] = float(np.median(ratios)) if ratios else None
             trained = [r for r in mine if r["mode"] == mode]
             if not trained:
                 continue
@@ -264,12 +271,14 @@ def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
 
 def print_table(rows: list[dict[str, Any]], title: str) -> None:
     print(f"\n{title}")
-    print("per-sample gradient noise over squared signal, tr Cov / (E[g].u)^2 (median over teams and rollouts)")
-    print(f"{'N':>3} " + "".join(f"{m:>14}" for m in MODES) + "  corr(critic | critic_team, exact)  R2 of r_hat")
+    print("per-sample gradient noise over squared signal, tr Cov / (E[g].u)^2: the exact advantage's (early), and")
+    print("each advantage's as a multiple of the exact one's on the same rollouts (median over teams and rollouts)")
+    others = MODES[1:]
+    print(f"{'N':>3}{'exact':>10} " + "".join(f"{'x ' + m:>15}" for m in others) + "  corr(critic | critic_team)  R2")
     for r in rows:
-        cells = "".join(f"{r[f'relvar_{m}']:>14.4g}" if r[f"relvar_{m}"] is not None else f"{'-':>14}" for m in MODES)
+        cells = "".join(f"{r[f'ratio_{m}']:>15.3g}" if r[f"ratio_{m}"] is not None else f"{'-':>15}" for m in others)
         corr = f"{r['corr_critic']:>9.2f} | {r['corr_critic_team']:<9.2f}"
-        print(f"{r['n_agents']:>3} {cells}  {corr}{r['estimator_r2']:>18.3f}")
+        print(f"{r['n_agents']:>3}{r['relvar_exact']:>10.3g} {cells}  {corr}{r['estimator_r2']:>11.3f}")
     print("joint steps to a score of 0.9 (median; runs that got there), final score mean ± SE")
     for r in rows:
         cells = [
@@ -284,7 +293,7 @@ def plot(runs: list[dict[str, Any]], rows: list[dict[str, Any]], path: str, titl
     agents = [r["n_agents"] for r in rows]
     fig, axes = plt.subplots(1, 1 + len(agents), figsize=(4 * (1 + len(agents)), 3.4))
     for mode, colour in zip(MODES, ("C2", "C0", "C4", "C3", "C1"), strict=True):
-        values = [np.nan if r[f"relvar_{mode}"] is None else r[f"relvar_{mode}"] for r in rows]
+        values = [np.nan if r[f"ratio_{mode}"] is None else r[f"ratio_{mode}"] for r in rows]
         axes[0].plot(agents, values, "o-", color=colour, label=mode)
         for ax, n in zip(axes[1:], agents, strict=True):
             for r in runs:
@@ -294,7 +303,7 @@ def plot(runs: list[dict[str, Any]], rows: list[dict[str, Any]], path: str, titl
             ax.set_title(f"N = {n}")
             ax.axhline(0.9, color="grey", ls=":", lw=1)
             ax.set_xlabel("joint steps")
-    axes[0].set(xscale="log", yscale="log", xlabel="agents N", ylabel="tr Cov / |∇J|²", title="gradient variance")
+    axes[0].set(xscale="log", yscale="log", xlabel="agents N", ylabel="× exact Eq. 5's", title="gradient noise")
     axes[0].legend()
     axes[1].set_ylabel("normalised score")
     fig.suptitle(title)
