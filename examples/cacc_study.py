@@ -6,6 +6,7 @@ headway, speed and acceleration, a collision penalty, 60 s episodes of 0.1 s ste
     python examples/cacc_study.py --budget 300000 --seeds 0 1 2                 # everything, both scenarios
     python examples/cacc_study.py --scenarios slowdown --variants qdeco vindependent_nbr --seeds 0 1 2
     python examples/cacc_study.py --budget 2048 --seeds 0 --eval-episodes 2 --out /tmp/cacc   # a smoke run
+    python examples/cacc_study.py --report-only --out results/cacc_study   # the table of the runs saved so far
 
 Learners: Q-Deco and V-Deco, their Decentral, Central and Independent counterparts, independent learners on
 spatially discounted neighbourhood rewards ``r^i + alpha * sum_{j in N(i)} r^j`` (Chu et al.'s cooperation factor;
@@ -344,6 +345,7 @@ def main() -> None:
     parser.add_argument("--eval-seed", type=int, default=10_000, help="episode k is reset with eval_seed + k")
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (one torch thread each)")
     parser.add_argument("--out", default="results/cacc_study")
+    parser.add_argument("--report-only", action="store_true", help="train nothing: report the runs already saved")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
     common = {k: getattr(args, k) for k in ("budget", "alpha", "kappa", "hops", "on_collision", "reward_scale",
@@ -352,6 +354,9 @@ def main() -> None:
         {**common, "scenario": sc, "variant": v, "seed": s} for sc in args.scenarios for v in args.variants
         for s in args.seeds
     ]  # fmt: skip
+    if args.report_only:
+        saved = os.path.join(args.out, "runs", "{scenario}_{variant}_seed{seed}", "record.json")
+        jobs = [j for j in jobs if os.path.exists(saved.format(**j))]
     start = time.time()
     if args.jobs > 1:
         with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
