@@ -61,7 +61,7 @@ EARLY = 5120  # joint steps: the first ten rollouts, where the exact advantage's
 
 
 class BedQDeco(QDeco):
-    """Q-Deco whose actor follows ``mode``'s advantage; it computes all three and keeps their gradient statistics."""
+    """Q-Deco whose actor follows ``mode``'s advantage; it computes the others too, and their gradient statistics."""
 
     bed: CreditBed
     index: int
