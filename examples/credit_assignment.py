@@ -210,12 +210,12 @@ def score(team: DecoTeam, bed: CreditBed, best: float, random: float) -> float:
     return (value - random) / (best - random)
 
 
-def run(bed_kwargs: dict[str, Any], mode: str, seed: int, budget: int, n_envs: int) -> dict[str, Any]:
+def run(bed_kwargs: dict[str, Any], mode: str, seed: int, budget: int, n_envs: int, rounds: int) -> dict[str, Any]:
     """Train one team; :return: its score curve, gradient statistics and CPU time"""
     bed = CreditBed(**bed_kwargs)
     algo = BedQDecoOnTeamReward if mode == "critic_team" else BedQDeco
     team = DecoTeam(algo, lambda: CreditBed(**bed_kwargs), nx.cycle_graph(bed.n_agents), n_envs=n_envs,
-                    seed=seed, **PRESET)  # fmt: skip
+                    seed=seed, consensus_kwargs={"rounds": rounds}, **PRESET)  # fmt: skip
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
         model.team_models = list(team.models.values())
@@ -322,13 +322,16 @@ def main() -> None:
     parser.add_argument("--coupling", choices=["own", "neighbour"], default="own")
     parser.add_argument("--horizon", type=int, default=1, help="1: the bandit")
     parser.add_argument("--n-envs", type=int, default=8)
+    parser.add_argument("--rounds", type=int, default=1, help="consensus rounds per rollout (the default: 1)")
     parser.add_argument("--out", default="results/credit")
     args = parser.parse_args()
     if args.horizon > 1 and "return_exact" in args.modes:
         args.modes.remove("return_exact")  # the exact return is written for bandits only
     th.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
-    name = f"credit_{args.action_type}_{args.coupling}_h{args.horizon}"
+    name = f"credit_{args.action_type}_{args.coupling}_h{args.horizon}" + (
+        f"_r{args.rounds}" if args.rounds != 1 else ""
+    )
     path = os.path.join(args.out, f"{name}.json")
     done: list[dict[str, Any]] = json.load(open(path))["runs"] if os.path.exists(path) else []
     runs = list(done)
@@ -338,7 +341,7 @@ def main() -> None:
             for mode in args.modes:
                 if any(r["n_agents"] == n and r["seed"] == seed and r["mode"] == mode for r in done):
                     continue
-                record = run(bed_kwargs, mode, seed, args.budget, args.n_envs)
+                record = run(bed_kwargs, mode, seed, args.budget, args.n_envs, args.rounds)
                 runs.append(record)
                 print(f"N={n} seed={seed} {mode}: final score {record['final_score']:.3f}, steps to 0.9 "
                       f"{record['steps_to_90']}, {record['cpu_s']:.0f} s CPU", flush=True)  # fmt: skip
