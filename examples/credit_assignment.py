@@ -236,7 +236,8 @@ def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
     """
     :return: one row per N: the exact advantage's gradient noise (median over the rollouts of the first
         ``EARLY`` joint steps, while the gradient is large), every advantage's noise as a multiple of the exact
-        one's on the same rollout (median over all teams and rollouts), and per trained advantage the median joint
+        one's on the same rollout (median over all teams and rollouts, and over those of the first ``EARLY`` joint
+        steps), and per trained advantage the median joint
         steps to a score of 0.9 (a run that never got there counts as the budget, so the median is then a lower
         bound) and the final score, mean ± SE over seeds
     """
@@ -253,9 +254,10 @@ def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
         early = [s["relvar_exact"] for s in stats if s["timesteps"] <= EARLY]
         row["relvar_exact"] = float(np.median(early)) if early else float("nan")
         for mode in MODES:
-            ratios = [s[f"relvar_{mode}"] / s["relvar_exact"] for s in stats
-                      if f"relvar_{mode}" in s and np.isfinite(s["relvar_exact"])]  # fmt: skip
-            row[f"ratio_{mode}"] = float(np.median(ratios)) if ratios else None
+            for key, limit in ((f"ratio_{mode}", np.inf), (f"early_{mode}", EARLY)):
+                usable = [s for s in stats if np.isfinite(s["relvar_exact"]) and s["timesteps"] <= limit]
+                ratios = [s[f"relvar_{mode}"] / s["relvar_exact"] for s in usable if f"relvar_{mode}" in s]
+                row[key] = float(np.median(ratios)) if ratios else None
             trained = [r for r in mine if r["mode"] == mode]
             if not trained:
                 continue
@@ -279,6 +281,10 @@ def print_table(rows: list[dict[str, Any]], title: str) -> None:
         cells = "".join(f"{r[f'ratio_{m}']:>15.3g}" if r[f"ratio_{m}"] is not None else f"{'-':>15}" for m in others)
         corr = f"{r['corr_critic']:>9.2f} | {r['corr_critic_team']:<9.2f}"
         print(f"{r['n_agents']:>3}{r['relvar_exact']:>10.3g} {cells}  {corr}{r['estimator_r2']:>11.3f}")
+    print(f"the same multiples over the first {EARLY} joint steps only")
+    for r in rows:
+        cells = "".join(f"{r[f'early_{m}']:>15.3g}" if r[f"early_{m}"] is not None else f"{'-':>15}" for m in others)
+        print(f"{r['n_agents']:>3}{'':>10} {cells}")
     print("joint steps to a score of 0.9 (median; runs that got there), final score mean ± SE")
     for r in rows:
         cells = [
