@@ -41,6 +41,7 @@ import time
 from typing import Any
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -225,7 +226,7 @@ def run(bed_kwargs: dict[str, Any], mode: str, seed: int, budget: int, n_envs: i
     steps = [t for t, s in callback.curve if s >= 0.9]
     r2 = team.estimator_r2(n_steps=1024, seed=seed)  # how well R(s, a; λ^i) knows r̄ at the end
     return {
-        "mode": mode, "seed": seed, "n_agents": bed.n_agents, "curve": callback.curve,
+        "mode": mode, "seed": seed, "n_agents": bed.n_agents, "budget": budget, "curve": callback.curve,
         "steps_to_90": steps[0] if steps else None, "final_score": callback.curve[-1][1],
         "statistics": team.models["agent_0"].statistics, "cpu_s": time.process_time() - start,
         "estimator_r2": float(np.median(list(r2.values()))),
@@ -263,7 +264,8 @@ def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
                 continue
             reached = [r["steps_to_90"] for r in trained]
             finals = np.array([r["final_score"] for r in trained])
-            row[f"steps_{mode}"] = float(np.median([budget if t is None else t for t in reached]))
+            row[f"steps_{mode}"] = float(np.median([r.get("budget", budget) if r["steps_to_90"] is None
+                                                    else r["steps_to_90"] for r in trained]))  # fmt: skip
             row[f"reached_{mode}"] = f"{sum(t is not None for t in reached)}/{len(reached)}"
             row[f"final_{mode}"] = [float(finals.mean()), float(finals.std(ddof=1) / np.sqrt(len(finals)))
                                     if len(finals) > 1 else float("nan")]  # fmt: skip
@@ -310,6 +312,8 @@ def plot(runs: list[dict[str, Any]], rows: list[dict[str, Any]], path: str, titl
             ax.axhline(0.9, color="grey", ls=":", lw=1)
             ax.set_xlabel("joint steps")
     axes[0].set(xscale="log", yscale="log", xlabel="agents N", ylabel="× exact Eq. 5's", title="gradient noise")
+    axes[0].set_xticks(agents, [str(n) for n in agents])
+    axes[0].xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     axes[0].legend()
     axes[1].set_ylabel("normalised score")
     fig.suptitle(title)
