@@ -149,9 +149,7 @@ def one_run(job: dict) -> dict:
     """Train and evaluate one (variant, seed), or evaluate one reference; returns its record."""
     out = os.path.join(job["out"], "runs", f"{job['net']}_{job['name']}_seed{job['seed']}")
     record_path = os.path.join(out, "record.json")
-    settings = {
-        k: job[k] for k in RUN_SETTINGS if job["name"] in VARIANTS or k in ("net", "num_seconds", "eval_episodes")
-    }
+    settings = {k: job[k] for k in (RUN_SETTINGS if job["name"] in VARIANTS else RUN_SETTINGS[:3])}
     if os.path.exists(record_path):
         with open(record_path) as f:
             saved = json.load(f)
