@@ -140,6 +140,8 @@ def setup_model(model: Learner) -> None:
     if "agent_index" in policy_params:
         # Policies with per-agent tables (LinearFeaturePolicy) pick their own row.
         policy_kwargs.setdefault("agent_index", model.agent_index)
+    if "critic_action_dim" in policy_params and model._q_takes_action and not model.joint_critic:
+        policy_kwargs["critic_action_dim"] = flat_dim(model.action_space)
     if "critic" in model.consensus_on and "critic_seed" in policy_params:
         # Critics that consensus averages start equal (one shared seed), as the estimators do.
         policy_kwargs.setdefault("critic_seed", model.estimator_seed + CRITIC_SEED_OFFSET)

@@ -23,7 +23,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.utils import explained_variance
 
-from sb3_deco.common.losses import actor_critic_loss
+from sb3_deco.common.losses import actor_critic_loss, critic_loss
 from sb3_deco.common.schedules import StepDecay
 from sb3_deco.common.utils import encode_policy_actions, flat_dim, flatten_batch
 
@@ -134,17 +134,23 @@ def substitute_own_action(model: Learner, joint_actions: th.Tensor, own: th.Tens
     return joint
 
 
-def q_values(model: Learner, x: th.Tensor, actions: th.Tensor) -> th.Tensor:
+def q_values(model: Learner, x: th.Tensor, actions: th.Tensor, own: th.Tensor | None = None) -> th.Tensor:
     """
     :param x: ``(batch, ...)`` the critic's input without the own action (joint critics: ``[s, a]``, which
         holds it already)
     :param actions: ``(batch, ...)`` own policy-space actions
+    :param own: ``(batch, k)`` the own action as the critic reads it, where the caller has it; else encoded from
+        ``actions``. The compatible critic needs it: it reads the action standardised by the policy that acted
     :return: ``(batch,)`` ``Q(x, a^i)`` (V critics and joint critics ignore ``actions``)
     """
     if model.critic_kind == "v" or model.joint_critic:
         return model.policy.critic_values(x).squeeze(1)
     if model._q_takes_action:
-        return model.policy.critic_values(th.cat([x, model.encode_own_actions(actions)], dim=1)).squeeze(1)
+        if own is None:
+            if getattr(model.policy, "critic_architecture", "mlp") == "compatible":
+                raise ValueError("the compatible critic reads the standardised action: pass own")
+            own = model.encode_own_actions(actions)
+        return model.policy.critic_values(th.cat([x, own], dim=1)).squeeze(1)
     return model.policy.critic_values(x).gather(1, actions.long().view(-1, 1)).squeeze(1)
 
 
@@ -205,7 +211,11 @@ def train(model: Learner) -> None:
                 batch.actions.long().flatten() if isinstance(model.action_space, spaces.Discrete) else batch.actions
             )
             log_prob, entropy = model.policy.evaluate_actions(batch.observations, actions)
-            values = model.q_values(model._critic_batch_input(batch), actions) if model.trains_critic else None
+            values = (
+                model.q_values(model._critic_batch_input(batch), actions, batch.critic_actions)
+                if model.trains_critic
+                else None
+            )
             terms = actor_critic_loss(
                 log_prob,
                 entropy,
@@ -229,7 +239,34 @@ def train(model: Learner) -> None:
                 value_losses.append(terms.value_loss.item())
             if terms.clip_fraction is not None:
                 clip_fractions.append(terms.clip_fraction.item())
+    if model.trains_critic:
+        value_losses.extend(model._train_critic_only())
     model._record_train(pg_losses, value_losses, entropy_losses, clip_fractions, clip_range)
+
+
+def train_critic_only(model: Learner) -> list[float]:
+    """
+    The ``critic_epochs`` passes over the rollout that fit only the critic to the same TD(λ) targets.
+
+    The actor's parameters get no gradient (``None``), so the optimiser leaves them and their moments alone.
+
+    :return: the critic losses of the minibatches
+    """
+    losses = []
+    critic_params = list(model.policy.critic.parameters())
+    for _ in range(model.critic_epochs):
+        for batch in model.rollout_buffer.get(model.batch_size):
+            actions = (
+                batch.actions.long().flatten() if isinstance(model.action_space, spaces.Discrete) else batch.actions
+            )
+            values = model.q_values(model._critic_batch_input(batch), actions, batch.critic_actions)
+            loss = critic_loss(batch.returns, values).mean()
+            model.policy.optimizer.zero_grad(set_to_none=True)
+            (model.vf_coef * loss).backward()
+            th.nn.utils.clip_grad_norm_(critic_params, model.max_grad_norm)
+            model.policy.optimizer.step()
+            losses.append(loss.item())
+    return losses
 
 
 def record_train(

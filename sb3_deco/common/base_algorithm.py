@@ -69,6 +69,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param n_steps: steps per environment copy in a rollout
     :param batch_size: minibatch size of the actor-critic update
     :param n_epochs: epochs of the actor-critic update per rollout
+    :param critic_epochs: further epochs per rollout that train only the critic, after the actor-critic ones
+        (0: none, as in SB3; teams with them update agent by agent)
     :param gamma: discount factor (``objective="discounted"``); ignored, i.e. 1, for ``"average"``
     :param gae_lambda: TD(λ)/GAE factor of the critic targets and advantages
     :param clip_range: PPO clipping parameter; ``None`` gives the paper's plain actor step
@@ -199,6 +201,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         mu_source: str = "reward",
         actor_warmup_steps: int = 0,
         n_baseline_samples: int = 16,
+        critic_epochs: int = 0,
         q_advantage: str = "auto",
         estimator_seed: int = 0,
         estimator_neighbours: Sequence[int] | None = None,
@@ -256,6 +259,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         #: Running statistics of the inputs and rewards (None unless ``normalize``); kept by a reload.
         self.normalizer: AgentNormalizer | None = None
         self.n_baseline_samples = n_baseline_samples
+        if not (isinstance(critic_epochs, int) and critic_epochs >= 0):
+            raise ValueError(f"critic_epochs must be an integer >= 0, got {critic_epochs!r}")
+        self.critic_epochs = critic_epochs
         self.q_advantage = q_advantage
         self.estimator_seed = estimator_seed
         #: The agent's average-reward estimate ``μ^i`` (mixed by consensus in the Deco variants).
@@ -458,6 +464,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     _optimized_parameters = agent_update.optimized_parameters
     train = agent_update.train
     _record_train = agent_update.record_train
+    _train_critic_only = agent_update.train_critic_only
 
     @property
     def agent_name(self) -> str:

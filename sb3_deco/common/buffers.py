@@ -39,6 +39,8 @@ class DecoRolloutBufferSamples(NamedTuple):
     returns: th.Tensor
     states: th.Tensor
     joint_actions: th.Tensor
+    #: The own action as the critic reads it, where the algorithm stored one for the rollout (else None).
+    critic_actions: th.Tensor | None = None
 
 
 class DecoRolloutBuffer(RolloutBuffer):
@@ -86,6 +88,9 @@ class DecoRolloutBuffer(RolloutBuffer):
         self.last_states: np.ndarray | None = None
         self.last_dones: np.ndarray | None = None
         self.last_joint_actions: np.ndarray | None = None
+        # ``(n_steps, n_envs, k)``: the own action as the critic reads it, when the algorithm sets it at the
+        # rollout's end (the compatible critic's standardised noise under the policy that acted).
+        self.critic_actions: np.ndarray | None = None
         super().reset()
 
     def add_transition(
@@ -170,6 +175,7 @@ class DecoRolloutBuffer(RolloutBuffer):
             self.__dict__[name] = self.swap_and_flatten(self.__dict__[name])
         self._flat_states = self.swap_and_flatten(self.states)
         self._flat_joint_actions = self.swap_and_flatten(self.joint_actions)
+        self._flat_critic_actions = None if self.critic_actions is None else self.swap_and_flatten(self.critic_actions)
         self.generator_ready = True
 
     def _get_samples(self, batch_inds: np.ndarray, env=None) -> DecoRolloutBufferSamples:  # type: ignore[override]
@@ -183,7 +189,9 @@ class DecoRolloutBuffer(RolloutBuffer):
             self._flat_states[batch_inds],
             self._flat_joint_actions[batch_inds],
         )
-        return DecoRolloutBufferSamples(*tuple(map(self.to_torch, data)))
+        critic = self._flat_critic_actions
+        samples = DecoRolloutBufferSamples(*tuple(map(self.to_torch, data)))
+        return samples if critic is None else samples._replace(critic_actions=self.to_torch(critic[batch_inds]))
 
 
 @dataclass

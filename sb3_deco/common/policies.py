@@ -25,6 +25,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, Flatten
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
+from sb3_deco.common.critics import CRITIC_ARCHITECTURES, CompatibleQCritic, DecomposedQCritic
 from sb3_deco.common.distributions import BoundedDistribution, make_box_distribution
 
 
@@ -47,6 +48,11 @@ class DecoPolicy(BasePolicy):
         see :mod:`sb3_deco.common.distributions`
     :param critic_seed: when set, the critic's initial weights are drawn from this seed (critics that consensus
         mixes start equal, docs/algorithms.md)
+    :param critic_architecture: ``"mlp"`` (one MLP), ``"decomposed"`` (a Q critic as a state value plus an
+        own-action advantage head that starts flat) or ``"compatible"`` (Gaussian Box actions: a state value plus
+        an advantage linear in the action's standardised noise); see :mod:`sb3_deco.common.critics`
+    :param critic_action_dim: set by the algorithm: the size of the own action's encoding at the end of the
+        critic's input (0 where the critic does not read it)
     :param use_sde: unsupported; kept for SB3's constructor call
     :param features_extractor_class: the actor's features extractor
     :param features_extractor_kwargs: its keyword arguments
@@ -69,6 +75,8 @@ class DecoPolicy(BasePolicy):
         log_std_init: float = 0.0,
         action_distribution: str | None = None,
         critic_seed: int | None = None,
+        critic_architecture: str = "mlp",
+        critic_action_dim: int = 0,
         use_sde: bool = False,
         features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
         features_extractor_kwargs: dict[str, Any] | None = None,
@@ -101,6 +109,22 @@ class DecoPolicy(BasePolicy):
             raise ValueError(f"action_distribution={action_distribution!r} applies to Box actions, not {action_space}")
         self.action_distribution = action_distribution
         self.critic_seed = critic_seed
+        if critic_architecture not in CRITIC_ARCHITECTURES:
+            raise ValueError(f"critic_architecture must be one of {CRITIC_ARCHITECTURES}, got {critic_architecture!r}")
+        if critic_architecture == "decomposed" and critic_action_dim == 0 and critic_output_dim < 2:
+            raise ValueError(
+                "critic_architecture='decomposed' needs a critic on the agent's own action, Q-Deco's Q(s, a^i) "
+                "(not a state value or a joint critic)"
+            )
+        if critic_architecture == "compatible" and not (
+            critic_action_dim > 0 and isinstance(action_space, spaces.Box) and action_distribution != "beta"
+        ):
+            raise ValueError(
+                "critic_architecture='compatible' needs Q-Deco's Q(s, a^i) on Gaussian Box actions (squashed or "
+                "clipped): its advantage reads the action's standardised Gaussian noise"
+            )
+        self.critic_architecture = critic_architecture
+        self.critic_action_dim = int(critic_action_dim)
         self.critic_input_dim = int(critic_input_dim)
         self.critic_output_dim = int(critic_output_dim)
 
@@ -144,9 +168,7 @@ class DecoPolicy(BasePolicy):
         with th.random.fork_rng(devices=[], enabled=seeded):
             if seeded:
                 th.manual_seed(self.critic_seed)  # type: ignore[arg-type]
-            critic = nn.Sequential(
-                *create_mlp(self.critic_input_dim, self.critic_output_dim, list(vf_arch), activation_fn)
-            )
+            critic = self._make_critic(list(vf_arch))
             if seeded:
                 self._init_critic(critic)
         if self.ortho_init:
@@ -157,8 +179,26 @@ class DecoPolicy(BasePolicy):
             self._init_critic(critic)
         self.critic: nn.Module = critic
 
-    def _init_critic(self, critic: nn.Sequential) -> None:
-        if self.ortho_init:
+    def _make_critic(self, vf_arch: list[int]) -> nn.Module:
+        """:return: the critic network ``critic_architecture`` names (weights initialised by :meth:`_init_critic`)"""
+        inputs, outputs, activation = self.critic_input_dim, self.critic_output_dim, self.activation_fn
+        if self.critic_architecture == "mlp":
+            return nn.Sequential(*create_mlp(inputs, outputs, vf_arch, activation))
+        if self.critic_architecture == "compatible":
+            return CompatibleQCritic(inputs, self.critic_action_dim, vf_arch, activation)
+        reference = th.zeros(self.critic_action_dim)
+        if self.critic_action_dim > 0 and isinstance(self.action_space, spaces.Box):
+            # The centre of the executed actions' box (0 along an unbounded side).
+            low, high = self.action_space.low.reshape(-1), self.action_space.high.reshape(-1)
+            with np.errstate(invalid="ignore"):
+                reference = th.as_tensor(np.where(np.isfinite(low) & np.isfinite(high), (low + high) / 2, 0.0))
+        return DecomposedQCritic(inputs, outputs, self.critic_action_dim, reference, vf_arch, activation)
+
+    def _init_critic(self, critic: nn.Module) -> None:
+        if isinstance(critic, (DecomposedQCritic, CompatibleQCritic)):
+            critic.initialise(self.ortho_init)
+        elif self.ortho_init:
+            assert isinstance(critic, nn.Sequential)
             critic.apply(partial(self.init_weights, gain=np.sqrt(2)))
             critic[-1].apply(partial(self.init_weights, gain=1.0))
 
@@ -182,6 +222,8 @@ class DecoPolicy(BasePolicy):
                 log_std_init=self.log_std_init,
                 action_distribution=self.action_distribution,
                 critic_seed=self.critic_seed,
+                critic_architecture=self.critic_architecture,
+                critic_action_dim=self.critic_action_dim,
                 features_extractor_class=self.features_extractor_class,
                 features_extractor_kwargs=self.features_extractor_kwargs,
                 optimizer_class=self.optimizer_class,
@@ -269,6 +311,17 @@ class DecoPolicy(BasePolicy):
             return categorical_log_prob_entropy(self._categorical_logits(obs), actions.reshape(-1))
         distribution = self.get_distribution(obs)
         return distribution.log_prob(actions), distribution.entropy()
+
+    def standardised_actions(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """
+        :param obs: ``(batch, ...)`` observations
+        :param actions: ``(batch, action_dim)`` pre-squash (policy-space) Gaussian actions
+        :return: ``(u − m(o)) / σ(o)`` under the current Gaussian, without gradient (the compatible critic's input)
+        """
+        with th.no_grad():
+            gaussian = self.get_distribution(obs).distribution
+            assert isinstance(gaussian, th.distributions.Normal), "standardised actions need a Gaussian policy"
+            return ((actions.reshape(len(actions), -1) - gaussian.loc) / gaussian.scale).reshape(len(actions), -1)
 
     def critic_values(self, critic_input: th.Tensor) -> th.Tensor:
         """

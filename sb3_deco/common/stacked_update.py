@@ -154,6 +154,8 @@ def stacking_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
         return obstacle
     if not all(m.trains_critic for m in models):
         return "a shared critic (trained by one agent only)"
+    if any(m.critic_epochs for m in models):
+        return "critic-only epochs (critic_epochs > 0)"
     for model in models:
         for name in UPDATE_SETTINGS:
             if getattr(model, name) != getattr(first, name):

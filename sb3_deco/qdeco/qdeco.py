@@ -9,6 +9,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.critics import CompatibleQCritic
 from sb3_deco.common.losses import counterfactual_baseline
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 
@@ -23,7 +24,8 @@ class QDeco(DecoOnPolicyAlgorithm):
     takes only agent i's action, the baseline is the truncated state value: the credit assignment comes
     from the truncation, which averages out the other agents' actions (Definition 1), not from a
     COMA-style joint critic. With Box actions the critic reads the action, and the baseline is a Monte-Carlo
-    mean over ``n_baseline_samples`` actions drawn from ``π^i``.
+    mean over ``n_baseline_samples`` actions drawn from ``π^i`` (the compatible critic's is its value head,
+    exactly; :mod:`sb3_deco.common.critics` has the critic architectures).
 
     ``q_advantage`` chooses the first term of Eq. 5: ``"critic"`` uses ``Q̃^i(s, a^i)`` itself (the paper's
     form), ``"return"`` its TD(λ) target (the SARSA λ-return of ``r̂``), and ``"auto"`` (default) takes
@@ -58,7 +60,8 @@ class QDeco(DecoOnPolicyAlgorithm):
         exact for Discrete actions, a Monte-Carlo mean over ``n_baseline_samples`` draws from ``π`` for Box.
         """
         with th.no_grad():
-            distribution = self.policy.get_distribution(self._tensor(obs))
+            obs_t = self._tensor(obs)
+            distribution = self.policy.get_distribution(obs_t)
             if self.joint_critic:
                 return self._joint_q_and_baseline(states, joint, distribution, actions is not None)
             x = self._critic_x(states, obs, joint)
@@ -67,6 +70,12 @@ class QDeco(DecoOnPolicyAlgorithm):
                 baseline = counterfactual_baseline(q_all, distribution.distribution.probs)  # type: ignore[union-attr]
                 taken = None if actions is None else q_all.gather(1, actions.long().view(-1, 1)).squeeze(1)
                 return taken, baseline
+            if isinstance(self.policy.critic, CompatibleQCritic):
+                # E_{b∼π} h(x) · z_b = 0: the baseline is the value head, exactly.
+                baseline = self.policy.critic.value(x).squeeze(1)
+                if actions is None:
+                    return None, baseline
+                return self.q_values(x, actions, self.policy.standardised_actions(obs_t, actions)), baseline
             draws = [self.q_values(x, distribution.sample()) for _ in range(self.n_baseline_samples)]
             baseline = th.stack(draws).mean(dim=0)
             return (None if actions is None else self.q_values(x, actions)), baseline
@@ -105,6 +114,10 @@ class QDeco(DecoOnPolicyAlgorithm):
         actions = self._tensor(buf.flat("actions").reshape(-1, *(self.action_space.shape or ())))
         q_taken_t, baseline = self._q_and_baseline(states, obs, joint, actions)
         assert q_taken_t is not None
+        if isinstance(self.policy.critic, CompatibleQCritic):
+            # The critic trains on the noise of the policy that acted, not of the one its own update moves.
+            z = self.policy.standardised_actions(self._tensor(obs), actions)
+            buf.critic_actions = z.cpu().numpy().reshape(*shape, -1)
         # Eq. 5: the truncated counterfactual advantage.
         advantages = (q_taken_t - baseline).cpu().numpy().reshape(shape)
         q_taken = q_taken_t.cpu().numpy().reshape(shape)
