@@ -29,7 +29,9 @@ For every agent count N the script trains one Q-Deco team per advantage and seed
     python examples/credit_assignment.py --agents 2 4 8 16 32 --seeds 0 1 2 --budget 40000 --out results/credit
     python examples/credit_assignment.py --agents 2 4 --seeds 0 --budget 2048 --out /tmp/credit   # a smoke run
 
-Writes ``credit_<action>_<coupling>_h<horizon>.json`` and ``.png`` to ``--out``, and prints the table.
+Writes ``credit_<action>_<coupling>_h<horizon>.json`` and ``.png`` to ``--out`` (with ``_r<rounds>``,
+``_<architecture>``, ``_cep<k>`` or ``_k<κ>`` when ``--rounds``, ``--critic-architecture``,
+``--critic-epochs`` or ``--estimator-kappa`` are set), and prints the table.
 """
 
 from __future__ import annotations
@@ -211,12 +213,21 @@ def score(team: DecoTeam, bed: CreditBed, best: float, random: float) -> float:
     return (value - random) / (best - random)
 
 
-def run(bed_kwargs: dict[str, Any], mode: str, seed: int, budget: int, n_envs: int, rounds: int) -> dict[str, Any]:
-    """Train one team; :return: its score curve, gradient statistics and CPU time"""
+def run(
+    bed_kwargs: dict[str, Any], mode: str, seed: int, budget: int, n_envs: int, rounds: int, options: dict[str, Any]
+) -> dict[str, Any]:
+    """
+    Train one team.
+
+    :param options: ``critic_architecture``, ``critic_epochs`` and ``estimator_kappa`` (None: all actions)
+    :return: its score curve, gradient statistics and CPU time
+    """
     bed = CreditBed(**bed_kwargs)
     algo = BedQDecoOnTeamReward if mode == "critic_team" else BedQDeco
+    policy_kwargs = {"critic_architecture": options["critic_architecture"]}
     team = DecoTeam(algo, lambda: CreditBed(**bed_kwargs), nx.cycle_graph(bed.n_agents), n_envs=n_envs,
-                    seed=seed, consensus_kwargs={"rounds": rounds}, **PRESET)  # fmt: skip
+                    seed=seed, consensus_kwargs={"rounds": rounds}, estimator_kappa=options["estimator_kappa"],
+                    critic_epochs=options["critic_epochs"], policy_kwargs=policy_kwargs, **PRESET)  # fmt: skip
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
         model.team_models = list(team.models.values())
@@ -248,7 +259,9 @@ def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
         stats = [s for r in mine for s in r["statistics"]]
         row: dict[str, Any] = {"n_agents": n}
         for mode in ("critic", "critic_team"):
-            corr = [s[f"corr_{mode}"] for s in stats if f"corr_{mode}" in s]
+            # A critic that starts flat in the own action (decomposed, compatible) gives all-zero advantages at
+            # first, which correlate with nothing: those rollouts have no correlation to count.
+            corr = [s[f"corr_{mode}"] for s in stats if np.isfinite(s.get(f"corr_{mode}", np.nan))]
             row[f"corr_{mode}"] = float(np.median(corr)) if corr else float("nan")
         r2 = [r["estimator_r2"] for r in mine if r.get("estimator_r2") is not None]
         row["estimator_r2"] = float(np.median(r2)) if r2 else float("nan")
@@ -333,14 +346,26 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=1, help="1: the bandit")
     parser.add_argument("--n-envs", type=int, default=8)
     parser.add_argument("--rounds", type=int, default=1, help="consensus rounds per rollout (the default: 1)")
+    parser.add_argument("--critic-architecture", choices=["mlp", "decomposed", "compatible"], default="mlp")
+    parser.add_argument("--critic-epochs", type=int, default=0, help="critic-only epochs per rollout")
+    parser.add_argument("--estimator-kappa", type=int, help="estimators read the actions within κ hops (default: all)")
     parser.add_argument("--out", default="results/credit")
     args = parser.parse_args()
+    options = {
+        "critic_architecture": args.critic_architecture,
+        "critic_epochs": args.critic_epochs,
+        "estimator_kappa": args.estimator_kappa,
+    }
     if args.horizon > 1 and "return_exact" in args.modes:
         args.modes.remove("return_exact")  # the exact return is written for bandits only
     th.set_num_threads(1)
     os.makedirs(args.out, exist_ok=True)
-    name = f"credit_{args.action_type}_{args.coupling}_h{args.horizon}" + (
-        f"_r{args.rounds}" if args.rounds != 1 else ""
+    name = (
+        f"credit_{args.action_type}_{args.coupling}_h{args.horizon}"
+        + (f"_r{args.rounds}" if args.rounds != 1 else "")
+        + ("" if args.critic_architecture == "mlp" else f"_{args.critic_architecture}")
+        + (f"_cep{args.critic_epochs}" if args.critic_epochs else "")
+        + ("" if args.estimator_kappa is None else f"_k{args.estimator_kappa}")
     )
     path = os.path.join(args.out, f"{name}.json")
     done: list[dict[str, Any]] = json.load(open(path))["runs"] if os.path.exists(path) else []
@@ -351,18 +376,18 @@ def main() -> None:
             for mode in args.modes:
                 if any(r["n_agents"] == n and r["seed"] == seed and r["mode"] == mode for r in done):
                     continue
-                record = run(bed_kwargs, mode, seed, args.budget, args.n_envs, args.rounds)
+                record = run(bed_kwargs, mode, seed, args.budget, args.n_envs, args.rounds, options)
                 runs.append(record)
                 print(f"N={n} seed={seed} {mode}: final score {record['final_score']:.3f}, steps to 0.9 "
                       f"{record['steps_to_90']}, {record['cpu_s']:.0f} s CPU", flush=True)  # fmt: skip
                 with open(path, "w") as f:
-                    json.dump({"runs": runs, "budget": args.budget, "bed": bed_kwargs, "preset": PRESET}, f)
+                    json.dump({"runs": runs, "budget": args.budget, "bed": bed_kwargs, "preset": PRESET, **options}, f)
     rows = summarise([r for r in runs if r["n_agents"] in args.agents], args.budget)
     title = f"credit bed: {args.action_type} actions, {args.coupling} terms, horizon {args.horizon}"
     print_table(rows, title)
     cpu = sum(r["cpu_s"] for r in runs)
     with open(path, "w") as f:
-        json.dump({"runs": runs, "rows": rows, "budget": args.budget, "preset": PRESET, "cpu_s": cpu}, f)
+        json.dump({"runs": runs, "rows": rows, "budget": args.budget, "preset": PRESET, "cpu_s": cpu, **options}, f)
     plot(runs, rows, os.path.join(args.out, f"{name}.png"), title)
     print(f"\nCPU time of all runs {cpu / 60:.1f} min; wrote {path} and {name}.png")
 

@@ -48,9 +48,10 @@ VARIANTS = {
     "vdecentral": "V-Decentral",
     "vindependent": "V-Independent",
     "qcentral_peragent": "Q-Central (per-agent critics)",
+    "qdeco_oracle": "Q-Deco (oracle: critic on r̄)",
 }
 #: The eight variants of the paper's comparison (the default); others are ablations to ask for by name.
-PAPER_VARIANTS = [v for v in VARIANTS if v != "qcentral_peragent"]
+PAPER_VARIANTS = [v for v in VARIANTS if v not in ("qcentral_peragent", "qdeco_oracle")]
 PRESETS = ("tuned", "paper", "defaults")
 #: Deco against its counterparts (and the shared Q-Central critic against per-agent ones), paired on the same
 #: training and evaluation seeds.
@@ -93,6 +94,8 @@ def one_run(job: dict) -> dict:
         continuous=job["continuous"],
         reward_mode=job["reward_mode"],
         q_advantage=job["q_advantage"],
+        critic_architecture=job["critic_architecture"],
+        critic_epochs=job["critic_epochs"],
         eval_episodes=job["eval_episodes"],
         out=out,
     )
@@ -108,6 +111,8 @@ def one_run(job: dict) -> dict:
         "continuous": job["continuous"],
         "reward_mode": job["reward_mode"],
         "q_advantage": job["q_advantage"],
+        "critic_architecture": job["critic_architecture"],
+        "critic_epochs": job["critic_epochs"],
         "cpu_seconds": time.process_time() - cpu,
         "wall_seconds": time.time() - wall,
         "curve": curve(os.path.join(out, f"monitor_{tag}", "team.monitor.csv"), job["budget"]),
@@ -255,6 +260,13 @@ def main() -> None:
         default="auto",
         help="Q variants' advantage (use its own --out)",
     )
+    parser.add_argument(
+        "--critic-architecture",
+        choices=["mlp", "decomposed", "compatible"],
+        default="mlp",
+        help="Q variants' critic: one MLP, or a state value plus an own-action advantage head (use its own --out)",
+    )
+    parser.add_argument("--critic-epochs", type=int, default=0, help="critic-only epochs per rollout (own --out)")
     parser.add_argument("--eval-episodes", type=int, default=100)
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one torch thread each)")
     parser.add_argument("--out", default="results/spread_paper")
@@ -268,6 +280,8 @@ def main() -> None:
         "continuous": args.continuous,
         "reward_mode": args.reward_mode,
         "q_advantage": args.q_advantage,
+        "critic_architecture": args.critic_architecture,
+        "critic_epochs": args.critic_epochs,
         "eval_episodes": args.eval_episodes,
     }
     jobs = [{**j, **common, "out": args.out} for j in jobs]

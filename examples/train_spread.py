@@ -49,6 +49,18 @@ ALGOS = {
 }
 ALGOS["qcentral_peragent"] = sb3_deco.baselines.QCentralPerAgent
 
+
+class QDecoOnTeamReward(sb3_deco.QDeco):
+    """Q-Deco whose truncated critic learns from the true team reward ``r̄``, not the consensus estimate ``r̂``:
+    an oracle ablation that tells the estimator's share of a result from the critic's (it needs every reward)."""
+
+    uses_reward_estimator = False
+    consensus_on = ()
+    reward_source = "team"
+
+
+ALGOS["qdeco_oracle"] = QDecoOnTeamReward
+
 #: Hyperparameters per preset. "tuned" was chosen by short runs on a 2-core machine (see NOTES.md).
 PRESETS: dict[str, dict] = {
     "tuned": dict(
@@ -105,6 +117,11 @@ class Args:
     no_consensus: bool = False
     q_advantage: str = "auto"
     """Q variants: auto, critic (Eq. 5 as written) or return (the critic's TD(λ) target for Q(s, a^i))"""
+    critic_architecture: str = "mlp"
+    """Q variants: mlp, decomposed (a state value plus an own-action advantage head that starts flat) or compatible
+    (Box: a state value plus an advantage linear in the action's standardised Gaussian noise)"""
+    critic_epochs: int = 0
+    """epochs per rollout that train only the critic, after the actor-critic epochs"""
     progress_bar: bool = False
     tensorboard_log: str | None = None
     threads: int = 1
@@ -119,6 +136,7 @@ CHOICES = {
     "reward_mode": list(spread.REWARD_MODES),
     "env_backend": ["vector", "mpe2"],
     "q_advantage": ["auto", "critic", "return"],
+    "critic_architecture": ["mlp", "decomposed", "compatible"],
 }
 
 
@@ -175,6 +193,8 @@ def run_tag(args: Args) -> str:
         + ("" if args.preset == "tuned" else f"_{args.preset}")
         + ("_noconsensus" if args.no_consensus else "")
         + ("" if args.q_advantage == "auto" else f"_qadv-{args.q_advantage}")
+        + ("" if args.critic_architecture == "mlp" else f"_critic-{args.critic_architecture}")
+        + ("" if args.critic_epochs == 0 else f"_cep{args.critic_epochs}")
         + ("_continuous" if args.continuous else "")
         + ("" if args.reward_mode == "private" else f"_{args.reward_mode}")
     )
@@ -199,6 +219,10 @@ def main(args: Args) -> dict:
     consensus_kwargs = hyper.pop("consensus_kwargs")
     if args.q_advantage != "auto":
         hyper["q_advantage"] = args.q_advantage
+    if args.critic_architecture != "mlp":
+        hyper["policy_kwargs"] = {**hyper.get("policy_kwargs", {}), "critic_architecture": args.critic_architecture}
+    if args.critic_epochs:
+        hyper["critic_epochs"] = args.critic_epochs
     if args.no_consensus:
         consensus_kwargs["rounds"] = 0
 
@@ -235,7 +259,7 @@ def main(args: Args) -> dict:
 
     model_dir = os.path.join(args.out, "models", tag)
     team.save(model_dir)
-    team = DecoTeam.load(model_dir, env=make_env)
+    team = DecoTeam.load(model_dir, env=make_env, algo_class=algo)
     print(f"Saved and reloaded {model_dir}")
 
     # Evaluation on mpe2's own env, whatever the training backend.
