@@ -214,11 +214,15 @@ def plot(
     path: str,
     continuous: bool,
     reward_mode: str,
+    options: str = "",
 ) -> None:
+    """One panel per family (Q, V) that has runs; ``options`` (the advantage and critic, where not the defaults)
+    goes into the titles."""
     x = (np.arange(N_BINS) + 0.5) * budget / N_BINS
-    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharey=True)
+    families = [f for f in ("Q", "V") if any(row["variant"].startswith(f) for row in rows)]
+    fig, axes = plt.subplots(1, len(families), figsize=(6.5 * len(families), 4.8), sharey=True, squeeze=False)
     colours = {"Deco": "tab:blue", "Central": "tab:green", "Decentral": "tab:orange", "Independent": "tab:gray"}
-    for ax, family in zip(axes, ("Q", "V"), strict=True):
+    for ax, family in zip(axes[0], families, strict=True):
         for row in rows:
             if not row["variant"].startswith(family):
                 continue
@@ -234,11 +238,12 @@ def plot(
         ax.axhline(random_mean, color="tab:red", ls=":", label=f"uniform random ({random_mean:.1f})")
         if still_mean is not None:
             ax.axhline(still_mean, color="black", ls="-.", lw=1, label=f"stand still ({still_mean:.1f})")
-        ax.set_title(f"{family}-variants on Spread (N=4, {reward_mode} rewards{', Box actions' if continuous else ''})")
+        setting = f"N=4, {reward_mode} rewards{', Box actions' if continuous else ''}"
+        ax.set_title(f"{family}-variants on Spread ({setting})" + (f"\n{options}" if options else ""), fontsize=10)
         ax.set_xlabel("joint env steps")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="lower right")
-    axes[0].set_ylabel("team return of training episodes (mean ± std over seeds)")
+    axes[0][0].set_ylabel("team return of training episodes (mean ± std over seeds)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -319,6 +324,11 @@ def main() -> None:
         png,
         args.continuous,
         args.reward_mode,
+        ", ".join(
+            [f"q_advantage={args.q_advantage}"] * (args.q_advantage != "auto")
+            + [f"{args.critic_architecture} critic"] * (args.critic_architecture != "mlp")
+            + [f"{args.critic_epochs} critic-only epochs"] * (args.critic_epochs > 0)
+        ),
     )
 
     print()
