@@ -195,6 +195,11 @@ def optimized_parameters(model: Learner) -> list[th.Tensor]:
     return [p for group in model.policy.optimizer.param_groups for p in group["params"]]
 
 
+def batch_actions(model: Learner, batch: Any) -> th.Tensor:
+    """:return: a minibatch's own actions as the policy and critic read them (indices for Discrete actions)"""
+    return batch.actions.long().flatten() if isinstance(model.action_space, spaces.Discrete) else batch.actions
+
+
 def train(model: Learner) -> None:
     """
     Step 6: policy-gradient steps on ``Ã^i`` (PPO-clip, or the plain step) and a critic MSE.
@@ -207,9 +212,7 @@ def train(model: Learner) -> None:
     pg_losses, value_losses, entropy_losses, clip_fractions = [], [], [], []
     for _ in range(model.n_epochs):
         for batch in model.rollout_buffer.get(model.batch_size):
-            actions = (
-                batch.actions.long().flatten() if isinstance(model.action_space, spaces.Discrete) else batch.actions
-            )
+            actions = batch_actions(model, batch)
             log_prob, entropy = model.policy.evaluate_actions(batch.observations, actions)
             values = (
                 model.q_values(model._critic_batch_input(batch), actions, batch.critic_actions)
@@ -256,9 +259,7 @@ def train_critic_only(model: Learner) -> list[float]:
     critic_params = list(model.policy.critic.parameters())
     for _ in range(model.critic_epochs):
         for batch in model.rollout_buffer.get(model.batch_size):
-            actions = (
-                batch.actions.long().flatten() if isinstance(model.action_space, spaces.Discrete) else batch.actions
-            )
+            actions = batch_actions(model, batch)
             values = model.q_values(model._critic_batch_input(batch), actions, batch.critic_actions)
             loss = critic_loss(batch.returns, values).mean()
             model.policy.optimizer.zero_grad(set_to_none=True)

@@ -53,11 +53,17 @@ class QDeco(DecoOnPolicyAlgorithm):
         return self.q_advantage
 
     def _q_and_baseline(
-        self, states: np.ndarray, obs: np.ndarray, joint: np.ndarray | None, actions: th.Tensor | None
+        self,
+        states: np.ndarray,
+        obs: np.ndarray,
+        joint: np.ndarray | None,
+        actions: th.Tensor | None,
+        own: th.Tensor | None = None,
     ) -> tuple[th.Tensor | None, th.Tensor]:
         """
         ``Q(s, a^i)`` of the given actions (when given) and the counterfactual baseline ``Σ_b π(b | o) Q(s, b)``:
         exact for Discrete actions, a Monte-Carlo mean over ``n_baseline_samples`` draws from ``π`` for Box.
+        ``own`` is the compatible critic's input for ``actions`` where the caller has computed it already.
         """
         with th.no_grad():
             obs_t = self._tensor(obs)
@@ -75,7 +81,9 @@ class QDeco(DecoOnPolicyAlgorithm):
                 baseline = self.policy.critic.value(x).squeeze(1)
                 if actions is None:
                     return None, baseline
-                return self.q_values(x, actions, self.policy.standardised_actions(obs_t, actions)), baseline
+                if own is None:
+                    own = self.policy.standardised_actions(obs_t, actions)
+                return self.q_values(x, actions, own), baseline
             draws = [self.q_values(x, distribution.sample()) for _ in range(self.n_baseline_samples)]
             baseline = th.stack(draws).mean(dim=0)
             return (None if actions is None else self.q_values(x, actions)), baseline
@@ -112,12 +120,13 @@ class QDeco(DecoOnPolicyAlgorithm):
         shape = (self.n_steps, self.n_envs)
         obs, states, joint = buf.flat("observations"), buf.flat("states"), buf.flat("joint_actions")
         actions = self._tensor(buf.flat("actions").reshape(-1, *(self.action_space.shape or ())))
-        q_taken_t, baseline = self._q_and_baseline(states, obs, joint, actions)
-        assert q_taken_t is not None
+        z = None
         if isinstance(self.policy.critic, CompatibleQCritic):
             # The critic trains on the noise of the policy that acted, not of the one its own update moves.
             z = self.policy.standardised_actions(self._tensor(obs), actions)
             buf.critic_actions = z.cpu().numpy().reshape(*shape, -1)
+        q_taken_t, baseline = self._q_and_baseline(states, obs, joint, actions, z)
+        assert q_taken_t is not None
         # Eq. 5: the truncated counterfactual advantage.
         advantages = (q_taken_t - baseline).cpu().numpy().reshape(shape)
         q_taken = q_taken_t.cpu().numpy().reshape(shape)
