@@ -184,18 +184,11 @@ def test_monte_carlo_counterfactual_advantage_has_mean_zero_under_the_policy(kin
     assert abs(advantage.mean()) < 3 * se
 
 
-def test_v_deco_truncated_estimator_reads_the_executed_own_action(monkeypatch):
+def test_v_deco_truncated_estimator_reads_the_executed_own_action():
     team = make_continuous_team(VDeco, "squashed", n_epochs=0).learn(16)
     model = team.models["agent_1"]
-    seen = {}
-
-    def record(model_, optimizer, x, y, *args, **kwargs):
-        seen["x"] = x.clone()
-        return 0.0
-
-    monkeypatch.setattr("sb3_deco.vdeco.vdeco.fit_regression", record)
-    model._actor_rewards(model._training_rewards())
-    own = seen["x"][:, model.state_dim :].numpy()
+    inputs, _, _ = model.truncated_fit_data(model._training_rewards())
+    own = inputs[:, model.state_dim :].numpy()
     executed = model.rollout_buffer.flat("joint_actions")[:, 1:2]
     np.testing.assert_allclose(own, executed, atol=1e-6)
     assert np.abs(model.rollout_buffer.flat("actions")).max() > 1.0, "pre-squash samples exceed the box"

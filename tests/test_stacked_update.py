@@ -8,6 +8,7 @@ import torch as th
 import torch.nn.functional as F
 from torch.testing import assert_close
 
+import sb3_deco.common.stacked_estimation as stacked_estimation
 import sb3_deco.common.team_loop as loop_module
 from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, VDeco
 from sb3_deco.common.policies import DecoPolicy
@@ -29,10 +30,14 @@ TOLERANCE = dict(rtol=1e-5, atol=3e-6)
 
 
 def state_of(team: DecoTeam) -> list[th.Tensor]:
-    """Every agent's parameters and optimiser state, in a fixed order."""
+    """Every agent's parameters, optimiser state and reward estimator, in a fixed order."""
     out: list[th.Tensor] = []
     for model in team.models.values():
         out += [p.detach() for p in model.policy.parameters()]
+        if model.uses_reward_estimator:
+            out += [p.detach() for p in model.reward_estimator.parameters()]
+        if getattr(model, "uses_truncated_estimator", False):
+            out += [p.detach() for p in model.truncated_estimator.parameters()]
         for group in model.policy.optimizer.param_groups:
             for p in group["params"]:
                 out += [v for v in model.policy.optimizer.state[p].values()]
@@ -42,8 +47,8 @@ def state_of(team: DecoTeam) -> list[th.Tensor]:
 @pytest.fixture
 def counted(monkeypatch):
     """Counts the stacked updates and stacked acting steps the team runs."""
-    calls = {"train": 0, "act": 0}
-    train, act = loop_module.train_stacked, StackedActors.act
+    calls = {"train": 0, "act": 0, "fit": 0}
+    train, act, fit = loop_module.train_stacked, StackedActors.act, stacked_estimation.fit_regression_stacked
 
     def counting_train(models):
         calls["train"] += 1
@@ -53,7 +58,12 @@ def counted(monkeypatch):
         calls["act"] += 1
         return act(self, obs)
 
+    def counting_fit(*args, **kwargs):
+        calls["fit"] += 1
+        return fit(*args, **kwargs)
+
     monkeypatch.setattr(loop_module, "train_stacked", counting_train)
+    monkeypatch.setattr(stacked_estimation, "fit_regression_stacked", counting_fit)
     monkeypatch.setattr(StackedActors, "act", counting_act)
     return calls
 
@@ -77,11 +87,15 @@ def counted(monkeypatch):
 def test_stacked_agents_equal_agent_by_agent_to_rounding(algo, kwargs, stacked_acting, counted):
     reference = make_team(algo, stack_agents=False, **kwargs)
     reference.learn(256)
-    assert counted == {"train": 0, "act": 0}
+    assert counted == {"train": 0, "act": 0, "fit": 0}
     team = make_team(algo, **kwargs)
     team.learn(256)
     # Two rollouts: the second update starts from the optimiser state the first one wrote back.
     assert counted["train"] == 2
+    # The estimators' fits (λ, and V-Deco's ζ) are stacked where each agent draws from the global stream.
+    first = team.models[team.agents[0]]
+    fits = first.uses_reward_estimator + getattr(first, "uses_truncated_estimator", False)
+    assert counted["fit"] == (2 * fits if first.random_state is None else 0)
     assert counted["act"] == (64 if stacked_acting else 0)
     ours, theirs = state_of(team), state_of(reference)
     assert len(ours) == len(theirs) > 0
@@ -138,7 +152,7 @@ def test_teams_that_do_not_qualify_say_why_and_train_agent_by_agent(counted, cap
     own = make_team(QDeco, verbose=1, policy=OwnDistributionPolicy)
     own.learn(128)
     assert "per-agent updates: OwnDistributionPolicy has its own get_distribution()" in capsys.readouterr().out
-    assert counted == {"train": 0, "act": 0}
+    assert counted == {"train": 0, "act": 0, "fit": 1}  # the estimators still qualify
     central = make_team(QCentral)
     central.learn(128)
     assert central.loop.stacking_obstacle.startswith("a shared critic")

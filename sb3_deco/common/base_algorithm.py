@@ -429,6 +429,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     # ------------------------------------------------------------ the local fits and consensus (estimation)
     local_update = estimation.local_update
+    _local_fit_data = estimation.local_fit_data
+    _record_local_fit = estimation.record_local_fit
 
     @property
     def _step(self) -> int:

@@ -224,6 +224,32 @@ def local_update(model: Learner, block: int = 0, n_blocks: int = 1) -> None:
     :param block: index of this block in the rollout
     :param n_blocks: number of blocks (the consensus rounds per rollout)
     """
+    fit = model._local_fit_data(block, n_blocks)
+    if fit is None:
+        return
+    inputs, targets, share = fit
+    loss = fit_regression(
+        model.reward_estimator,
+        model.estimator_optimizer,
+        inputs,
+        targets,
+        share,
+        model.estimator_batch_size,
+        model.estimator_max_grad_norm,
+        normalized=model.estimator_step == "nlms",
+    )
+    model._record_local_fit(loss)
+
+
+def local_fit_data(model: Learner, block: int, n_blocks: int) -> tuple[th.Tensor, th.Tensor, int] | None:
+    """
+    The part of :func:`local_update` before the estimator's gradient steps: the step of ``μ`` and, in the first
+    block, the rollout written into the reward replay. It draws no random numbers.
+
+    :param block: index of this block in the rollout
+    :param n_blocks: number of blocks
+    :return: the fit's inputs, targets and number of samples to draw; None for a learner without an estimator
+    """
     buf = model.rollout_buffer
     rewards = buf.flat("private_rewards")
     if block == 0:
@@ -236,21 +262,18 @@ def local_update(model: Learner, block: int = 0, n_blocks: int = 1) -> None:
         if model.uses_reward_estimator:
             model._fit_data = model._replay_samples(model._estimator_inputs(), model._tensor(rewards))
             model._set_rate(model.estimator_optimizer, model.estimator_learning_rate)
-    if model.uses_reward_estimator:
-        share = max(1, round(model.estimator_epochs * len(rewards) / n_blocks))
-        inputs, targets = model._fit_data
-        loss = fit_regression(
-            model.reward_estimator,
-            model.estimator_optimizer,
-            inputs,
-            targets,
-            share,
-            model.estimator_batch_size,
-            model.estimator_max_grad_norm,
-            normalized=model.estimator_step == "nlms",
-        )
-        model.logger.record("deco/estimator_loss", loss)
-        model.check_finite(model.reward_estimator, "reward estimator", "R(s, a; λ) after its local fit")
+    if not model.uses_reward_estimator:
+        return None
+    inputs, targets = model._fit_data
+    return inputs, targets, max(1, round(model.estimator_epochs * len(rewards) / n_blocks))
+
+
+def record_local_fit(model: Learner, loss: float) -> None:
+    """
+    :param loss: the mean squared error of the local fit, logged; the estimator is then checked to be finite
+    """
+    model.logger.record("deco/estimator_loss", loss)
+    model.check_finite(model.reward_estimator, "reward estimator", "R(s, a; λ) after its local fit")
 
 
 def set_rate(model: Learner, optimizer: th.optim.Optimizer, rate: float | StepDecay) -> None:

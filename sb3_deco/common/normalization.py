@@ -83,7 +83,7 @@ class AgentNormalizer:
         self.state_rms = RunningMeanStd(shape=(state_dim,)) if config["obs"] else None
         self.ret_rms = RunningMeanStd(shape=()) if config["reward"] else None
         self.gamma = gamma
-        self.returns = np.zeros(0)
+        self.returns: np.ndarray = np.zeros(0)
         #: The team's reward scale, set by :func:`set_team_reward_scale` (1 until the first rewards).
         self.reward_scale = 1.0
 

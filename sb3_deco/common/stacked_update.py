@@ -49,6 +49,7 @@ from sb3_deco.common.distributions import (
     BoundedDistribution,
     ClippedGaussianDistribution,
     SquashedGaussianDistribution,
+    _DiagGaussian,
 )
 from sb3_deco.common.losses import actor_critic_loss
 from sb3_deco.common.policies import DecoPolicy, categorical_log_prob_entropy, sample_categorical
@@ -267,16 +268,21 @@ def _normalised(logits: th.Tensor) -> th.Tensor:
 
 
 class _StackedParameters(_Stack):
-    """The agents' parameters and optimiser state, stacked for one update (leaves that replace them during it)."""
+    """
+    Parameters and optimiser states of several alike networks, stacked for one update (leaves that replace them
+    during it): the agents' policies, or their reward estimators.
 
-    def __init__(self, models: list[DecoOnPolicyAlgorithm]):
-        self.models = models
-        self.per_agent = [_parameters(m) for m in models]
+    :param optimizers: each agent's optimiser, over its parameters (alike groups, options and states)
+    """
+
+    def __init__(self, optimizers: list[th.optim.Optimizer]):
+        self.optimizers = optimizers
+        self.per_agent = [[p for group in o.param_groups for p in group["params"]] for o in optimizers]
         self.stacked = {
             p0: th.stack([params[k].detach() for params in self.per_agent]).requires_grad_()
             for k, p0 in enumerate(self.per_agent[0])
         }
-        reference = models[0].policy.optimizer
+        reference = optimizers[0]
         groups = [
             {**options, "params": [self.stacked[p] for p in group["params"]]}
             for options, group in zip(_optimizer_options(reference), reference.param_groups, strict=True)
@@ -287,9 +293,7 @@ class _StackedParameters(_Stack):
                 group["foreach"] = True
         self.optimizer = type(reference)(groups, **reference.defaults)
         for k, p0 in enumerate(self.per_agent[0]):
-            states = [
-                m.policy.optimizer.state.get(params[k], {}) for m, params in zip(models, self.per_agent, strict=True)
-            ]
+            states = [o.state.get(params[k], {}) for o, params in zip(optimizers, self.per_agent, strict=True)]
             if states[0]:
                 self.optimizer.state[self.stacked[p0]] = {
                     key: th.stack([s[key] for s in states]) if _per_element(value, p0.shape) else _copy(value)
@@ -312,10 +316,10 @@ class _StackedParameters(_Stack):
             for k, p0 in enumerate(self.per_agent[0]):
                 leaf = self.stacked[p0]
                 state = self.optimizer.state.get(leaf, {})
-                for i, (model, params) in enumerate(zip(self.models, self.per_agent, strict=True)):
+                for i, (optimizer, params) in enumerate(zip(self.optimizers, self.per_agent, strict=True)):
                     params[k].copy_(leaf[i])
                     if state:
-                        model.policy.optimizer.state[params[k]] = {
+                        optimizer.state[params[k]] = {
                             key: value[i].clone() if _per_element(value, leaf.shape) else _copy(value)
                             for key, value in state.items()
                         }
@@ -352,10 +356,19 @@ class StackedActors(_Stack):
         with th.no_grad():
             params = self.action_params(policy, th.as_tensor(np.stack(obs), device=policy.device))
             if isinstance(self.dist, BoundedDistribution):
-                # One draw per agent, in agent order, as each agent's own forward() draws it.
-                actions = th.stack(
-                    [self.box_distribution(policy, self.dist, params, i).sample() for i in range(len(obs))]
-                )
+                if type(self.dist).sample is _DiagGaussian.sample:
+                    # Each agent's standard-normal noise, drawn in agent order as its own rsample() draws it,
+                    # then rsample()'s own elementwise loc + noise * scale for all agents at once.
+                    noise = th.stack([th.empty(params.shape[1:], device=params.device).normal_() for _ in obs])
+                    gaussian = self.box_distribution(policy, self.dist, params).distribution
+                    assert isinstance(gaussian, th.distributions.Normal)
+                    actions = gaussian.loc + noise * gaussian.scale
+                else:
+                    # One draw per agent, in agent order, as each agent's own forward() draws it.
+                    actions = th.stack(
+                        [self.box_distribution(policy, self.dist, params, i).sample() for i in range(len(obs))]
+                    )
+                # Set to all agents after the per-agent draws, which reset the shared distribution object.
                 log_probs = self.box_distribution(policy, self.dist, params).log_prob(actions)
             else:
                 # Row after row: agent 0's copies first, as N calls of multinomial one after the other draw them.
@@ -413,7 +426,7 @@ def train_stacked(models: list[DecoOnPolicyAlgorithm]) -> None:
     # Like train(), which flattens the buffer in its first get(): with no epochs, nothing is touched.
     fields, orders, noises = _training_data(models) if first.n_epochs > 0 else ({}, [], [])
     agent_rows = th.arange(n_agents, device=first.device).unsqueeze(1)
-    stack = _StackedParameters(models)
+    stack = _StackedParameters([m.policy.optimizer for m in models])
     dist = copy.copy(policy.action_dist)
     minibatch = 0
     stats: list[list[th.Tensor]] = [[], [], [], []]  # policy, entropy, value losses, clip fractions: (N,) each

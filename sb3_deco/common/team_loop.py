@@ -21,6 +21,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.normalization import set_team_reward_scale
+from sb3_deco.common.stacked_estimation import finish_rollouts, local_updates
 from sb3_deco.common.stacked_update import StackedActors, acting_obstacle, stacking_obstacle, train_stacked
 from sb3_deco.common.team_acting import fixed_action
 from sb3_deco.common.team_builder import JointEnv, check_memory
@@ -303,9 +304,7 @@ class TeamLoop:
         blocks = consensus.fit_blocks if rounds > 0 else 1
         for r in range(max(rounds, 1)):
             if r < blocks:
-                for model in models:
-                    with model.random_streams():
-                        model.local_update(r, blocks)
+                local_updates(models, r, blocks, stack=team.stack_agents)
             if rounds == 0:
                 continue
             vectors = {a: m.consensus_vector() for a, m in team.models.items()}
@@ -316,9 +315,7 @@ class TeamLoop:
                 team.monitor.record_disagreement("disagreement_before_mixing", vectors)
         if rounds > 0 and team.logs_disagreement:
             team.monitor.record_disagreement("consensus_disagreement", mixed)
-        for model in models:
-            with model.random_streams():
-                model.finish_rollout()
+        finish_rollouts(models, stack=team.stack_agents)
 
     def train_agents(self) -> None:
         """Step 6 for every agent: one stacked update where the agents are alike, else one ``train()`` each."""

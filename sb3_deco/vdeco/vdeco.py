@@ -55,6 +55,65 @@ class VDeco(DecoOnPolicyAlgorithm):
             return self.policy.critic_values(self._critic_x(states, obs)).squeeze(1).cpu().numpy()
 
     def finish_rollout(self) -> None:
+        r_hat = self._training_rewards()
+        fit = self.truncated_fit_data(r_hat)
+        if fit is not None:
+            inputs, targets, n_samples = fit
+            loss = fit_regression(
+                self.truncated_estimator,
+                self.truncated_optimizer,
+                inputs,
+                targets,
+                n_samples,
+                self.estimator_batch_size,
+                self.estimator_max_grad_norm,
+                normalized=self.estimator_step == "nlms",
+            )
+            self.record_truncated_fit(loss)
+        self.finish_rollout_with(r_hat)
+
+    def truncated_fit_data(self, r_hat: np.ndarray) -> tuple[th.Tensor, th.Tensor, int] | None:
+        """
+        The data of line 8 of Alg. 2: ``R(s, a^i; ζ^i)`` is fitted to ``r̂^i`` on the rollout's states and own
+        actions. It draws no random numbers, and sets the learning rate of ``ζ``'s optimiser.
+
+        :meth:`finish_rollout` is this, the fit, :meth:`record_truncated_fit` and :meth:`finish_rollout_with`; a team
+        of alike V-Deco agents runs the four steps itself, with one stacked fit for all of them
+        (:func:`~sb3_deco.common.stacked_estimation.finish_rollouts`). A subclass that overrides
+        :meth:`finish_rollout` is run through it instead, agent by agent.
+
+        :param r_hat: ``(n_steps, n_envs)`` the critic's reward
+        :return: the fit's inputs, targets and number of samples to draw; None where the actor's reward is
+            another signal (the baselines)
+        """
+        if not self.uses_truncated_estimator:
+            return None
+        self._set_rate(self.truncated_optimizer, self.estimator_learning_rate)
+        targets = self._tensor(r_hat.reshape(-1).astype(np.float32))
+        return self._truncated_inputs(), targets, self.estimator_epochs * len(targets)
+
+    def _truncated_inputs(self) -> th.Tensor:
+        """:return: ``(n_steps * n_envs, state_dim + own action size)`` the inputs ``[s, a^i]`` of ``R(s, a^i; ζ)``"""
+        buf = self.rollout_buffer
+        # As executed (squashed Box actions, shifted Discrete ones), like the joint action that R(s, a; λ) reads.
+        own_actions = self.executed_actions(buf.flat("actions").reshape(-1, *(self.action_space.shape or ())))
+        own = flatten_batch(self.action_space, own_actions)
+        return self._tensor(np.concatenate([buf.flat("states"), own], axis=1))
+
+    def record_truncated_fit(self, loss: float) -> None:
+        """
+        :param loss: the mean squared error of ``ζ``'s fit, logged; ``ζ`` is then checked to be finite
+        """
+        self.logger.record("deco/truncated_estimator_loss", loss)
+        self.check_finite(self.truncated_estimator, "reward estimator", "the truncated R(s, a^i; ζ) after its fit")
+
+    def finish_rollout_with(self, r_hat: np.ndarray) -> None:
+        """
+        The rest of the rollout's end, once ``ζ`` is fitted: the critic's targets from ``r̂`` and the actor's
+        advantages from its reward (Eq. 8).
+
+        :param r_hat: ``(n_steps, n_envs)`` the critic's reward
+        """
         buf = self.rollout_buffer
         assert buf.last_obs is not None and buf.last_states is not None
         shape = (self.n_steps, self.n_envs)
@@ -67,7 +126,6 @@ class VDeco(DecoOnPolicyAlgorithm):
             boot[truncated] = self._values(buf.flat("terminal_states")[truncated], buf.flat("terminal_obs")[truncated])
         boot = self._gae_gamma * boot.reshape(shape)
 
-        r_hat = self._training_rewards()
         _, returns = self._gae(self._shift_reward(r_hat) + boot, values, last_values)
         actor_rewards = self._actor_rewards(r_hat).reshape(shape)
         advantages, _ = self._gae(self._shift_reward(actor_rewards) + boot, values, last_values)
@@ -78,29 +136,11 @@ class VDeco(DecoOnPolicyAlgorithm):
 
     def _actor_rewards(self, r_hat: np.ndarray) -> np.ndarray:
         """
-        The reward in the actor's TD advantage: for V-Deco the truncated ``R(s, a^i; ζ^i)`` of Eq. 8, fitted here
-        to ``r̂`` (line 8 of Alg. 2).
+        The reward in the actor's TD advantage: for V-Deco the truncated ``R(s, a^i; ζ^i)`` of Eq. 8, fitted to
+        ``r̂`` (:meth:`truncated_fit_data`).
 
         :param r_hat: ``(n_steps, n_envs)`` the critic's reward
         :return: the actor's reward, same shape
         """
-        buf = self.rollout_buffer
-        # As executed (squashed Box actions, shifted Discrete ones), like the joint action that R(s, a; λ) reads.
-        own_actions = self.executed_actions(buf.flat("actions").reshape(-1, *(self.action_space.shape or ())))
-        own = flatten_batch(self.action_space, own_actions)
-        x = self._tensor(np.concatenate([buf.flat("states"), own], axis=1))
-        self._set_rate(self.truncated_optimizer, self.estimator_learning_rate)
-        loss = fit_regression(
-            self.truncated_estimator,
-            self.truncated_optimizer,
-            x,
-            self._tensor(r_hat.reshape(-1).astype(np.float32)),
-            self.estimator_epochs * len(x),
-            self.estimator_batch_size,
-            self.estimator_max_grad_norm,
-            normalized=self.estimator_step == "nlms",
-        )
-        self.logger.record("deco/truncated_estimator_loss", loss)
-        self.check_finite(self.truncated_estimator, "reward estimator", "the truncated R(s, a^i; ζ) after its fit")
         with th.no_grad():
-            return self.truncated_estimator(x).cpu().numpy()
+            return self.truncated_estimator(self._truncated_inputs()).cpu().numpy()

@@ -1,0 +1,227 @@
+"""The local fits of a team's reward estimators, for all alike agents at once.
+
+Each agent fits its own ``R(s, a; λ^i)`` to its own reward at the end of every rollout (lines 7–8 of Alg. 1 and
+2), and V-Deco its truncated ``R(s, a^i; ζ^i)`` to ``r̂^i`` (line 8 of Alg. 2): a few dozen small SGD steps per
+agent and estimator. Where the agents' estimators are alike MLPs with alike optimisers,
+:func:`local_updates` stacks their parameters along a leading agent dimension, as
+:mod:`~sb3_deco.common.stacked_update` does for the actor-critic update, and runs one batched step per minibatch
+for all of them: one batched product per layer, one backward pass of the summed losses, each agent's own gradient
+clip and one optimiser step over the stacked tensors.
+
+Each agent still draws its own sample order from the global stream, agent after agent, as its own fit draws it,
+and fits its own data (its replay of its own rewards). The result equals the per-agent fits to float32 rounding
+(the batched product may take other BLAS kernels than ``F.linear``), not bit for bit.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch as th
+
+from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.reward_estimators import NLMS_EPSILON, RewardEstimator, fit_regression
+from sb3_deco.common.stacked_update import (
+    ELEMENTWISE_OPTIMIZERS,
+    _is_mlp,
+    _optimizer_options,
+    _scalar_states_equal,
+    _StackedParameters,
+)
+
+#: Settings of the fit that must be equal across the agents.
+FIT_SETTINGS = ("estimator_batch_size", "estimator_max_grad_norm", "estimator_step", "device")
+
+
+def fit_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
+    """
+    :param models: a team's learners
+    :return: why their team-reward estimators' local fits cannot be stacked (None if they may be, given alike data
+        at fit time)
+    """
+    if len(models) < 2:
+        return "a single learner"
+    if not all(m.uses_reward_estimator for m in models):
+        return "learners without a reward estimator"
+    for model in models:
+        if type(model).local_update is not DecoOnPolicyAlgorithm.local_update:
+            return f"{type(model).__name__} has its own local_update()"
+    return _estimator_obstacle(models, "reward_estimator", "estimator_optimizer")
+
+
+def truncated_fit_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
+    """
+    :param models: a team's learners
+    :return: why V-Deco's fits of the truncated ``R(s, a^i; ζ)`` cannot be stacked (None if they may be)
+    """
+    if len(models) < 2:
+        return "a single learner"
+    for model in models:
+        if not getattr(model, "uses_truncated_estimator", False):
+            return "learners without a truncated reward estimator"
+        if not _rollout_end_in_steps(model):
+            return f"{type(model).__name__} has its own finish_rollout()"
+    return _estimator_obstacle(models, "truncated_estimator", "truncated_optimizer")
+
+
+def _rollout_end_in_steps(model: DecoOnPolicyAlgorithm) -> bool:
+    """:return: whether ``model``'s ``finish_rollout`` is the one of the class that splits it into
+    ``truncated_fit_data``, the fit, ``record_truncated_fit`` and ``finish_rollout_with`` (V-Deco's)"""
+    owner = next((c for c in type(model).__mro__ if "truncated_fit_data" in vars(c)), None)
+    return owner is not None and type(model).finish_rollout is vars(owner).get("finish_rollout")
+
+
+def _estimator_obstacle(models: list[DecoOnPolicyAlgorithm], estimator_name: str, optimizer_name: str) -> str | None:
+    first = models[0]
+    shapes = [p.shape for p in getattr(first, estimator_name).parameters()]
+    reference = getattr(first, optimizer_name)
+    for model in models:
+        if model.random_state is not None:
+            return "each agent draws from its own random streams"
+        estimator, optimizer = getattr(model, estimator_name), getattr(model, optimizer_name)
+        if type(estimator) is not RewardEstimator or not _is_mlp(estimator.net):
+            return f"the {type(estimator).__name__} estimator (stacked fits need MLPs)"
+        if [p.shape for p in estimator.parameters()] != shapes:
+            return "estimators of different shapes"
+        if type(optimizer) is not type(reference) or not isinstance(optimizer, ELEMENTWISE_OPTIMIZERS):
+            return f"the estimator optimiser {type(optimizer).__name__} (stacked fits need an elementwise one)"
+        for name in FIT_SETTINGS:
+            if getattr(model, name) != getattr(first, name):
+                return f"different {name}"
+    return None
+
+
+def _data_obstacle(optimizers: list[th.optim.Optimizer], fits: list[tuple[th.Tensor, th.Tensor, int]]) -> str | None:
+    """:return: why this fit cannot be stacked, once the data and learning rates are set (None if it can)"""
+    first, reference = optimizers[0], fits[0]
+    for optimizer, (inputs, targets, share) in zip(optimizers, fits, strict=True):
+        if inputs.shape != reference[0].shape or targets.shape != reference[1].shape or share != reference[2]:
+            return "fits of different sizes"
+        if _optimizer_options(optimizer) != _optimizer_options(first) or not _scalar_states_equal(optimizer, first):
+            return "different estimator optimiser settings or states"
+    return None
+
+
+def local_updates(models: list[DecoOnPolicyAlgorithm], block: int, n_blocks: int, stack: bool = True) -> None:
+    """
+    Every agent's :meth:`~DecoOnPolicyAlgorithm.local_update` for one block of the rollout: stacked where the agents
+    qualify, else agent by agent.
+
+    :param models: the team's learners, in agent order
+    :param block: index of this block in the rollout
+    :param n_blocks: number of blocks
+    :param stack: whether stacking is allowed at all (the team's ``stack_agents``)
+    """
+    if not stack or fit_obstacle(models) is not None:
+        for model in models:
+            with model.random_streams():
+                model.local_update(block, n_blocks)
+        return
+    # The μ steps and replay writes draw no random numbers, so running them first leaves every agent's draws as
+    # they were.
+    data = []
+    for model in models:
+        fit = model._local_fit_data(block, n_blocks)
+        assert fit is not None  # every learner here has an estimator (fit_obstacle)
+        data.append(fit)
+    losses = _fit_all(models, [m.reward_estimator for m in models], [m.estimator_optimizer for m in models], data)
+    for model, loss in zip(models, losses, strict=True):
+        model._record_local_fit(loss)
+
+
+def finish_rollouts(models: list[DecoOnPolicyAlgorithm], stack: bool = True) -> None:
+    """
+    Every agent's :meth:`~DecoOnPolicyAlgorithm.finish_rollout`, with V-Deco's fits of ``ζ`` stacked where the agents
+    qualify.
+
+    :param models: the team's learners, in agent order
+    :param stack: whether stacking is allowed at all (the team's ``stack_agents``)
+    """
+    if not stack or truncated_fit_obstacle(models) is not None:
+        for model in models:
+            with model.random_streams():
+                model.finish_rollout()
+        return
+    # Each agent's rollout end draws random numbers only in the fit of ζ, so the fits can run together.
+    vdecos: list[Any] = models  # V-Deco's steps (truncated_fit_obstacle), which the base class does not declare
+    r_hats = [model._training_rewards() for model in vdecos]
+    data = []
+    for model, r_hat in zip(vdecos, r_hats, strict=True):
+        fit = model.truncated_fit_data(r_hat)
+        assert fit is not None  # every learner here fits ζ (truncated_fit_obstacle)
+        data.append(fit)
+    losses = _fit_all(models, [m.truncated_estimator for m in vdecos], [m.truncated_optimizer for m in vdecos], data)
+    for model, loss, r_hat in zip(vdecos, losses, r_hats, strict=True):
+        model.record_truncated_fit(loss)
+        model.finish_rollout_with(r_hat)
+
+
+def _fit_all(
+    models: list[DecoOnPolicyAlgorithm],
+    estimators: list[RewardEstimator],
+    optimizers: list[th.optim.Optimizer],
+    data: list[tuple[th.Tensor, th.Tensor, int]],
+) -> list[float]:
+    """:return: the losses of every agent's fit of its estimator on its data, stacked where the data allow"""
+    first = models[0]
+    settings = (first.estimator_batch_size, first.estimator_max_grad_norm, first.estimator_step == "nlms")
+    if _data_obstacle(optimizers, data) is None:
+        inputs, targets = [x for x, _, _ in data], [y for _, y, _ in data]
+        return fit_regression_stacked(estimators, optimizers, inputs, targets, data[0][2], *settings)
+    return [
+        fit_regression(e, o, x, y, n_samples, *settings)
+        for e, o, (x, y, n_samples) in zip(estimators, optimizers, data, strict=True)
+    ]
+
+
+def fit_regression_stacked(
+    estimators: list[RewardEstimator],
+    optimizers: list[th.optim.Optimizer],
+    inputs: list[th.Tensor],
+    targets: list[th.Tensor],
+    n_samples: int,
+    batch_size: int,
+    max_grad_norm: float | None = None,
+    normalized: bool = False,
+) -> list[float]:
+    """
+    :func:`~sb3_deco.common.reward_estimators.fit_regression` of every agent's estimator on its own data, as one
+    stacked fit. The estimators are alike MLPs (:func:`fit_obstacle`), the data of equal sizes.
+
+    :param estimators: each agent's estimator
+    :param optimizers: their optimisers
+    :param inputs: each agent's ``(n, input_dim)`` inputs
+    :param targets: each agent's ``(n,)`` targets
+    :param n_samples: samples drawn per agent
+    :param batch_size: minibatch size
+    :param max_grad_norm: each agent's gradient-norm clip (``None``: none)
+    :param normalized: normalised LMS steps
+    :return: each agent's mean squared error over its samples drawn
+    """
+    n, device = inputs[0].shape[0], inputs[0].device
+    passes = -(-n_samples // n)
+    # Agent after agent, as each agent's own fit draws its order.
+    order = th.stack([th.cat([th.randperm(n) for _ in range(passes)])[:n_samples] for _ in estimators]).to(device)
+    stack = _StackedParameters(optimizers)
+    net, total = estimators[0].net, th.zeros(len(estimators), dtype=th.float64, device=device)
+    for start in range(0, n_samples, batch_size):
+        idx = order[:, start : start + batch_size]
+        x = th.stack([agent_inputs[rows] for agent_inputs, rows in zip(inputs, idx, strict=True)])
+        y = th.stack([agent_targets[rows] for agent_targets, rows in zip(targets, idx, strict=True)])
+        squared = (stack.mlp(net, x).squeeze(-1) - y) ** 2
+        if normalized:
+            with th.no_grad():
+                scale = NLMS_EPSILON + estimators[0].sample_gradient_sq_norm(x)
+            loss = (squared / scale).mean(dim=1)
+            mse = squared.detach().mean(dim=1)
+        else:
+            loss = squared.mean(dim=1)
+            mse = loss.detach()
+        stack.optimizer.zero_grad()
+        loss.sum().backward()
+        if max_grad_norm is not None:
+            stack.clip_gradients(max_grad_norm)
+        stack.optimizer.step()
+        total += mse.double() * idx.shape[1]
+    stack.write_back()
+    return (total / max(n_samples, 1)).tolist()
