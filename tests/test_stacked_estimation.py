@@ -10,20 +10,25 @@ import torch as th
 from torch.testing import assert_close
 
 from sb3_deco import DecoTeam, QDeco, VDeco, VIndependent
-from sb3_deco.common.reward_estimators import RewardEstimator, fit_regression
+from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
 from sb3_deco.common.stacked_estimation import fit_obstacle, fit_regression_stacked, truncated_fit_obstacle
 from sb3_deco_envs import spread
 
 #: As for the stacked actor-critic update: a batched product may round otherwise than ``F.linear``.
 TOLERANCE = dict(rtol=1e-5, atol=3e-6)
-N_AGENTS, N_ROWS, INPUT_DIM = 3, 200, 7
+N_AGENTS, N_ROWS, INPUT_DIM = 3, 200, 9
 
 
-def estimators(net_arch: list[int], optimizer_kwargs: dict) -> tuple[list[RewardEstimator], list[th.optim.Optimizer]]:
-    models = []
+def estimators(net_arch: list[int] | str, optimizer_kwargs: dict) -> tuple[list[RewardEstimator], list]:
+    """Each agent's estimator, from different starting points so that a mix-up of agents shows; ``"pooled"``: the
+    agent-pooled estimator over 3 blocks of 2 state and 1 action entries (9 inputs), with hidden sizes 16, 16."""
+    models: list[RewardEstimator] = []
     for seed in range(N_AGENTS):
-        th.manual_seed(seed)  # different starting points, so that a mix-up of agents shows
-        models.append(RewardEstimator(INPUT_DIM, net_arch))
+        th.manual_seed(seed)
+        if net_arch == "pooled":
+            models.append(AgentPooledEstimator(3, 2, 1, [16, 16]))
+        else:
+            models.append(RewardEstimator(INPUT_DIM, net_arch))
     return models, [th.optim.SGD(m.parameters(), **optimizer_kwargs) for m in models]
 
 
@@ -34,6 +39,7 @@ def estimators(net_arch: list[int], optimizer_kwargs: dict) -> tuple[list[Reward
         ([16, 16], {"lr": 0.05}, 0.1, False, 4 * N_ROWS),  # the clip binds (checked below)
         ([16], {"lr": 0.05, "momentum": 0.9}, 1.0, False, 3 * N_ROWS + 50),  # momentum; a short last batch
         ([], {"lr": 0.5}, None, True, 2 * N_ROWS),  # normalised LMS on a linear model
+        ("pooled", {"lr": 0.05}, 1.0, False, 4 * N_ROWS),  # encoder, max and mean pooling, head
     ],
 )
 def test_the_stacked_fit_equals_each_agents_own_fit(net_arch, optimizer_kwargs, max_grad_norm, normalized, n_samples):
@@ -74,6 +80,10 @@ def make_team(algo: type = QDeco, **kwargs) -> DecoTeam:
     return DecoTeam(algo, env, nx.cycle_graph(3), n_envs=2, n_steps=16, seed=0, **kwargs)
 
 
+class OwnEstimator(RewardEstimator):
+    pass
+
+
 class OwnRolloutEnd(VDeco):
     def finish_rollout(self) -> None:
         super().finish_rollout()
@@ -81,8 +91,11 @@ class OwnRolloutEnd(VDeco):
 
 def test_fits_that_do_not_qualify_say_why():
     assert fit_obstacle(list(make_team().models.values())) is None
-    pooled = make_team(estimator_kwargs={"architecture": "pooled"})
-    assert fit_obstacle(list(pooled.models.values())) == "the AgentPooledEstimator estimator (stacked fits need MLPs)"
+    assert fit_obstacle(list(make_team(estimator_kwargs={"architecture": "pooled"}).models.values())) is None
+    other = make_team()
+    model = other.models[other.agents[1]]
+    model.reward_estimator = OwnEstimator(model.reward_estimator.input_dim)
+    assert fit_obstacle(list(other.models.values())) == "the OwnEstimator estimator (stacked fits need MLPs)"
     streams = make_team(rng_streams="agent")
     assert fit_obstacle(list(streams.models.values())) == "each agent draws from its own random streams"
     assert truncated_fit_obstacle(list(make_team(VDeco).models.values())) is None

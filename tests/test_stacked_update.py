@@ -72,6 +72,7 @@ def counted(monkeypatch):
     "algo, kwargs, stacked_acting",
     [
         (QDeco, {}, True),
+        (QDeco, {"estimator_kwargs": {"architecture": "pooled"}}, True),  # the agent-pooled estimator
         (QDecentral, {}, True),  # a critic on the joint action
         (VDeco, {}, True),  # V heads: one output
         (QDeco, {"clip_range": None, "normalize_advantage": False, "max_grad_norm": 0.05}, True),

@@ -18,9 +18,10 @@ from __future__ import annotations
 from typing import Any
 
 import torch as th
+from torch import nn
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.reward_estimators import NLMS_EPSILON, RewardEstimator, fit_regression
+from sb3_deco.common.reward_estimators import NLMS_EPSILON, AgentPooledEstimator, RewardEstimator, fit_regression
 from sb3_deco.common.stacked_update import (
     ELEMENTWISE_OPTIMIZERS,
     _is_mlp,
@@ -73,15 +74,16 @@ def _rollout_end_in_steps(model: DecoOnPolicyAlgorithm) -> bool:
 
 def _estimator_obstacle(models: list[DecoOnPolicyAlgorithm], estimator_name: str, optimizer_name: str) -> str | None:
     first = models[0]
-    shapes = [p.shape for p in getattr(first, estimator_name).parameters()]
+    reference_estimator = getattr(first, estimator_name)
+    shapes = [p.shape for p in reference_estimator.parameters()]
     reference = getattr(first, optimizer_name)
     for model in models:
         if model.random_state is not None:
             return "each agent draws from its own random streams"
         estimator, optimizer = getattr(model, estimator_name), getattr(model, optimizer_name)
-        if type(estimator) is not RewardEstimator or not _is_mlp(estimator.net):
+        if not all(_is_mlp(part) for part in _networks(estimator)):
             return f"the {type(estimator).__name__} estimator (stacked fits need MLPs)"
-        if [p.shape for p in estimator.parameters()] != shapes:
+        if [p.shape for p in estimator.parameters()] != shapes or _layout(estimator) != _layout(reference_estimator):
             return "estimators of different shapes"
         if type(optimizer) is not type(reference) or not isinstance(optimizer, ELEMENTWISE_OPTIMIZERS):
             return f"the estimator optimiser {type(optimizer).__name__} (stacked fits need an elementwise one)"
@@ -89,6 +91,41 @@ def _estimator_obstacle(models: list[DecoOnPolicyAlgorithm], estimator_name: str
             if getattr(model, name) != getattr(first, name):
                 return f"different {name}"
     return None
+
+
+def _networks(estimator: nn.Module) -> list[nn.Module]:
+    """:return: the estimator's networks that the stacked forward pass runs (none where it has no stacked form)"""
+    if type(estimator) is AgentPooledEstimator:
+        return [estimator.encoder, estimator.head]
+    if type(estimator) is RewardEstimator:
+        return [estimator.net]
+    return [nn.Identity()]  # not an MLP: refused
+
+
+def _layout(estimator: nn.Module) -> tuple[int, ...]:
+    """:return: how the pooled estimator splits its input into agent blocks (empty for a plain MLP)"""
+    if isinstance(estimator, AgentPooledEstimator):
+        return (estimator.n_agents, estimator.state_block, estimator.action_block)
+    return ()
+
+
+def _stacked_forward(stack: _StackedParameters, estimator: RewardEstimator, x: th.Tensor) -> th.Tensor:
+    """
+    :param estimator: agent 0's estimator, whose structure every agent shares
+    :param x: ``(N, B, input_dim)`` each agent's inputs
+    :return: ``(N, B)`` each agent's estimate, as its own ``forward`` computes it with batched products
+    """
+    if not isinstance(estimator, AgentPooledEstimator):
+        return stack.mlp(estimator.net, x).squeeze(-1)
+    n_models, size = x.shape[:2]
+    n, split = estimator.n_agents, estimator.n_agents * estimator.state_block
+    states = x[..., :split].reshape(n_models, size, n, estimator.state_block)
+    actions = x[..., split:].reshape(n_models, size, n, estimator.action_block)
+    blocks = th.cat([states, actions], dim=-1).reshape(n_models, size * n, -1)
+    h = stack.mlp(estimator.encoder, blocks).reshape(n_models, size, n, -1)
+    # amax, twice as fast as max with its backward here, has max's values; its gradient differs only where blocks
+    # tie for the maximum (split evenly, not all to one), which past a ReLU happens where the gradient is zero.
+    return stack.mlp(estimator.head, th.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1)).squeeze(-1)
 
 
 def _data_obstacle(optimizers: list[th.optim.Optimizer], fits: list[tuple[th.Tensor, th.Tensor, int]]) -> str | None:
@@ -186,7 +223,8 @@ def fit_regression_stacked(
 ) -> list[float]:
     """
     :func:`~sb3_deco.common.reward_estimators.fit_regression` of every agent's estimator on its own data, as one
-    stacked fit. The estimators are alike MLPs (:func:`fit_obstacle`), the data of equal sizes.
+    stacked fit. The estimators are alike MLPs or alike agent-pooled estimators (:func:`fit_obstacle`), the data of
+    equal sizes.
 
     :param estimators: each agent's estimator
     :param optimizers: their optimisers
@@ -203,12 +241,12 @@ def fit_regression_stacked(
     # Agent after agent, as each agent's own fit draws its order.
     order = th.stack([th.cat([th.randperm(n) for _ in range(passes)])[:n_samples] for _ in estimators]).to(device)
     stack = _StackedParameters(optimizers)
-    net, total = estimators[0].net, th.zeros(len(estimators), dtype=th.float64, device=device)
+    total = th.zeros(len(estimators), dtype=th.float64, device=device)
     for start in range(0, n_samples, batch_size):
         idx = order[:, start : start + batch_size]
         x = th.stack([agent_inputs[rows] for agent_inputs, rows in zip(inputs, idx, strict=True)])
         y = th.stack([agent_targets[rows] for agent_targets, rows in zip(targets, idx, strict=True)])
-        squared = (stack.mlp(net, x).squeeze(-1) - y) ** 2
+        squared = (_stacked_forward(stack, estimators[0], x) - y) ** 2
         if normalized:
             with th.no_grad():
                 scale = NLMS_EPSILON + estimators[0].sample_gradient_sq_norm(x)
