@@ -18,7 +18,10 @@ vehicles still waiting to depart), as RESCO reports them, and waiting time, besi
 (which, for ``diff-waiting-time`` rewards, telescopes to minus the accumulated waiting time at the end / 100).
 Learners are reported as mean ± SE over training seeds (each seed's mean over the evaluation episodes), the
 references as mean ± SE over the evaluation episodes; Deco is compared paired with its counterparts on the same
-seeds. A run whose ``record.json`` exists is read back, not rerun. Writes ``traffic_<net>.json`` and ``.png``.
+seeds. Beside the deterministic evaluation the learners' last 10 training episodes (stochastic policies) are
+reported too: that is RESCO's "final" figure, and a greedy signal policy can hold phases that its stochastic
+policy would switch. A run whose ``record.json`` exists is read back, not rerun. Writes ``traffic_<net>.json``
+and ``.png``.
 """
 
 from __future__ import annotations
@@ -66,6 +69,8 @@ COMPARISONS = [
 METRICS = ("delay", "trip_time", "waiting_time", "return")
 EVAL_SEED = 10_000
 N_BINS = 20
+#: Training episodes at the end of a run that RESCO's "final" figure averages.
+FINAL_EPISODES = 10
 
 #: RESCO's published results (Ault & Sharon, NeurIPS 2021 Datasets and Benchmarks; github.com/Pi-Star-Lab/RESCO at
 #: commit fc65e91): the per-episode averages in ``resco_benchmark/utils/avg_timeLoss.py`` (delay: timeLoss +
@@ -242,12 +247,20 @@ def aggregate(records: list[dict]) -> list[dict]:
         row["train_steps_per_second"] = float(np.mean(speeds)) if speeds else None
         row["cpu_seconds"] = float(sum(r["cpu_seconds"] for r in runs))
         if name in VARIANTS:
+            for metric in ("delay", "trip_time"):
+                row[f"final_{metric}"] = mean_se([final(r, metric) for r in runs])
             curves = np.array([binned([t["delay"] for t in r["training"]]) for r in runs])
             with warnings.catch_warnings():  # a bin no training episode ended in (tiny budgets only) stays NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 row["curve_mean"] = np.nanmean(curves, axis=0).tolist()
         rows.append(row)
     return rows
+
+
+def final(record: dict, metric: str) -> float:
+    """:return: ``metric`` over a run's last :data:`FINAL_EPISODES` training episodes, RESCO's "final" figure (its
+    learners' policies act as in training, stochastically)"""
+    return float(np.mean([t[metric] for t in record["training"][-FINAL_EPISODES:]]))
 
 
 def binned(values: list[float]) -> list[float]:
@@ -272,6 +285,7 @@ def compare(records: list[dict]) -> list[dict]:
             )
             for s in seeds
         ]
+        finals = [final(by_key[(deco, s)], "delay") - final(by_key[(other, s)], "delay") for s in seeds]
         out.append(
             {
                 "a": VARIANTS[deco][0],
@@ -279,6 +293,8 @@ def compare(records: list[dict]) -> list[dict]:
                 "seeds": seeds,
                 "delay_diff_per_seed": diffs,
                 "delay_diff": mean_se(diffs),
+                "final_delay_diff_per_seed": finals,
+                "final_delay_diff": mean_se(finals),
             }
         )
     return out
@@ -310,7 +326,7 @@ def plot(rows: list[dict], net: str, budget: int, path: str) -> None:
     right.barh(names, means, xerr=errs, color=["tab:gray" if r["name"] in REFERENCES else "tab:blue" for r in rows])
     for i, (algo, figures) in enumerate(RESCO_PUBLISHED.get(net, {}).items()):
         right.axvline(figures["delay"], color=f"C{i + 1}", ls="--", lw=1, label=f"RESCO {algo}")
-    right.set(xlabel="evaluation delay (s), mean ± SE", title="ours (bars) and RESCO's published (lines)")
+    right.set(xlabel="greedy evaluation delay (s), mean ± SE", title="ours (bars) and RESCO's published (lines)")
     right.legend(fontsize=7)
     right.invert_yaxis()
     fig.tight_layout()
@@ -381,6 +397,12 @@ def main() -> None:
         cells = "".join(f"{row[m][0]:>9.2f} ± {row[m][1]:<5.2f}" for m in METRICS)
         speed = "" if row["train_steps_per_second"] is None else f"{row['train_steps_per_second']:.1f}"
         print(f"{row['variant']:<38}{cells}{speed:>8}")
+    print(f"\nTraining episodes (stochastic policies), the last {FINAL_EPISODES} of each run; mean ± SE over seeds")
+    print(f"{'variant':<38}{'delay (s)':>16}{'trip time (s)':>17}")
+    for row in rows:
+        if "final_delay" in row:
+            cells = "".join(f"{row[m][0]:>9.2f} ± {row[m][1]:<5.2f}" for m in ("final_delay", "final_trip_time"))
+            print(f"{row['variant']:<38}{cells}")
     print("\nRESCO published (delay / trip time, s; final = mean of the last 10 episodes, best = best episode)")
     for algo, figures in RESCO_PUBLISHED.get(args.net, {}).items():
         best = f", best {figures['delay_best']:.2f}" if "delay_best" in figures else ""
@@ -390,6 +412,11 @@ def main() -> None:
     for c in comparisons:
         per_seed = ", ".join(f"{d:+.2f}" for d in c["delay_diff_per_seed"])
         print(f"  {c['a']:<26} − {c['b']:<36} {per_seed:<28} {c['delay_diff'][0]:+.2f} ± {c['delay_diff'][1]:.2f}")
+    print(f"\nThe same in the delay of the last {FINAL_EPISODES} training episodes, per training seed")
+    for c in comparisons:
+        per_seed = ", ".join(f"{d:+.2f}" for d in c["final_delay_diff_per_seed"])
+        mean, se = c["final_delay_diff"]
+        print(f"  {c['a']:<26} − {c['b']:<36} {per_seed:<28} {mean:+.2f} ± {se:.2f}")
     cpu = sum(r["cpu_seconds"] for r in records)
     print(
         f"\nCPU time of all runs {cpu / 60:.1f} min; this invocation {wall / 60:.1f} min wall; wrote {stem}.json/.png"
