@@ -2,7 +2,8 @@
 
 Each agent fits its own ``R(s, a; λ^i)`` to its own reward at the end of every rollout (lines 7–8 of Alg. 1 and
 2), and V-Deco its truncated ``R(s, a^i; ζ^i)`` to ``r̂^i`` (line 8 of Alg. 2): a few dozen small SGD steps per
-agent and estimator. Where the agents' estimators are alike MLPs with alike optimisers,
+agent and estimator. Where the agents' estimators are alike MLPs (or alike agent-pooled estimators) with alike
+optimisers,
 :func:`local_updates` stacks their parameters along a leading agent dimension, as
 :mod:`~sb3_deco.common.stacked_update` does for the actor-critic update, and runs one batched step per minibatch
 for all of them: one batched product per layer, one backward pass of the summed losses, each agent's own gradient
@@ -81,7 +82,8 @@ def _estimator_obstacle(models: list[DecoOnPolicyAlgorithm], estimator_name: str
         if model.random_state is not None:
             return "each agent draws from its own random streams"
         estimator, optimizer = getattr(model, estimator_name), getattr(model, optimizer_name)
-        if not all(_is_mlp(part) for part in _networks(estimator)):
+        networks = _networks(estimator)
+        if networks is None or not all(_is_mlp(part) for part in networks):
             return f"the {type(estimator).__name__} estimator (stacked fits need MLPs)"
         if [p.shape for p in estimator.parameters()] != shapes or _layout(estimator) != _layout(reference_estimator):
             return "estimators of different shapes"
@@ -93,13 +95,13 @@ def _estimator_obstacle(models: list[DecoOnPolicyAlgorithm], estimator_name: str
     return None
 
 
-def _networks(estimator: nn.Module) -> list[nn.Module]:
-    """:return: the estimator's networks that the stacked forward pass runs (none where it has no stacked form)"""
+def _networks(estimator: nn.Module) -> list[nn.Module] | None:
+    """:return: the estimator's networks that the stacked forward pass runs; None for a class it does not cover"""
     if type(estimator) is AgentPooledEstimator:
         return [estimator.encoder, estimator.head]
     if type(estimator) is RewardEstimator:
         return [estimator.net]
-    return [nn.Identity()]  # not an MLP: refused
+    return None
 
 
 def _layout(estimator: nn.Module) -> tuple[int, ...]:
