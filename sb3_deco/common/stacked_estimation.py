@@ -3,8 +3,7 @@
 Each agent fits its own ``R(s, a; λ^i)`` to its own reward at the end of every rollout (lines 7–8 of Alg. 1 and
 2), and V-Deco its truncated ``R(s, a^i; ζ^i)`` to ``r̂^i`` (line 8 of Alg. 2): a few dozen small SGD steps per
 agent and estimator. Where the agents' estimators are alike MLPs (or alike agent-pooled estimators) with alike
-optimisers,
-:func:`local_updates` stacks their parameters along a leading agent dimension, as
+optimisers, :func:`local_updates` stacks their parameters along a leading agent dimension, as
 :mod:`~sb3_deco.common.stacked_update` does for the actor-critic update, and runs one batched step per minibatch
 for all of them: one batched product per layer, one backward pass of the summed losses, each agent's own gradient
 clip and one optimiser step over the stacked tensors.
