@@ -124,7 +124,7 @@ def test_compatible_critic_needs_gaussian_box_actions(action_type, distribution)
     policy_kwargs = {"critic_architecture": "compatible", "action_distribution": distribution}
     if distribution is None:
         del policy_kwargs["action_distribution"]
-    with pytest.raises(ValueError, match="'compatible' needs Q-Deco's Q"):
+    with pytest.raises(ValueError, match="'compatible' needs a Q critic"):
         DecoTeam(QDeco, env, nx.path_graph(2), n_envs=1, policy_kwargs=policy_kwargs)
 
 

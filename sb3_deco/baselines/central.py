@@ -19,6 +19,10 @@ class QCentral(QDeco):
     is not needed: the critic's target ``r̄`` is the same for every agent, and the substitution that makes the
     baseline agent-specific happens outside the network.
 
+    With ``policy_kwargs={"critic_architecture": "compatible"}`` (Gaussian Box actions) the critic is
+    ``V(s) + Σ_j h_j(s) · z^j`` on every agent's standardised action, whose counterfactual baseline is exact
+    (docs/algorithms.md, "Critics for Eq. 5").
+
     A centralised-training reference: it needs every agent's reward. Train it through
     :class:`~sb3_deco.common.team.DecoTeam`; parameters as :class:`~sb3_deco.QDeco`.
     """

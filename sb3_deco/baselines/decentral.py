@@ -16,7 +16,9 @@ class QDecentral(QDeco):
     is ``Q(s, a; ω^i) − Σ_b π^i(b | o^i) Q(s, (b, a^{-i}); ω^i)``.
 
     Every agent's critic reads the joint action in one canonical layout ``[s, a^1, ..., a^N]`` and starts from
-    the same initial weights, so averaging ``ω`` slot by slot averages functions that mean the same thing.
+    the same initial weights, so averaging ``ω`` slot by slot averages functions that mean the same thing. The
+    joint compatible critic (``critic_architecture="compatible"``) reads every agent's standardised action in place
+    of ``a``, as :class:`~sb3_deco.baselines.QCentral`'s does.
 
     The critic's local step is the previous ``train()``; it is mixed before the next rollout's values are
     computed. Train it through :class:`~sb3_deco.common.team.DecoTeam`; parameters as :class:`~sb3_deco.QDeco`.

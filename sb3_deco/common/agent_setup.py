@@ -142,6 +142,9 @@ def setup_model(model: Learner) -> None:
         policy_kwargs.setdefault("agent_index", model.agent_index)
     if "critic_action_dim" in policy_params and model._q_takes_action and not model.joint_critic:
         policy_kwargs["critic_action_dim"] = flat_dim(model.action_space)
+    elif model.joint_critic and policy_kwargs.get("critic_architecture") == "compatible":
+        # The joint compatible critic reads every agent's standardised action where the others read the joint one.
+        policy_kwargs["critic_action_dim"] = model.joint_action_dim
     if "critic" in model.consensus_on and "critic_seed" in policy_params:
         # Critics that consensus averages start equal (one shared seed), as the estimators do.
         policy_kwargs.setdefault("critic_seed", model.estimator_seed + CRITIC_SEED_OFFSET)

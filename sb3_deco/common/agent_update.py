@@ -160,10 +160,24 @@ def critic_batch_input(model: Learner, batch: Any) -> th.Tensor:
     :return: the critic's input without the own action, as :func:`critic_x` builds it on the rollout
     """
     if model.joint_critic:
-        return th.cat([batch.states, batch.joint_actions], dim=1)
+        # A joint compatible critic reads every agent's standardised action in place of the joint action.
+        joint = batch.critic_actions if model.joint_compatible_critic else batch.joint_actions
+        return th.cat([batch.states, joint], dim=1)
     if model.critic_input == "obs":
         return model._tensor(flatten_batch(model.observation_space, batch.observations.cpu().numpy()))
     return batch.states
+
+
+def standardised_rollout_actions(model: Learner) -> np.ndarray:
+    """
+    :return: ``(n_steps, n_envs, action_dim)`` the rollout's own actions standardised by the policy that acted,
+        ``z = (u − m(o)) / σ(o)``: what a compatible critic reads (call it before the policy's update)
+    """
+    buf = model.rollout_buffer
+    obs = model._tensor(buf.flat("observations"))
+    actions = model._tensor(buf.flat("actions").reshape(len(obs), *(model.action_space.shape or ())))
+    z = model.policy.standardised_actions(obs, actions)
+    return z.cpu().numpy().reshape(model.n_steps, model.n_envs, -1)
 
 
 # ------------------------------------------------------------------ the update (step 6)

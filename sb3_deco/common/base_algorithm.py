@@ -44,6 +44,7 @@ from sb3_deco.common.agent_setup import MU_SOURCES as MU_SOURCES
 from sb3_deco.common.agent_setup import OBJECTIVES as OBJECTIVES
 from sb3_deco.common.agent_setup import Q_ADVANTAGES as Q_ADVANTAGES
 from sb3_deco.common.buffers import DecoRolloutBuffer
+from sb3_deco.common.critics import CompatibleQCritic
 from sb3_deco.common.divergence import DIVERGENCE_ADVICE as DIVERGENCE_ADVICE
 from sb3_deco.common.divergence import TrainingDivergedError as TrainingDivergedError
 from sb3_deco.common.load_checks import check_saved_class
@@ -321,6 +322,11 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     _critic_input_dim = agent_setup.critic_input_dim
 
     @property
+    def joint_compatible_critic(self) -> bool:
+        """Whether the critic is a joint ``Q(s, z^1, ..., z^N)`` on every agent's standardised action."""
+        return self.joint_critic and isinstance(getattr(self.policy, "critic", None), CompatibleQCritic)
+
+    @property
     def _own_block(self) -> slice:
         """Columns of this agent's action in the flat joint action."""
         return agent_update.own_block(self)
@@ -463,6 +469,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     executed_actions = agent_update.executed_actions
     q_values = agent_update.q_values
     _critic_batch_input = agent_update.critic_batch_input
+    _standardised_rollout_actions = agent_update.standardised_rollout_actions
     _optimized_parameters = agent_update.optimized_parameters
     train = agent_update.train
     _record_train = agent_update.record_train

@@ -88,8 +88,8 @@ class DecoRolloutBuffer(RolloutBuffer):
         self.last_states: np.ndarray | None = None
         self.last_dones: np.ndarray | None = None
         self.last_joint_actions: np.ndarray | None = None
-        # ``(n_steps, n_envs, k)``: the own action as the critic reads it, when the algorithm sets it at the
-        # rollout's end (the compatible critic's standardised noise under the policy that acted).
+        # ``(n_steps, n_envs, k)``: the action as the critic reads it, set at the rollout's end: the compatible
+        # critic's standardised noise under the policy that acted (a joint one's: every agent's, set by the team).
         self.critic_actions: np.ndarray | None = None
         super().reset()
 

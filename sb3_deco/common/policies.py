@@ -52,7 +52,7 @@ class DecoPolicy(BasePolicy):
         own-action advantage head that starts flat) or ``"compatible"`` (Gaussian Box actions: a state value plus
         an advantage linear in the action's standardised noise); see :mod:`sb3_deco.common.critics`
     :param critic_action_dim: set by the algorithm: the size of the own action's encoding at the end of the
-        critic's input (0 where the critic does not read it)
+        critic's input (0 where the critic does not read it; a joint compatible critic's: every agent's)
     :param use_sde: unsupported; kept for SB3's constructor call
     :param features_extractor_class: the actor's features extractor
     :param features_extractor_kwargs: its keyword arguments
@@ -120,8 +120,9 @@ class DecoPolicy(BasePolicy):
             critic_action_dim > 0 and isinstance(action_space, spaces.Box) and action_distribution != "beta"
         ):
             raise ValueError(
-                "critic_architecture='compatible' needs Q-Deco's Q(s, a^i) on Gaussian Box actions (squashed or "
-                "clipped): its advantage reads the action's standardised Gaussian noise"
+                "critic_architecture='compatible' needs a Q critic (Q-Deco's Q(s, a^i), or a joint Q(s, a)) on "
+                "Gaussian Box actions (squashed or clipped): its advantage reads the action's standardised "
+                "Gaussian noise"
             )
         self.critic_architecture = critic_architecture
         self.critic_action_dim = int(critic_action_dim)

@@ -174,7 +174,29 @@ def build_models(
         if config.rng_streams == "agent":
             model.own_random_streams()
         models[agent] = model
+    check_joint_compatible(joint_env, team, local, models)
     return models
+
+
+def check_joint_compatible(
+    joint_env: JointEnv, team: list[str], local: list[str], models: dict[str, DecoOnPolicyAlgorithm]
+) -> None:
+    """
+    :raises ValueError: for a joint compatible critic where the team cannot form every agent's standardised
+        action at the rollout's end: beside fixed policies (which have none), or in a team split over processes
+    """
+    if not any(model.joint_compatible_critic for model in models.values()):
+        return
+    if len(team) < len(joint_env.agents):
+        raise ValueError(
+            "a joint compatible critic reads every env agent's standardised action, and fixed policies have none: "
+            "let every agent learn, or use critic_architecture='mlp'"
+        )
+    if list(local) != list(team):
+        raise ValueError(
+            "a joint compatible critic reads every agent's standardised actions, which a team split over "
+            "processes does not exchange: train it in one DecoTeam, or use critic_architecture='mlp'"
+        )
 
 
 def tie_critics(algo_class: type[DecoOnPolicyAlgorithm], models: dict[str, DecoOnPolicyAlgorithm]) -> None:

@@ -295,6 +295,11 @@ class TeamLoop:
             last_joint = self.sample_joint_action(self.obs)
             for model in models:
                 model.rollout_buffer.last_joint_actions = last_joint
+            if any(model.joint_compatible_critic for model in models):
+                # Every agent's standardised actions under the policies that acted, in the joint action's order.
+                joint_z = np.concatenate([model._standardised_rollout_actions() for model in models], axis=2)
+                for model in models:
+                    model.rollout_buffer.critic_actions = joint_z
         if team.algo_class.uses_reward_estimator:
             team.monitor.record_estimator_error(team.models)
         # The local fits run in `fit_blocks` blocks, each followed by a mixing round; then the remaining rounds

@@ -66,6 +66,8 @@ class QDeco(DecoOnPolicyAlgorithm):
         ``own`` is the compatible critic's input for ``actions`` where the caller has computed it already.
         """
         with th.no_grad():
+            if self.joint_compatible_critic:
+                return self._joint_compatible_q_and_baseline(states, own)
             obs_t = self._tensor(obs)
             distribution = self.policy.get_distribution(obs_t)
             if self.joint_critic:
@@ -114,6 +116,25 @@ class QDeco(DecoOnPolicyAlgorithm):
         taken = self.policy.critic_values(th.cat([s, a], dim=1)).squeeze(1) if with_taken else None
         return taken, baseline
 
+    def _joint_compatible_q_and_baseline(
+        self, states: np.ndarray, z: th.Tensor | None
+    ) -> tuple[th.Tensor | None, th.Tensor]:
+        """
+        The joint compatible critic ``Q(s, z) = V(s) + Σ_j h_j(s) · z^j`` on every agent's standardised action
+        ``z^j``. Each ``z^j`` has mean zero under ``π^j``, so agent i's counterfactual baseline
+        ``E_{b∼π^i} Q(s, (b, a^{-i}))`` is ``Q(s, z) − h_i(s) · z^i`` exactly, and Eq. 5's advantage is
+        ``h_i(s) · z^i``; without actions (``z`` None) it is ``E_{a∼π} Q(s, a) = V(s)``, the bootstrap.
+        """
+        critic = self.policy.critic
+        assert isinstance(critic, CompatibleQCritic)
+        s = self._tensor(states)
+        value = critic.value(s).squeeze(1)
+        if z is None:
+            return None, value
+        terms = critic.advantage(s) * z
+        q_taken = value + terms.sum(dim=1)
+        return q_taken, q_taken - terms[:, self._own_block].sum(dim=1)
+
     def finish_rollout(self) -> None:
         buf = self.rollout_buffer
         assert buf.last_obs is not None and buf.last_states is not None
@@ -121,10 +142,17 @@ class QDeco(DecoOnPolicyAlgorithm):
         obs, states, joint = buf.flat("observations"), buf.flat("states"), buf.flat("joint_actions")
         actions = self._tensor(buf.flat("actions").reshape(-1, *(self.action_space.shape or ())))
         z = None
-        if isinstance(self.policy.critic, CompatibleQCritic):
+        if self.joint_compatible_critic:
+            if buf.critic_actions is None:
+                raise RuntimeError(
+                    "a joint compatible critic reads every agent's standardised actions, which its team sets at the "
+                    "rollout's end: train it through DecoTeam"
+                )
+            z = self._tensor(buf.flat("critic_actions"))
+        elif isinstance(self.policy.critic, CompatibleQCritic):
             # The critic trains on the noise of the policy that acted, not of the one its own update moves.
-            z = self.policy.standardised_actions(self._tensor(obs), actions)
-            buf.critic_actions = z.cpu().numpy().reshape(*shape, -1)
+            buf.critic_actions = self._standardised_rollout_actions()
+            z = self._tensor(buf.flat("critic_actions"))
         q_taken_t, baseline = self._q_and_baseline(states, obs, joint, actions, z)
         assert q_taken_t is not None
         # Eq. 5: the truncated counterfactual advantage.
