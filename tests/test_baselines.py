@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_deco import DecoTeam, QCentral, QDecentral, QIndependent, VCentral, VDecentral, VIndependent
+from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, QIndependent, VCentral, VDecentral, VIndependent
 from sb3_deco.common.losses import counterfactual_advantage
 from tests.conftest import TinyTeamEnv
 
@@ -155,9 +155,10 @@ def test_central_trains_on_the_mean_of_the_private_rewards_in_nearest_mode(algo)
     assert max(gaps) > 0.05
 
 
-@pytest.mark.parametrize("algo", [QCentral, QDecentral])
-def test_joint_critics_default_to_the_return_advantage(algo):
-    # Under q_advantage="auto" a critic that reads the own action as an input uses its TD(λ) target for Q(s, a^i).
+@pytest.mark.parametrize("algo", [QCentral, QDecentral, QDeco, QIndependent])
+def test_q_variants_default_to_the_return_advantage(algo):
+    # Under q_advantage="auto" every Q critic (joint ones, and the truncated one with one output per Discrete
+    # action) uses its TD(λ) target for Q(s, a^i); the baseline stays the counterfactual one.
     team = make(algo, n_epochs=0).learn(16)
     model = team.models["agent_1"]
     buf = model.rollout_buffer

@@ -55,7 +55,7 @@ def test_counterfactual_advantage_has_zero_mean_under_policy():
 
 
 def test_q_deco_rollout_advantages_match_critic_and_have_zero_policy_mean():
-    team = make_team(QDeco, n_epochs=0).learn(16)
+    team = make_team(QDeco, n_epochs=0, q_advantage="critic").learn(16)
     model = team.models["agent_1"]
     buf = model.rollout_buffer
     obs = th.as_tensor(buf.flat("observations"))

@@ -115,10 +115,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         (:mod:`~sb3_deco.common.normalization`); the statistics are saved with the agent and used by ``predict``
     :param n_baseline_samples: Q critics with Box actions: actions sampled from ``π^i`` for the Monte-Carlo
         counterfactual baseline ``mean_m Q(s, b_m)`` (and for expected-value bootstraps)
-    :param q_advantage: Q variants: the first term of Eq. 5's advantage, ``"critic"`` (``Q(s, a^i)``),
-        ``"return"`` (its TD(λ) target) or ``"auto"`` (``"critic"`` for a critic with one output per Discrete own
-        action, ``"return"`` where the critic reads the own action as an input: Box, MultiDiscrete, MultiBinary
-        actions and joint critics; see :class:`~sb3_deco.QDeco`)
+    :param q_advantage: Q variants: the first term of Eq. 5's advantage, ``"critic"`` (``Q(s, a^i)``, Eq. 5 as
+        written), ``"return"`` (its TD(λ) target) or ``"auto"`` (the library's choice: ``"return"`` for every
+        action type and critic, from the studies in docs/decisions.md; see :class:`~sb3_deco.QDeco`)
     :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
     :param estimator_neighbours: the agents (indices in ``possible_agents``) whose actions the team-reward estimator
         reads besides this agent's own: ``R(s, a^i, mean_{j} a^j; λ)``, the own action's block and the mean of

@@ -29,12 +29,11 @@ class QDeco(DecoOnPolicyAlgorithm):
 
     ``q_advantage`` chooses the first term of Eq. 5: ``"critic"`` uses ``Q̃^i(s, a^i)`` itself (the paper's
     form), ``"return"`` its TD(λ) target (the SARSA λ-return of ``r̂``), and ``"auto"`` (default) takes
-    ``"critic"`` where the critic has one output per own Discrete action and ``"return"`` where it reads the own
-    action as an input: Box, MultiDiscrete and MultiBinary actions (with the Monte-Carlo baseline), and the joint
-    critics of the Central and Decentral baselines. Such a critic's slope in ``a^i`` is small and partly spurious
-    early on, and normalised advantages amplify it: on continuous Spread every action component drifted into the
-    squashing's saturation (stand-still) under ``"critic"``, and on discrete Spread the joint critics' teams
-    ended below the random policy; ``"return"`` learned in both (docs/decisions.md has the numbers).
+    ``"return"``. Either way the baseline is the counterfactual one above. A critic's estimate of the own
+    action's effect is small beside the state's and partly spurious early on, and normalised advantages amplify
+    it: with Box actions every action component drifted into the squashing's saturation (stand-still) under
+    ``"critic"``; on discrete Spread ``"critic"`` gained less than ``"return"``, and the joint critics' teams
+    ended below the random policy; on the credit bed the two were level (docs/decisions.md has the numbers).
 
     Paper: Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms, Sec. 4, Alg. 1.
     Train it through :class:`~sb3_deco.common.team.DecoTeam`; the parameters are those of
@@ -47,10 +46,7 @@ class QDeco(DecoOnPolicyAlgorithm):
 
     @property
     def _advantage_source(self) -> str:
-        if self.q_advantage == "auto":
-            # Wherever the critic reads the own action as an input (Box, multi-discrete, and joint critics).
-            return "return" if self._q_takes_action or self.joint_critic else "critic"
-        return self.q_advantage
+        return "return" if self.q_advantage == "auto" else self.q_advantage
 
     def _q_and_baseline(
         self,
