@@ -41,6 +41,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import ScalarFormatter  # noqa: E402
 from pettingzoo.utils.wrappers import BaseParallelWrapper  # noqa: E402
 
 #: name -> (label, algorithm class name in sb3_deco, options): "nbr" trains on neighbourhood rewards,
@@ -300,34 +301,56 @@ def compare(records: list[dict]) -> list[dict]:
     return out
 
 
+#: One colour per kind of learner; Q-variants solid, V-variants dashed.
+FAMILY_COLOURS = {
+    "deco": "tab:blue",
+    "deco_kappa": "tab:brown",
+    "decentral": "tab:orange",
+    "central": "tab:green",
+    "independent": "tab:red",
+    "independent_nbr": "tab:purple",
+}
+
+
 def plot(rows: list[dict], net: str, budget: int, path: str) -> None:
-    fig, (left, right) = plt.subplots(1, 2, figsize=(14, 5))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(15, 6))
     x = (np.arange(N_BINS) + 0.5) * budget / N_BINS
-    for row in rows:
+    learners = [r for r in rows if r["name"] in VARIANTS]
+    for row in learners:
         if row.get("curve_mean"):
-            left.plot(
-                x, row["curve_mean"], lw=1.5, ls="-" if row["name"].startswith("q") else "--", label=row["variant"]
-            )
+            colour = FAMILY_COLOURS[row["name"][1:]]
+            ls = "-" if row["name"].startswith("q") else "--"
+            left.plot(x, row["curve_mean"], lw=1.5, color=colour, ls=ls, label=row["variant"])
     for row in rows:
         if row["name"] in REFERENCES:
-            left.axhline(
-                row["delay"][0],
-                color="black",
-                ls=":" if row["name"] == "max_pressure" else "-.",
-                lw=1,
-                label=row["variant"],
-            )
+            ls = ":" if row["name"] == "max_pressure" else "-."
+            left.axhline(row["delay"][0], color="black", ls=ls, lw=1, label=row["variant"])
     left.set(xlabel="joint env steps", ylabel="delay of training episodes (s), mean over seeds", title=net)
+    left.set_yscale("log")
+    left.yaxis.set_major_formatter(ScalarFormatter())
+    left.yaxis.set_minor_formatter(ScalarFormatter())
     left.legend(fontsize=7)
-    left.grid(alpha=0.3)
+    left.grid(alpha=0.3, which="both")
+    # Per learner: the last training episodes (stochastic policies, RESCO's "final" figure) and the greedy
+    # policies on the references' SUMO seeds; per reference its one evaluation.
     names = [r["variant"] for r in rows]
-    means = [r["delay"][0] for r in rows]
-    errs = [0.0 if np.isnan(r["delay"][1]) else r["delay"][1] for r in rows]
-    right.barh(names, means, xerr=errs, color=["tab:gray" if r["name"] in REFERENCES else "tab:blue" for r in rows])
+    ys = np.arange(len(rows))
+    final_delay = [r["final_delay"] if "final_delay" in r else r["delay"] for r in rows]
+    greedy = [r["delay"] if r["name"] in VARIANTS else (np.nan, np.nan) for r in rows]
+    for values, offset, colour, label in (
+        (final_delay, -0.2, "tab:blue", f"last {FINAL_EPISODES} training episodes (references: their evaluation)"),
+        (greedy, 0.2, "tab:gray", "greedy policies"),
+    ):
+        means = [v[0] for v in values]
+        errs = [0.0 if np.isnan(v[1]) else v[1] for v in values]
+        right.barh(ys + offset, means, height=0.4, xerr=errs, color=colour, label=label)
     for i, (algo, figures) in enumerate(RESCO_PUBLISHED.get(net, {}).items()):
         right.axvline(figures["delay"], color=f"C{i + 1}", ls="--", lw=1, label=f"RESCO {algo}")
-    right.set(xlabel="greedy evaluation delay (s), mean ± SE", title="ours (bars) and RESCO's published (lines)")
-    right.legend(fontsize=7)
+    right.set_yticks(ys, names)
+    right.set_xscale("log")
+    right.xaxis.set_major_formatter(ScalarFormatter())
+    right.set(xlabel="delay (s), mean ± SE over seeds", title="ours (bars) and RESCO's published final figures (lines)")
+    right.legend(fontsize=7, loc="lower right")
     right.invert_yaxis()
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -1,0 +1,64 @@
+"""The networked-control study scripts end to end, at tiny budgets: train, evaluate, read the runs back, and write
+their table, JSON and figure (the CACC platoon in about a second per run, SUMO's grid4x4 on 20 s episodes)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_script(name: str, *args: str) -> str:
+    """:return: the script's standard output; fails the test with its error output if it exits with an error"""
+    done = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "examples", name), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
+
+
+def test_cacc_study_trains_reports_and_reads_back(tmp_path):
+    out = str(tmp_path)
+    common = ["--budget", "256", "--seeds", "0", "--scenarios", "catchup", "--n-envs", "2", "--eval-episodes", "2"]
+    printed = run_script("cacc_study.py", *common, "--variants", "qdeco", "vindependent", "--out", out)
+    assert "Q-Deco" in printed and "V-Independent" in printed
+    result = json.loads(open(os.path.join(out, "cacc_study.json")).read())
+    labels = [row["label"] for row in result["summary"]["catchup"]["variants"]]
+    assert labels == ["Q-Deco", "V-Independent"]
+    assert os.path.getsize(os.path.join(out, "cacc_study.png")) > 10_000
+    record = os.path.join(out, "runs", "catchup_qdeco_seed0", "record.json")
+    before = os.path.getmtime(record)
+    # The report reads the saved runs back: nothing is trained again, the figures are the same.
+    run_script("cacc_study.py", *common, "--variants", "qdeco", "vindependent", "--out", out, "--report-only")
+    assert os.path.getmtime(record) == before
+    again = json.loads(open(os.path.join(out, "cacc_study.json")).read())
+    assert again["summary"]["catchup"]["variants"] == result["summary"]["catchup"]["variants"]
+
+
+def test_traffic_study_trains_reports_and_reads_back(tmp_path):
+    pytest.importorskip("sb3_deco_envs.sumo", reason="needs sumo-rl and SUMO: pip install sb3_deco[sumo]")
+    out = str(tmp_path)
+    common = ["--net", "grid4x4", "--num-seconds", "20", "--budget", "16", "--n-steps", "8", "--seeds", "0"]
+    common += ["--eval-episodes", "1", "--jobs", "1", "--references", "fixed_time", "--out", out]
+    printed = run_script("traffic_study.py", *common, "--variants", "vdeco", "vindependent")
+    assert "V-Deco" in printed and "Fixed time" in printed
+    result = json.loads(open(os.path.join(out, "traffic_grid4x4.json")).read())
+    names = [row["name"] for row in result["variants"]]
+    assert names == ["vdeco", "vindependent", "fixed_time"]
+    assert [c["b"] for c in result["comparisons"]] == ["V-Independent (IPPO)"]
+    assert os.path.getsize(os.path.join(out, "traffic_grid4x4.png")) > 10_000
+    record = os.path.join(out, "runs", "grid4x4_vdeco_seed0", "record.json")
+    before = os.path.getmtime(record)
+    run_script("traffic_study.py", *common, "--variants", "vdeco", "vindependent")
+    assert os.path.getmtime(record) == before
+    again = json.loads(open(os.path.join(out, "traffic_grid4x4.json")).read())
+    assert again["variants"] == result["variants"]
