@@ -11,6 +11,7 @@ neighbourhood rewards ``r^i + α Σ_{j∈N(i)} r^j`` (``sb3_deco_envs.neighbourh
 
     python examples/traffic_study.py --net grid4x4 --budget 72000 --seeds 0 1 2 --jobs 2 --out results/traffic
     python examples/traffic_study.py --num-seconds 300 --budget 240 --seeds 0 --eval-episodes 1 --out /tmp/t
+    python examples/traffic_study.py --reward-fn queue --out results/traffic_queue    # another of sumo-rl's rewards
 
 Each trained team is evaluated (deterministic actions) on the same ``--eval-episodes`` SUMO seeds as the
 references, on SUMO's own trip statistics: average trip time and delay (``timeLoss + departDelay``, with
@@ -68,6 +69,9 @@ COMPARISONS = [
     for other in (f"{family}decentral", f"{family}central", f"{family}independent", f"{family}independent_nbr")
 ] + [("qdeco_kappa", "qdeco"), ("vdeco_kappa", "vdeco")]
 METRICS = ("delay", "trip_time", "waiting_time", "return")
+#: sumo-rl's rewards of one signal; the first is its default (the change in accumulated waiting time).
+REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")
+DEFAULT_REWARD = REWARD_FNS[0]
 EVAL_SEED = 10_000
 N_BINS = 20
 #: Training episodes at the end of a run that RESCO's "final" figure averages.
@@ -127,13 +131,16 @@ class TripLog(BaseParallelWrapper):
         return obs, rewards, terms, truncs, infos
 
 
-def make_env(net: str, num_seconds: int, alpha: float | None = None, log: str | None = None) -> Any:
-    """The study's env: RESCO network ``net``, optionally on neighbourhood rewards and logging its episodes."""
+def make_env(
+    net: str, num_seconds: int, alpha: float | None = None, log: str | None = None, reward_fn: str = DEFAULT_REWARD
+) -> Any:
+    """The study's env: RESCO network ``net`` on sumo-rl's ``reward_fn``, optionally on neighbourhood rewards and
+    logging its episodes."""
     from sb3_deco_envs import sumo
     from sb3_deco_envs.neighbourhood_reward import NeighbourhoodReward
     from sb3_deco_envs.sumo_graph import env_graph
 
-    env: Any = sumo.resco_env(net, num_seconds=num_seconds, sumo_warnings=False)  # output only: same dynamics
+    env: Any = sumo.resco_env(net, num_seconds=num_seconds, sumo_warnings=False, reward_fn=reward_fn)
     if alpha is not None:
         env = NeighbourhoodReward(env, env_graph(env), alpha)
     return TripLog(env, log) if log else env
@@ -148,18 +155,19 @@ def evaluate(env: Any, act: Any, episodes: int) -> dict[str, list[float]]:
 
 
 #: What a run's record must have been run with to be read back instead of rerun (references: the first three).
-RUN_SETTINGS = ("net", "num_seconds", "eval_episodes", "budget", "n_envs", "n_steps", "alpha", "kappa")
+RUN_SETTINGS = ("net", "num_seconds", "eval_episodes", "reward_fn", "budget", "n_envs", "n_steps", "alpha", "kappa")
 
 
 def one_run(job: dict) -> dict:
     """Train and evaluate one (variant, seed), or evaluate one reference; returns its record."""
     out = os.path.join(job["out"], "runs", f"{job['net']}_{job['name']}_seed{job['seed']}")
     record_path = os.path.join(out, "record.json")
-    settings = {k: job[k] for k in (RUN_SETTINGS if job["name"] in VARIANTS else RUN_SETTINGS[:3])}
+    settings = {k: job[k] for k in (RUN_SETTINGS if job["name"] in VARIANTS else RUN_SETTINGS[:4])}
     if os.path.exists(record_path):
         with open(record_path) as f:
             saved = json.load(f)
-        if saved.get("settings") != settings:
+        # Records from before the reward was a setting ran on sumo-rl's default reward.
+        if {"reward_fn": DEFAULT_REWARD, **saved.get("settings", {})} != settings:
             raise ValueError(
                 f"{record_path} was run with {saved.get('settings')}, not {settings}: pass another --out, or remove it"
             )
@@ -169,17 +177,17 @@ def one_run(job: dict) -> dict:
     from sb3_deco_envs import sumo, sumo_control
     from sb3_deco_envs.sumo_graph import signal_graph
 
-    net, seconds = job["net"], job["num_seconds"]
+    net, seconds, reward_fn = job["net"], job["num_seconds"], job["reward_fn"]
     cpu, wall = time.process_time(), time.time()
     record: dict[str, Any] = {
         "name": job["name"], "seed": job["seed"], "net": net, "num_seconds": seconds, "settings": settings
     }  # fmt: skip
     if job["name"] in REFERENCES:
         if job["name"] == "fixed_time":
-            env = sumo_control.fixed_time_env(net, num_seconds=seconds, sumo_warnings=False)
+            env = sumo_control.fixed_time_env(net, num_seconds=seconds, sumo_warnings=False, reward_fn=reward_fn)
             act: Any = sumo_control.FixedTimePolicy(env)
         else:
-            env = sumo.resco_env(net, num_seconds=seconds, sumo_warnings=False)
+            env = sumo.resco_env(net, num_seconds=seconds, sumo_warnings=False, reward_fn=reward_fn)
             act = sumo_control.MaxPressurePolicy(env)
         record["evaluation"] = evaluate(env, act, job["eval_episodes"])
     else:
@@ -189,7 +197,8 @@ def one_run(job: dict) -> dict:
         log = os.path.join(out, "train_trips.jsonl")
         if os.path.exists(log):
             os.remove(log)  # a run interrupted before its record restarts from scratch
-        factory = functools.partial(make_env, net, seconds, job["alpha"] if options.get("nbr") else None, log)
+        alpha = job["alpha"] if options.get("nbr") else None
+        factory = functools.partial(make_env, net, seconds, alpha, log, reward_fn)
         copies = sumo.copies_kwargs(job["n_envs"])
         team = sb3_deco.DecoTeam(
             getattr(sb3_deco, algo),
@@ -210,7 +219,9 @@ def one_run(job: dict) -> dict:
             team.save(os.path.join(out, "team"))
         act = lambda obs: team.predict(obs, deterministic=True)[0]  # noqa: E731
         record["evaluation"] = evaluate(
-            sumo.resco_env(net, num_seconds=seconds, sumo_warnings=False), act, job["eval_episodes"]
+            sumo.resco_env(net, num_seconds=seconds, sumo_warnings=False, reward_fn=reward_fn),
+            act,
+            job["eval_episodes"],
         )
         record["training"] = []  # no training episode may have ended at a tiny budget
         if os.path.exists(log):
@@ -365,6 +376,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--variants", nargs="*", choices=list(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--references", nargs="*", choices=list(REFERENCES), default=list(REFERENCES))
+    parser.add_argument(
+        "--reward-fn", default=DEFAULT_REWARD, choices=REWARD_FNS, help="sumo-rl's reward of each signal"
+    )
     parser.add_argument("--alpha", type=float, default=0.9, help="spatial discount of the neighbourhood rewards")
     parser.add_argument("--kappa", type=int, default=1, help="hops of the κ-hop estimators")
     parser.add_argument("--n-envs", type=int, default=1, help="env copies (with libsumo, one worker process each)")
@@ -381,6 +395,7 @@ def main() -> None:
             "net",
             "budget",
             "num_seconds",
+            "reward_fn",
             "alpha",
             "kappa",
             "n_envs",
@@ -412,7 +427,8 @@ def main() -> None:
     plot(rows, args.net, args.budget, stem + ".png")
 
     print(
-        f"\n{args.net}, {args.num_seconds} s episodes, {args.budget} joint steps per run, seeds {args.seeds}, "
+        f"\n{args.net}, {args.reward_fn} rewards, {args.num_seconds} s episodes, {args.budget} joint steps per run, "
+        f"seeds {args.seeds}, "
         f"{args.eval_episodes} evaluation episodes (SUMO seeds {EVAL_SEED}+)"
     )
     print(f"{'variant':<38}{'delay (s)':>16}{'trip time (s)':>17}{'waiting (s)':>15}{'return':>15}{'steps/s':>9}")

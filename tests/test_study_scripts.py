@@ -3,11 +3,13 @@ their table, JSON and figure (the CACC platoon in about a second per run, SUMO's
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -62,3 +64,36 @@ def test_traffic_study_trains_reports_and_reads_back(tmp_path):
     assert os.path.getmtime(record) == before
     again = json.loads(open(os.path.join(out, "traffic_grid4x4.json")).read())
     assert again["variants"] == result["variants"]
+
+
+def load_example(name: str):
+    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, "examples", f"{name}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_reward_fit_scores_tell_a_function_of_the_inputs_from_noise():
+    fit = load_example("traffic_reward_fit")
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(800, 12))
+    linear = x @ rng.normal(size=12)
+    noise = rng.normal(size=800)
+    tr, te = slice(0, 600), slice(600, None)
+    assert fit.ridge_r2(x[tr], linear[tr], x[te], linear[te]) > 0.99
+    assert fit.mlp_r2(x[tr], linear[tr], x[te], linear[te], seed=0) > 0.9
+    assert fit.ridge_r2(x[tr], noise[tr], x[te], noise[te]) < 0.05
+    assert fit.mlp_r2(x[tr], noise[tr], x[te], noise[te], seed=0) < 0.05
+
+
+def test_reward_fit_script_on_short_episodes(tmp_path):
+    pytest.importorskip("sb3_deco_envs.sumo", reason="needs sumo-rl and SUMO: pip install sb3_deco[sumo]")
+    args = ["--num-seconds", "300", "--episodes", "2", "--rewards", "queue", "--out", str(tmp_path)]
+    printed = run_script("traffic_reward_fit.py", *args)
+    assert "queue" in printed
+    result = json.loads(open(os.path.join(str(tmp_path), "reward_fit_grid4x4.json")).read())
+    assert list(result["results"]) == ["queue"]
+    # 60 steps of 5 s per episode; every score is a finite number
+    assert all(row["steps"] == 120 for row in result["results"].values())
+    assert all(np.isfinite(v) for row in result["results"].values() for v in row.values())
+    assert os.path.getsize(os.path.join(str(tmp_path), "reward_fit_grid4x4.png")) > 10_000
