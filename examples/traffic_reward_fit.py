@@ -31,6 +31,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
+from gymnasium.spaces import Discrete  # noqa: E402
 
 REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")
 
@@ -42,7 +43,11 @@ def collect(net: str, reward_fn: str, episodes: int, num_seconds: int, seed: int
     env = sumo.resco_env(net, num_seconds=num_seconds, sumo_warnings=False, reward_fn=reward_fn)
     rng = np.random.default_rng(seed)
     agents = env.possible_agents
-    n_actions = [int(env.action_space(a).n) for a in agents]
+    n_actions = []
+    for agent in agents:
+        space = env.action_space(agent)
+        assert isinstance(space, Discrete), "sumo-rl's signals choose among their green phases"
+        n_actions.append(int(space.n))
     data: dict[str, list[np.ndarray]] = {"obs": [], "actions": [], "rewards": []}
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
