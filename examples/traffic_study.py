@@ -155,7 +155,9 @@ def evaluate(env: Any, act: Any, episodes: int) -> dict[str, list[float]]:
 
 
 #: What a run's record must have been run with to be read back instead of rerun (references: the first three).
-RUN_SETTINGS = ("net", "num_seconds", "eval_episodes", "reward_fn", "budget", "n_envs", "n_steps", "alpha", "kappa")
+RUN_SETTINGS = (
+    "net", "num_seconds", "eval_episodes", "reward_fn", "budget", "n_envs", "n_steps", "alpha", "kappa", "normalize"
+)  # fmt: skip
 
 
 def one_run(job: dict) -> dict:
@@ -166,8 +168,9 @@ def one_run(job: dict) -> dict:
     if os.path.exists(record_path):
         with open(record_path) as f:
             saved = json.load(f)
-        # Records from before the reward was a setting ran on sumo-rl's default reward.
-        if {"reward_fn": DEFAULT_REWARD, **saved.get("settings", {})} != settings:
+        # Records from before the reward and normalisation were settings ran on the default reward, unnormalised.
+        defaults = {k: v for k, v in {"reward_fn": DEFAULT_REWARD, "normalize": False}.items() if k in settings}
+        if {**defaults, **saved.get("settings", {})} != settings:
             raise ValueError(
                 f"{record_path} was run with {saved.get('settings')}, not {settings}: pass another --out, or remove it"
             )
@@ -209,6 +212,7 @@ def one_run(job: dict) -> dict:
             seed=job["seed"],
             estimator_kappa=job["kappa"] if options.get("kappa") else None,
             n_steps=job["n_steps"],
+            normalize=job["normalize"],
         )
         start = time.time()
         team.learn(job["budget"])
@@ -379,6 +383,7 @@ def main() -> None:
     parser.add_argument(
         "--reward-fn", default=DEFAULT_REWARD, choices=REWARD_FNS, help="sumo-rl's reward of each signal"
     )
+    parser.add_argument("--normalize", action="store_true", help="the learners' normalize=True")
     parser.add_argument("--alpha", type=float, default=0.9, help="spatial discount of the neighbourhood rewards")
     parser.add_argument("--kappa", type=int, default=1, help="hops of the κ-hop estimators")
     parser.add_argument("--n-envs", type=int, default=1, help="env copies (with libsumo, one worker process each)")
@@ -396,6 +401,7 @@ def main() -> None:
             "budget",
             "num_seconds",
             "reward_fn",
+            "normalize",
             "alpha",
             "kappa",
             "n_envs",
