@@ -328,7 +328,7 @@ FAMILY_COLOURS = {
 
 
 def plot(rows: list[dict], net: str, budget: int, path: str) -> None:
-    fig, (left, right) = plt.subplots(1, 2, figsize=(15, 6))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(15, 7))
     x = (np.arange(N_BINS) + 0.5) * budget / N_BINS
     learners = [r for r in rows if r["name"] in VARIANTS]
     for row in learners:
@@ -365,7 +365,7 @@ def plot(rows: list[dict], net: str, budget: int, path: str) -> None:
     right.set_xscale("log")
     right.xaxis.set_major_formatter(ScalarFormatter())
     right.set(xlabel="delay (s), mean ± SE over seeds", title="ours (bars) and RESCO's published final figures (lines)")
-    right.legend(fontsize=7, loc="lower right")
+    right.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3)
     right.invert_yaxis()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
