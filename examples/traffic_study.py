@@ -21,8 +21,9 @@ Learners are reported as mean ± SE over training seeds (each seed's mean over t
 references as mean ± SE over the evaluation episodes; Deco is compared paired with its counterparts on the same
 seeds. Beside the deterministic evaluation the learners' last 10 training episodes (stochastic policies) are
 reported too: that is RESCO's "final" figure, and a greedy signal policy can hold phases that its stochastic
-policy would switch. A run whose ``record.json`` exists is read back, not rerun. Writes ``traffic_<net>.json``
-and ``.png``.
+policy would switch. A run whose ``record.json`` exists is read back, not rerun, and so is one found in a study
+JSON passed to ``--include`` (``docs/studies/data/`` keeps the runs the documentation reports). Writes
+``traffic_<net>.json`` and ``.png``.
 """
 
 from __future__ import annotations
@@ -160,20 +161,45 @@ RUN_SETTINGS = (
 )  # fmt: skip
 
 
+def job_settings(job: dict) -> dict:
+    """:return: the settings that a record of ``job`` must have been run with"""
+    return {k: job[k] for k in (RUN_SETTINGS if job["name"] in VARIANTS else RUN_SETTINGS[:4])}
+
+
+def check_settings(saved: dict, settings: dict, where: str) -> None:
+    """Refuses a record run with other settings than ``settings``."""
+    # Records from before the reward and normalisation were settings ran on the default reward, unnormalised.
+    defaults = {k: v for k, v in {"reward_fn": DEFAULT_REWARD, "normalize": False}.items() if k in settings}
+    if {**defaults, **saved.get("settings", {})} != settings:
+        raise ValueError(
+            f"{saved['name']}, seed {saved['seed']}, was run with {saved.get('settings')}, not {settings}: {where}"
+        )
+
+
+def included_runs(paths: list[str], jobs: list[dict]) -> dict[tuple[str, int], dict]:
+    """:return: the records of ``jobs`` found in study JSONs at ``paths`` (earlier invocations' ``runs``), by
+    (name, seed); each checked against its job's settings"""
+    wanted = {(job["name"], job["seed"]): job for job in jobs}
+    found: dict[tuple[str, int], dict] = {}
+    for path in paths:
+        with open(path) as f:
+            for record in json.load(f)["runs"]:
+                key = (record["name"], record["seed"])
+                if key in wanted:
+                    check_settings(record, job_settings(wanted[key]), f"{path} holds it; leave it out of --include")
+                    found[key] = record
+    return found
+
+
 def one_run(job: dict) -> dict:
     """Train and evaluate one (variant, seed), or evaluate one reference; returns its record."""
     out = os.path.join(job["out"], "runs", f"{job['net']}_{job['name']}_seed{job['seed']}")
     record_path = os.path.join(out, "record.json")
-    settings = {k: job[k] for k in (RUN_SETTINGS if job["name"] in VARIANTS else RUN_SETTINGS[:4])}
+    settings = job_settings(job)
     if os.path.exists(record_path):
         with open(record_path) as f:
             saved = json.load(f)
-        # Records from before the reward and normalisation were settings ran on the default reward, unnormalised.
-        defaults = {k: v for k, v in {"reward_fn": DEFAULT_REWARD, "normalize": False}.items() if k in settings}
-        if {**defaults, **saved.get("settings", {})} != settings:
-            raise ValueError(
-                f"{record_path} was run with {saved.get('settings')}, not {settings}: pass another --out, or remove it"
-            )
+        check_settings(saved, settings, f"{record_path}: pass another --out, or remove it")
         return saved
     os.makedirs(out, exist_ok=True)
     import sb3_deco
@@ -392,6 +418,12 @@ def main() -> None:
     parser.add_argument("--save-teams", action="store_true")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one process each)")
     parser.add_argument("--out", default="results/traffic")
+    parser.add_argument(
+        "--include",
+        nargs="*",
+        default=[],
+        help="study JSONs of earlier invocations: their runs of the asked variants and seeds are reported, not rerun",
+    )
     args = parser.parse_args()
 
     common = {
@@ -413,9 +445,11 @@ def main() -> None:
     }
     jobs = [{**common, "name": r, "seed": 0} for r in args.references]
     jobs += [{**common, "name": v, "seed": s} for v in args.variants for s in args.seeds]
+    included = included_runs(args.include, jobs)
     start = time.time()
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
-        records = list(pool.map(one_run, jobs))
+        ran = iter(pool.map(one_run, [job for job in jobs if (job["name"], job["seed"]) not in included]))
+        records = [included.get((job["name"], job["seed"])) or next(ran) for job in jobs]
     wall = time.time() - start
     rows, comparisons = aggregate(records), compare(records)
     result = {

@@ -64,6 +64,23 @@ def test_traffic_study_trains_reports_and_reads_back(tmp_path):
     assert os.path.getmtime(record) == before
     again = json.loads(open(os.path.join(out, "traffic_grid4x4.json")).read())
     assert again["variants"] == result["variants"]
+    # A study JSON passed to --include stands in for its runs in another folder: only the missing one is run.
+    other = str(tmp_path / "other")
+    elsewhere = [*common[:-1], other, "--include", os.path.join(out, "traffic_grid4x4.json")]
+    run_script("traffic_study.py", *elsewhere, "--variants", "vdeco", "vindependent", "qindependent")
+    assert sorted(os.listdir(os.path.join(other, "runs"))) == ["grid4x4_qindependent_seed0"]
+    merged = json.loads(open(os.path.join(other, "traffic_grid4x4.json")).read())
+    assert [row["name"] for row in merged["variants"]] == ["qindependent", "vdeco", "vindependent", "fixed_time"]
+    assert [row for row in merged["variants"] if row["name"] != "qindependent"] == result["variants"]
+    # ... but only if it was run with the same settings
+    done = subprocess.run(
+        [sys.executable, os.path.join(ROOT, "examples", "traffic_study.py"), *elsewhere, "--budget", "24"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert done.returncode != 0 and "leave it out of --include" in done.stderr
 
 
 def load_example(name: str):
