@@ -1,5 +1,7 @@
 """Reward estimators: the pooled architecture, the replay fit, and what consensus buys."""
 
+import warnings
+
 import networkx as nx
 import pytest
 import torch as th
@@ -40,10 +42,18 @@ def test_parameters_vector_round_trip():
     assert th.equal(est.parameters_vector(), vec)
 
 
-def _estimator_team(rounds: int, fit_blocks: int = 1, **estimator_kwargs) -> DecoTeam:
+class NoiseRewardEnv(TinyTeamEnv):
+    """Each reward drawn afresh every step, a function of nothing the agents see or do."""
+
+    def step(self, actions: dict):
+        obs, rewards, terms, truncs, infos = super().step(actions)
+        return obs, {a: float(self._rng.normal()) for a in rewards}, terms, truncs, infos
+
+
+def _estimator_team(rounds: int, fit_blocks: int = 1, env: type = TinyTeamEnv, **estimator_kwargs) -> DecoTeam:
     return DecoTeam(
         QDeco,
-        lambda: TinyTeamEnv(n_agents=3, length=10, linear_reward=True),
+        lambda: env(n_agents=3, length=10, linear_reward=True),
         nx.path_graph(3),
         n_envs=4,
         seed=0,
@@ -62,14 +72,26 @@ def _estimator_team(rounds: int, fit_blocks: int = 1, **estimator_kwargs) -> Dec
 @pytest.mark.parametrize("rounds,fit_blocks", [(20, 1), (20, 10)])
 def test_consensus_makes_every_estimator_predict_the_team_reward(rounds, fit_blocks):
     # Linear estimators on shared inputs: the network average of the agents' fits is the fit of the team reward.
-    with_consensus = _estimator_team(rounds, fit_blocks).learn(64 * 30)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with_consensus = _estimator_team(rounds, fit_blocks).learn(64 * 30)
     r2_with = with_consensus.estimator_r2(n_steps=400, seed=1)
     assert min(r2_with.values()) > 0.95, r2_with
+    assert not [w for w in caught if "reward estimators" in str(w.message)]
+
+
+def test_a_team_whose_estimators_explain_nothing_says_so_once():
+    team = _estimator_team(20, env=NoiseRewardEnv)
+    with pytest.warns(UserWarning, match="explained less than 10% of the team reward's variance") as caught:
+        team.learn(64 * 25)
+        team.learn(64 * 25, reset_num_timesteps=False)
+    assert len([w for w in caught if "reward estimators" in str(w.message)]) == 1
 
 
 def test_without_consensus_each_estimator_learns_only_its_own_reward():
     # The same team as above with no mixing: each fit of an own reward is a poor predictor of the team's.
-    without = _estimator_team(0).learn(64 * 30)
+    with pytest.warns(UserWarning, match="reward estimators"):  # and the team says so while it trains
+        without = _estimator_team(0).learn(64 * 30)
     r2_without = without.estimator_r2(n_steps=400, seed=1)
     assert max(r2_without.values()) < 0.5, r2_without
 

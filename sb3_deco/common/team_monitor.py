@@ -12,6 +12,7 @@ import csv
 import json
 import os
 import time
+import warnings
 from collections import deque
 from typing import Any
 
@@ -21,6 +22,13 @@ from stable_baselines3.common.utils import get_latest_run_id
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.consensus import ConsensusManager
+
+#: The team warns once when its estimators' mean R² against ``r̄`` stays below :data:`LOW_R2` on each of
+#: :data:`LOW_R2_ROLLOUTS` rollouts in a row. On Spread (Q- and V-Deco, tuned and default settings, private and the
+#: paper's rewards) R² passed 0.1 at least once in every 20 rollouts from the first, noisy as it is early; on SUMO's
+#: default traffic reward, which is no function of the current step, it stayed between −0.12 and 0.03 from the
+#: fourth rollout to the twentieth.
+LOW_R2, LOW_R2_ROLLOUTS = 0.1, 20
 
 
 class TeamMonitor:
@@ -40,6 +48,8 @@ class TeamMonitor:
         self.t_start = time.time()
         self._file: Any = None
         self._writer: Any = None
+        self._recent_r2: deque[float] = deque(maxlen=LOW_R2_ROLLOUTS)
+        self._warned_low_r2 = False
         self.reset_episodes()
 
     def reset_episodes(self) -> None:
@@ -168,6 +178,26 @@ class TeamMonitor:
             r2s.append(r2)
         self.logger.record("team/estimator_mse", float(np.mean(mses)))
         self.logger.record("team/estimator_r2", float(np.mean(r2s)))
+        self._warn_if_estimators_fail(float(np.mean(r2s)))
+
+    def _warn_if_estimators_fail(self, r2: float) -> None:
+        if np.isnan(r2):  # a constant team reward on this rollout: nothing to explain
+            return
+        self._recent_r2.append(r2)
+        best = max(self._recent_r2)
+        if self._warned_low_r2 or len(self._recent_r2) < LOW_R2_ROLLOUTS or best >= LOW_R2:
+            return
+        self._warned_low_r2 = True
+        warnings.warn(
+            f"The reward estimators R(s, a; λ) explained less than {LOW_R2:.0%} of the team reward's variance on "
+            f"each of the last {LOW_R2_ROLLOUTS} rollouts (best R² {best:.3f}; team/estimator_r2 logs it). Deco's "
+            "critics and advantages are built on their estimate, which then carries little about the team. The "
+            "reward may not be a function of the current state and joint action (a change in an accumulated "
+            "quantity is not), or its scale may need normalize=True; a Decentral or Independent learner trains "
+            "on the rewards themselves.",
+            UserWarning,
+            stacklevel=2,
+        )
 
     def record_disagreement(self, key: str, vectors: dict[str, Any]) -> None:
         """Log the consensus disagreement of ``vectors`` under ``team/<key>``."""
