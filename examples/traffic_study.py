@@ -177,8 +177,7 @@ def check_settings(saved: dict, settings: dict, where: str) -> None:
 
 
 def included_runs(paths: list[str], jobs: list[dict]) -> dict[tuple[str, int], dict]:
-    """:return: the records of ``jobs`` found in study JSONs at ``paths`` (earlier invocations' ``runs``), by
-    (name, seed); each checked against its job's settings"""
+    """:return: by (name, seed), the records of ``jobs`` in the study JSONs at ``paths``, settings checked"""
     wanted = {(job["name"], job["seed"]): job for job in jobs}
     found: dict[tuple[str, int], dict] = {}
     for path in paths:
@@ -418,12 +417,7 @@ def main() -> None:
     parser.add_argument("--save-teams", action="store_true")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one process each)")
     parser.add_argument("--out", default="results/traffic")
-    parser.add_argument(
-        "--include",
-        nargs="*",
-        default=[],
-        help="study JSONs of earlier invocations: their runs of the asked variants and seeds are reported, not rerun",
-    )
+    parser.add_argument("--include", nargs="*", default=[], help="study JSONs whose runs are reported, not rerun")
     args = parser.parse_args()
 
     common = {
