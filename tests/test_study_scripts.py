@@ -15,15 +15,20 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def run_script(name: str, *args: str) -> str:
-    """:return: the script's standard output; fails the test with its error output if it exits with an error"""
-    done = subprocess.run(
+def run(name: str, *args: str) -> subprocess.CompletedProcess:
+    """:return: the finished run of ``examples/<name>`` with ``args``, its output captured"""
+    return subprocess.run(
         [sys.executable, os.path.join(ROOT, "examples", name), *args],
         capture_output=True,
         text=True,
         timeout=300,
         cwd=ROOT,
     )
+
+
+def run_script(name: str, *args: str) -> str:
+    """:return: the script's standard output; fails the test with its error output if it exits with an error"""
+    done = run(name, *args)
     assert done.returncode == 0, done.stderr[-3000:]
     return done.stdout
 
@@ -73,13 +78,7 @@ def test_traffic_study_trains_reports_and_reads_back(tmp_path):
     assert [row["name"] for row in merged["variants"]] == ["qindependent", "vdeco", "vindependent", "fixed_time"]
     assert [row for row in merged["variants"] if row["name"] != "qindependent"] == result["variants"]
     # ... but only if it was run with the same settings
-    done = subprocess.run(
-        [sys.executable, os.path.join(ROOT, "examples", "traffic_study.py"), *elsewhere, "--budget", "24"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=ROOT,
-    )
+    done = run("traffic_study.py", *elsewhere, "--budget", "24")
     assert done.returncode != 0 and "leave it out of --include" in done.stderr
 
 
