@@ -425,7 +425,11 @@ def train_stacked(models: list[DecoOnPolicyAlgorithm]) -> None:
     clip_range = _clip_range(first)
     # Like train(), which flattens the buffer in its first get(): with no epochs, nothing is touched.
     fields, orders, noises = _training_data(models) if first.n_epochs > 0 else ({}, [], [])
-    agent_rows = th.arange(n_agents, device=first.device).unsqueeze(1)
+    # Every agent's samples in one flat block, agent i's at rows i * n_samples + j: each minibatch is then one
+    # index_select per field, about twice as fast as indexing (agent, sample) pairs.
+    n_samples = len(fields["obs"][0]) if fields else 0
+    flat = {name: data.reshape(n_agents * n_samples, *data.shape[2:]) for name, data in fields.items()}
+    offsets = th.arange(n_agents, device=first.device).unsqueeze(1) * n_samples
     stack = _StackedParameters([m.policy.optimizer for m in models])
     dist = copy.copy(policy.action_dist)
     minibatch = 0
@@ -434,7 +438,10 @@ def train_stacked(models: list[DecoOnPolicyAlgorithm]) -> None:
         order = th.stack([agent_orders[epoch] for agent_orders in orders])
         for start in range(0, order.shape[1], first.batch_size):
             index = order[:, start : start + first.batch_size]
-            mini = {name: data[agent_rows, index] for name, data in fields.items()}  # agent i's rows index[i]
+            rows = (index + offsets).reshape(-1)  # agent i's samples index[i]
+            mini = {
+                name: data.index_select(0, rows).reshape(n_agents, -1, *data.shape[1:]) for name, data in flat.items()
+            }
             actions = mini["actions"]
             params = stack.action_params(policy, mini["obs"])
             critic_x = mini["critic_x"]
