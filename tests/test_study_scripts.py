@@ -1,5 +1,6 @@
-"""The networked-control study scripts end to end, at tiny budgets: train, evaluate, read the runs back, and write
-their table, JSON and figure (the CACC platoon in about a second per run, SUMO's grid4x4 on 20 s episodes)."""
+"""Study scripts end to end, at tiny budgets: train, evaluate, read the runs back, and write their table, JSON and
+figure (the CACC platoon in about a second per run, SUMO's grid4x4 on 20 s episodes, the thread study on one
+rollout of the batched Spread)."""
 
 from __future__ import annotations
 
@@ -113,3 +114,21 @@ def test_reward_fit_script_on_short_episodes(tmp_path):
     assert all(row["steps"] == 120 for row in result["results"].values())
     assert all(np.isfinite(v) for row in result["results"].values() for v in row.values())
     assert os.path.getsize(os.path.join(str(tmp_path), "reward_fit_grid4x4.png")) > 10_000
+
+
+def test_thread_study_times_each_setting_in_its_own_process_and_writes_its_table(tmp_path):
+    out = str(tmp_path)
+    printed = run_script(
+        "thread_study.py", "--budget", "1024", "--repeats", "1", "--learners", "Q-Deco, batched env",
+        "--conditions", "alone", "--out", out,
+    )  # fmt: skip
+    assert "torch's own" in printed and "one thread" in printed
+    result = json.loads(open(os.path.join(out, "thread_study.json")).read())
+    one = result["summary"]["Q-Deco, batched env | one thread | alone"]
+    own = result["summary"]["Q-Deco, batched env | torch's own | alone"]
+    assert one["threads"] == 1 and own["threads"] >= 1 and one["ratio_to_one_thread"] == 1.0
+    # The phases are timed inside the whole learn, so together they cannot exceed it.
+    for row in (one, own):
+        assert 0 < row["collection"] + row["rollout ends"] + row["update"] <= row["learn"]
+    assert abs(own["ratio_to_one_thread"] - own["learn"] / one["learn"]) < 1e-12
+    assert os.path.getsize(os.path.join(out, "thread_study.png")) > 10_000
