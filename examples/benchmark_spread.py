@@ -1,6 +1,6 @@
 """Throughput on MPE Spread against the SB3 recipe users run today, measured in the same process.
 
-    python examples/benchmark_spread.py                 # make bench: 3 alternated repeats, ~40 min on 2 cores
+    python examples/benchmark_spread.py                 # make bench: 3 alternated repeats, 13–26 min on 2 cores
     python examples/benchmark_spread.py --repeats 1 --budget 4096 --eval-episodes 4   # a smoke run
 
 Learners, at equal settings (Spread N=4, T=30, ``--n-envs`` copies, ``n_steps`` 128, 10 epochs, minibatch 256

@@ -51,8 +51,9 @@ class TeamConfig:
     :param tensorboard_log: folder for TensorBoard: one run folder holds one sub-folder per agent and ``team``
     :param monitor_dir: folder of the team monitor CSV (defaults to the TensorBoard run folder, if any)
     :param torch_threads: torch's thread count while ``learn`` runs (restored afterwards); ``None`` leaves
-        torch's own. One thread is the default because these networks are small: on a 2-core machine the
-        quick start ran at 1,033–1,148 joint steps/s with one thread and 105–114 with torch's default
+        torch's own. One thread is the default because these networks are small: on a 2-core machine torch's
+        own two threads made ``learn`` 3–18 % faster for a run alone and 13–46× slower beside a second run
+        (``examples/thread_study.py``)
     :param env_workers: step the ``n_envs`` ParallelEnv copies in this many worker processes
         (:class:`~sb3_deco.common.subproc_vec_env.SubprocJointVecEnv`; same results as in-process). 0 (default)
         steps them in this process. Workers pay where the env's own stepping dominates and cores are free
