@@ -1,4 +1,4 @@
-"""Issue 13: the realisable random MDP, and the options the paper leaves open change only what they name."""
+"""The realisable random MDP, and the options the paper leaves open change only what they name."""
 
 import networkx as nx
 import numpy as np
