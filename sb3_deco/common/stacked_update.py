@@ -360,7 +360,8 @@ class StackedActors(_Stack):
                     # Each agent's standard-normal noise, drawn in agent order as its own rsample() draws it,
                     # then rsample()'s own elementwise loc + noise * scale for all agents at once.
                     noise = th.stack([th.empty(params.shape[1:], device=params.device).normal_() for _ in obs])
-                    gaussian = self.box_distribution(policy, self.dist, params).distribution
+                    box = self.box_distribution(policy, self.dist, params)
+                    gaussian = box.distribution
                     assert isinstance(gaussian, th.distributions.Normal)
                     actions = gaussian.loc + noise * gaussian.scale
                 else:
@@ -368,8 +369,9 @@ class StackedActors(_Stack):
                     actions = th.stack(
                         [self.box_distribution(policy, self.dist, params, i).sample() for i in range(len(obs))]
                     )
-                # Set to all agents after the per-agent draws, which reset the shared distribution object.
-                log_probs = self.box_distribution(policy, self.dist, params).log_prob(actions)
+                    # Set to all agents after the per-agent draws, which reset the shared distribution object.
+                    box = self.box_distribution(policy, self.dist, params)
+                log_probs = box.log_prob(actions)
             else:
                 # Row after row: agent 0's copies first, as N calls of multinomial one after the other draw them.
                 actions, log_probs = sample_categorical(_normalised(params))
