@@ -27,7 +27,9 @@ with seeds ``eval_seed + k`` for every learner and reference, so comparisons are
   penalty, the episode cut at the next multiple of 60 steps after a crash as the published code does (with
   ``--on-collision terminate`` the episode, and so ``R_bar``, ends at the crash instead).
 
-A run whose record exists is read back, so an interrupted study resumes. Writes ``cacc_study.json`` (runs,
+A run whose record exists is read back, so an interrupted study resumes, and so is one found in a study JSON passed to
+``--include`` (``docs/studies/data/`` keeps the runs the documentation reports), if it was run with the same
+settings. Writes ``cacc_study.json`` (runs,
 summaries mean ± SE over seeds, paired comparisons, the published figures) and ``cacc_study.png`` (training curves
 and evaluation returns) to ``--out``.
 """
@@ -48,6 +50,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
+from study_records import included_runs  # noqa: E402
 
 import sb3_deco  # noqa: E402
 from sb3_deco_envs import cacc  # noqa: E402
@@ -160,6 +163,32 @@ def curve(monitor: str, budget: int, scale: float) -> list[float | None]:
     return [float(rows[bins == b, 3].mean() / scale) if (bins == b).any() else None for b in range(N_BINS)]
 
 
+#: What a run's record must have been run with to be read back instead of trained again.
+RUN_SETTINGS = (
+    "budget", "alpha", "kappa", "hops", "on_collision", "reward_scale", "n_envs", "backend", "eval_episodes",
+    "eval_seed",
+)  # fmt: skip
+
+
+def job_settings(job: dict) -> dict:
+    """:return: the settings that a record of ``job`` must have been run with"""
+    return {k: job[k] for k in RUN_SETTINGS}
+
+
+def check_settings(saved: dict, settings: dict, where: str) -> None:
+    """Refuses a record run with other settings than ``settings``."""
+    if saved.get("settings") != settings:
+        raise ValueError(
+            f"{saved['label']} on {saved['scenario']}, seed {saved['seed']}, was run with {saved.get('settings')}, "
+            f"not {settings}: {where}"
+        )
+
+
+def run_key(record: dict) -> tuple[str, str, int]:
+    """:return: the (scenario, variant, seed) of a job or record"""
+    return record["scenario"], record["variant"], record["seed"]
+
+
 def one_run(job: dict) -> dict:
     """Train, save and evaluate one (scenario, variant, seed); read back where its record exists."""
     out = os.path.join(job["out"], "runs", f"{job['scenario']}_{job['variant']}_seed{job['seed']}")
@@ -167,12 +196,7 @@ def one_run(job: dict) -> dict:
     if os.path.exists(path):
         with open(path) as f:
             saved = json.load(f)
-        ran = (saved["budget"], len(saved["episodes"]["team_return"]))
-        if ran != (job["budget"], job["eval_episodes"]):
-            raise ValueError(
-                f"{path} was run with budget {ran[0]} and {ran[1]} evaluation episodes, not {job['budget']} and "
-                f"{job['eval_episodes']}: pass another --out, or remove it"
-            )
+        check_settings(saved, job_settings(job), f"{path}: pass another --out, or remove it")
         return saved
     # One torch thread: these networks are small, and evaluation's batched predict otherwise spreads each tiny
     # matrix product over threads (100x slower on a loaded 2-core machine).
@@ -204,7 +228,8 @@ def one_run(job: dict) -> dict:
     per_episode = episode_metrics(env_kwargs(job, False), act, job["eval_episodes"], job["eval_seed"])
     record = {
         "variant": job["variant"], "label": label, "scenario": job["scenario"], "seed": job["seed"],
-        "budget": job["budget"], "train_cpu_seconds": train_cpu, "cpu_seconds": time.process_time() - cpu,
+        "budget": job["budget"], "settings": job_settings(job), "train_cpu_seconds": train_cpu,
+        "cpu_seconds": time.process_time() - cpu,
         "wall_seconds": time.time() - wall,
         "curve": curve(os.path.join(out, "team.monitor.csv"), job["budget"], job["reward_scale"]),
         "evaluation": summarise(per_episode), "episodes": per_episode,
@@ -346,6 +371,7 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel (one torch thread each)")
     parser.add_argument("--out", default="results/cacc_study")
     parser.add_argument("--report-only", action="store_true", help="train nothing: report the runs already saved")
+    parser.add_argument("--include", nargs="*", default=[], help="study JSONs whose runs are reported, not rerun")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
     common = {k: getattr(args, k) for k in ("budget", "alpha", "kappa", "hops", "on_collision", "reward_scale",
@@ -354,15 +380,18 @@ def main() -> None:
         {**common, "scenario": sc, "variant": v, "seed": s} for sc in args.scenarios for v in args.variants
         for s in args.seeds
     ]  # fmt: skip
+    included = included_runs(args.include, {run_key(j): job_settings(j) for j in jobs}, run_key, check_settings)
     if args.report_only:
         saved = os.path.join(args.out, "runs", "{scenario}_{variant}_seed{seed}", "record.json")
-        jobs = [j for j in jobs if os.path.exists(saved.format(**j))]
+        jobs = [j for j in jobs if run_key(j) in included or os.path.exists(saved.format(**j))]
     start = time.time()
+    to_run = [j for j in jobs if run_key(j) not in included]
     if args.jobs > 1:
         with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
-            records = list(pool.map(one_run, jobs))
+            ran = iter(list(pool.map(one_run, to_run)))
     else:
-        records = [one_run(j) for j in jobs]
+        ran = iter([one_run(j) for j in to_run])
+    records = [included.get(run_key(j)) or next(ran) for j in jobs]
     summary = {}
     for sc in args.scenarios:
         refs = {name: summarise(m) for name, m in references({**common, "scenario": sc}).items()}

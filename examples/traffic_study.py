@@ -45,6 +45,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import ScalarFormatter  # noqa: E402
 from pettingzoo.utils.wrappers import BaseParallelWrapper  # noqa: E402
+from study_records import included_runs  # noqa: E402
 
 #: name -> (label, algorithm class name in sb3_deco, options): "nbr" trains on neighbourhood rewards,
 #: "kappa" uses κ-hop estimators
@@ -174,20 +175,6 @@ def check_settings(saved: dict, settings: dict, where: str) -> None:
         raise ValueError(
             f"{saved['name']}, seed {saved['seed']}, was run with {saved.get('settings')}, not {settings}: {where}"
         )
-
-
-def included_runs(paths: list[str], jobs: list[dict]) -> dict[tuple[str, int], dict]:
-    """:return: by (name, seed), the records of ``jobs`` in the study JSONs at ``paths``, settings checked"""
-    wanted = {(job["name"], job["seed"]): job for job in jobs}
-    found: dict[tuple[str, int], dict] = {}
-    for path in paths:
-        with open(path) as f:
-            for record in json.load(f)["runs"]:
-                key = (record["name"], record["seed"])
-                if key in wanted:
-                    check_settings(record, job_settings(wanted[key]), f"{path} holds it; leave it out of --include")
-                    found[key] = record
-    return found
 
 
 def one_run(job: dict) -> dict:
@@ -439,7 +426,12 @@ def main() -> None:
     }
     jobs = [{**common, "name": r, "seed": 0} for r in args.references]
     jobs += [{**common, "name": v, "seed": s} for v in args.variants for s in args.seeds]
-    included = included_runs(args.include, jobs)
+    included = included_runs(
+        args.include,
+        {(job["name"], job["seed"]): job_settings(job) for job in jobs},
+        key=lambda record: (record["name"], record["seed"]),
+        check=check_settings,
+    )
     start = time.time()
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
         ran = iter(pool.map(one_run, [job for job in jobs if (job["name"], job["seed"]) not in included]))

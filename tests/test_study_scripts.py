@@ -50,6 +50,18 @@ def test_cacc_study_trains_reports_and_reads_back(tmp_path):
     assert os.path.getmtime(record) == before
     again = json.loads(open(os.path.join(out, "cacc_study.json")).read())
     assert again["summary"]["catchup"]["variants"] == result["summary"]["catchup"]["variants"]
+    # A study JSON passed to --include stands in for its runs in another folder: only the missing one is trained.
+    other = str(tmp_path / "other")
+    elsewhere = [*common, "--out", other, "--include", os.path.join(out, "cacc_study.json")]
+    run_script("cacc_study.py", *elsewhere, "--variants", "qdeco", "vindependent", "vdeco")
+    assert sorted(os.listdir(os.path.join(other, "runs"))) == ["catchup_vdeco_seed0"]
+    merged = json.loads(open(os.path.join(other, "cacc_study.json")).read())
+    rows = merged["summary"]["catchup"]["variants"]
+    assert [row["label"] for row in rows] == ["Q-Deco", "V-Deco", "V-Independent"]
+    assert [row for row in rows if row["label"] != "V-Deco"] == result["summary"]["catchup"]["variants"]
+    # ... but only if it was run with the same settings
+    done = run("cacc_study.py", *elsewhere, "--eval-seed", "7", "--variants", "qdeco")
+    assert done.returncode != 0 and "leave it out of --include" in done.stderr
 
 
 def test_traffic_study_trains_reports_and_reads_back(tmp_path):
