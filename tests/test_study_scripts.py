@@ -53,12 +53,20 @@ def test_cacc_study_trains_reports_and_reads_back(tmp_path):
     # A study JSON passed to --include stands in for its runs in another folder: only the missing one is trained.
     other = str(tmp_path / "other")
     elsewhere = [*common, "--out", other, "--include", os.path.join(out, "cacc_study.json")]
-    run_script("cacc_study.py", *elsewhere, "--variants", "qdeco", "vindependent", "vdeco")
-    assert sorted(os.listdir(os.path.join(other, "runs"))) == ["catchup_vdeco_seed0"]
+    run_script("cacc_study.py", *elsewhere, "--variants", "qdeco", "vindependent", "qdeco_eq5")
+    assert sorted(os.listdir(os.path.join(other, "runs"))) == ["catchup_qdeco_eq5_seed0"]
     merged = json.loads(open(os.path.join(other, "cacc_study.json")).read())
     rows = merged["summary"]["catchup"]["variants"]
-    assert [row["label"] for row in rows] == ["Q-Deco", "V-Deco", "V-Independent"]
-    assert [row for row in rows if row["label"] != "V-Deco"] == result["summary"]["catchup"]["variants"]
+    assert [row["label"] for row in rows] == ["Q-Deco", "V-Independent", "Q-Deco, Eq. 5 as written"]
+    assert rows[:2] == result["summary"]["catchup"]["variants"]
+    pairs = [(c["a"], c["b"]) for c in merged["summary"]["catchup"]["comparisons"]]
+    assert pairs == [("Q-Deco", "Q-Deco, Eq. 5 as written")]
+    # The Eq. 5 variant trained with the critic's own Q(s, a^i) as the advantage's first term.
+    from sb3_deco import DecoTeam
+    from sb3_deco_envs.cacc import parallel_env
+
+    team = DecoTeam.load(os.path.join(other, "runs", "catchup_qdeco_eq5_seed0", "team"), parallel_env)
+    assert {model.q_advantage for model in team.models.values()} == {"critic"}
     # ... but only if it was run with the same settings
     done = run("cacc_study.py", *elsewhere, "--eval-seed", "7", "--variants", "qdeco")
     assert done.returncode != 0 and "leave it out of --include" in done.stderr
