@@ -67,9 +67,15 @@ def test_cacc_study_trains_reports_and_reads_back(tmp_path):
 
     team = DecoTeam.load(os.path.join(other, "runs", "catchup_qdeco_eq5_seed0", "team"), parallel_env)
     assert {model.q_advantage for model in team.models.values()} == {"critic"}
-    # ... but only if it was run with the same settings
-    done = run("cacc_study.py", *elsewhere, "--eval-seed", "7", "--variants", "qdeco")
-    assert done.returncode != 0 and "leave it out of --include" in done.stderr
+    # ... but only if it was run with the same settings (checked in this process: a script run costs seconds)
+    cacc = load_example("cacc_study")
+    job = {**result["settings"], "scenario": "catchup", "variant": "qdeco", "seed": 0}
+    wanted = {cacc.run_key(job): cacc.job_settings(job)}
+    kept = os.path.join(out, "cacc_study.json")
+    assert cacc.included_runs([kept], wanted, cacc.run_key, cacc.check_settings)[("catchup", "qdeco", 0)] is not None
+    with pytest.raises(ValueError, match="leave it out of --include"):
+        wanted = {cacc.run_key(job): cacc.job_settings({**job, "eval_seed": 7})}
+        cacc.included_runs([kept], wanted, cacc.run_key, cacc.check_settings)
 
 
 def test_traffic_study_trains_reports_and_reads_back(tmp_path):
@@ -104,7 +110,10 @@ def test_traffic_study_trains_reports_and_reads_back(tmp_path):
 
 
 def load_example(name: str):
-    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, "examples", f"{name}.py"))
+    examples = os.path.join(ROOT, "examples")
+    if examples not in sys.path:
+        sys.path.insert(0, examples)  # the scripts import their siblings, as when they run
+    spec = importlib.util.spec_from_file_location(name, os.path.join(examples, f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
