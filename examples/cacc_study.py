@@ -31,9 +31,8 @@ with seeds ``eval_seed + k`` for every learner and reference, so comparisons are
 
 A run whose record exists is read back, so an interrupted study resumes, and so is one found in a study JSON passed to
 ``--include`` (``docs/studies/data/`` keeps the runs the documentation reports), if it was run with the same
-settings. Writes ``cacc_study.json`` (runs,
-summaries mean ± SE over seeds, paired comparisons, the published figures) and ``cacc_study.png`` (training curves
-and evaluation returns) to ``--out``.
+settings. Writes ``cacc_study.json`` (runs, summaries mean ± SE over seeds, paired comparisons, the published
+figures) and ``cacc_study.png`` (training curves and evaluation returns) to ``--out``.
 """
 
 from __future__ import annotations
@@ -320,8 +319,8 @@ def plot(summary: dict, budget: int, path: str) -> None:
         for i, row in enumerate(rows):
             if any(v is not None for v in row["curve_mean"]):
                 style = "--" if row["variant"].startswith("v") else "-"
-                curve = np.array(row["curve_mean"], dtype=float)
-                ax.plot(x, curve, lw=1.5, ls=style, marker="o", ms=3, color=colours[i % 20], label=row["label"])
+                mean = np.array(row["curve_mean"], dtype=float)
+                ax.plot(x, mean, lw=1.5, ls=style, marker="o", ms=3, color=colours[i % 20], label=row["label"])
         for name in ("ovm(0.5, 0.5)", "uniform random"):
             ax.axhline(refs[name]["team_return"], color="k", ls=":" if "random" in name else "-.", lw=1, label=name)
         ax.set(title=f"{scenario}: training episodes", xlabel="joint env steps", ylabel="team return (mean over seeds)")
