@@ -315,12 +315,12 @@ def plot(summary: dict, budget: int, path: str) -> None:
     for col, scenario in enumerate(scenarios):
         rows, refs = summary[scenario]["variants"], summary[scenario]["references"]
         ax = axes[0, col]
-        colours = plt.get_cmap("tab20").colors  # one per learner: the default cycle repeats after ten
+        colours = plt.get_cmap("tab20")  # an int picks one of 20: the default cycle repeats after ten
         for i, row in enumerate(rows):
             if any(v is not None for v in row["curve_mean"]):
                 style = "--" if row["variant"].startswith("v") else "-"
                 mean = np.array(row["curve_mean"], dtype=float)
-                ax.plot(x, mean, lw=1.5, ls=style, marker="o", ms=3, color=colours[i % 20], label=row["label"])
+                ax.plot(x, mean, lw=1.5, ls=style, marker="o", ms=3, color=colours(i % 20), label=row["label"])
         for name in ("ovm(0.5, 0.5)", "uniform random"):
             ax.axhline(refs[name]["team_return"], color="k", ls=":" if "random" in name else "-.", lw=1, label=name)
         ax.set(title=f"{scenario}: training episodes", xlabel="joint env steps", ylabel="team return (mean over seeds)")
