@@ -171,18 +171,21 @@ class Crash(BaseException):
 
 
 @contextlib.contextmanager
-def crash_at(k):
+def crash_at(k, kill=False):
     """
     Count the save's file-system steps (opening a file for writing, each ``torch.save``, ``fsync``, ``mkdir``,
     ``rename``, ``replace``, ``unlink``, ``rmdir``) and crash at step ``k``: a file opened for writing is left
     empty, a ``torch.save`` half written, any other step not done. Yields the counter (its final value is the
     number of steps of a save that did not crash).
+
+    :param kill: every later step fails too, as after a SIGKILL (the save's clean-up handlers do nothing);
+        otherwise they run, as after a ``KeyboardInterrupt``
     """
     calls = [0]
 
     def due():
         calls[0] += 1
-        return calls[0] == k
+        return calls[0] == k or (kill and 0 < k < calls[0])
 
     def wrap(real):
         def step(*args, **kwargs):

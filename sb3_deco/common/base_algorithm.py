@@ -47,7 +47,7 @@ from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.critics import CompatibleQCritic
 from sb3_deco.common.divergence import DIVERGENCE_ADVICE as DIVERGENCE_ADVICE
 from sb3_deco.common.divergence import TrainingDivergedError as TrainingDivergedError
-from sb3_deco.common.load_checks import check_saved_class
+from sb3_deco.common.load_checks import check_model_file
 from sb3_deco.common.normalization import AgentNormalizer, normalize_config
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 from sb3_deco.common.reward_estimators import RewardEstimator
@@ -374,8 +374,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         force_reset: bool = True,
         **kwargs: Any,
     ) -> SelfDeco:
-        """SB3's ``load``, refusing first a file saved by another algorithm class (naming both)."""
-        check_saved_class(cls, path)
+        """SB3's ``load``, refusing first an incomplete zip or a file saved by another algorithm class (naming it)."""
+        check_model_file(cls, path)
         return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
     def learn(  # type: ignore[override]

@@ -4,6 +4,14 @@ A saved team is a folder: ``<agent>.zip`` per agent (a plain SB3 model file, whi
 ``team.json`` (agents, graph, consensus settings and random state, step count, spaces) and, when asked for,
 ``<agent>.replay.pt`` (the reward replay of the agent's estimator, which the zip leaves out).
 
+**A save is atomic** (:func:`save_team`): the team is written into a new sibling folder, synced, and swapped in
+whole (:mod:`~sb3_deco.common.atomic_folder`), so a save that is interrupted, killed or meets a full disk leaves
+the folder holding the complete previous save or the complete new one, never a mix (a disk-full or other
+``OSError`` is raised on one line naming the folder, the previous save unchanged). The folder is replaced as a
+whole, so a save refuses, before writing anything, a folder that holds anything but a saved team's files. A load
+refuses a folder whose agents' zips disagree with ``team.json`` on the step count (a save written in place by an
+older version and cut short).
+
 A **checkpoint folder** holds versions ``v<num_timesteps>/`` (each a saved team; a re-save at the same step is
 ``v<num_timesteps>-<k>/``) and a pointer file ``LATEST`` naming the newest complete one. A version is written under a
 temporary name and renamed to a name no other version has, and only then is the pointer replaced (``os.replace``,
@@ -29,6 +37,7 @@ import pickle
 import re
 import shutil
 import tempfile
+import warnings
 import zipfile
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -38,11 +47,12 @@ import numpy as np
 import torch as th
 
 from sb3_deco.common.agent_vec_env import AgentVecEnv
+from sb3_deco.common.atomic_folder import fsync_dir, fsync_tree, interrupted_swap, replace_folder, unfinished_saves
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import is_batched_env
-from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.env_resolution import EnvSpec, env_factory, is_parallel_env
-from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.load_checks import UnsafeModelFileError as UnsafeModelFileError
+from sb3_deco.common.load_checks import check_step_counts, class_path, safe_custom_objects, zip_problem
 from sb3_deco.version import __version__
 
 TEAM_FILE = "team.json"
@@ -90,11 +100,20 @@ def check_save_path(path: str) -> None:
 def team_folder(path: str) -> str:
     """
     :param path: a saved team's folder, or a checkpoint folder
-    :return: the folder holding ``team.json``: ``path`` itself, or the version ``LATEST`` names
-    :raises FileNotFoundError: if ``path`` is neither
+    :return: the folder holding ``team.json``: ``path`` itself, the version ``LATEST`` names, or (with a warning)
+        the complete new save of a save into ``path`` killed between its two renames
+    :raises FileNotFoundError: if ``path`` is none of these
     """
     if os.path.exists(os.path.join(path, TEAM_FILE)):
         return path
+    swapped = interrupted_swap(path)
+    if swapped is not None and os.path.exists(os.path.join(swapped, TEAM_FILE)):
+        warnings.warn(
+            f"{path!r} is missing: a save into it was killed between its two renames; loading its complete new save "
+            f"{swapped!r} (the next save into {path!r} moves it into place)",
+            stacklevel=3,
+        )
+        return swapped
     pointer = os.path.join(path, LATEST_FILE)
     if os.path.exists(pointer):
         with open(pointer) as f:
@@ -103,6 +122,12 @@ def team_folder(path: str) -> str:
         if os.path.exists(os.path.join(folder, TEAM_FILE)):
             return folder
         raise FileNotFoundError(f"{pointer} names {version!r}, which holds no {TEAM_FILE}")
+    unfinished = [] if os.path.exists(path) else unfinished_saves(path)
+    if unfinished:
+        raise FileNotFoundError(
+            f"no saved team at {path!r}: the first save into it was killed before it was complete (the next save "
+            f"removes what it left, {unfinished})"
+        )
     raise FileNotFoundError(f"no {TEAM_FILE} in {path!r}: not a saved DecoTeam or a team checkpoint folder")
 
 
@@ -115,6 +140,41 @@ class SavableTeam(Protocol):
     def save(self, path: str, include_replay: bool = False) -> None: ...  # pragma: no cover
 
 
+#: The names of a saved team's files (``<agent>.zip``, ``.replay.pt``, ``.rng.pt``, ``team.json`` and the JSON
+#: files a checkpoint adds): a save replaces a folder that holds only these.
+_TEAM_FILE_NAME = re.compile(r".+\.(zip|pt|json)")
+
+
+def check_save_target(path: str) -> None:
+    """
+    :param path: where a team is to be saved
+    :raises ValueError: for a ``.zip`` or file path (:func:`check_save_path`), or a non-empty folder that is not a
+        saved team or that holds other files too: a save replaces the folder as a whole
+    """
+    check_save_path(path)
+    if not os.path.isdir(path) or not os.listdir(path):
+        return
+    names = sorted(os.listdir(path))
+    if TEAM_FILE not in names:
+        kind = "a checkpoint folder" if LATEST_FILE in names else "not empty and not a saved team (no team.json)"
+        raise ValueError(
+            f"{os.fspath(path)!r} is {kind}; a save replaces its folder as a whole: pass a new or empty folder, "
+            "or a saved team's"
+        )
+    other = [n for n in names if not (_TEAM_FILE_NAME.fullmatch(n) and os.path.isfile(os.path.join(path, n)))]
+    if other:
+        raise ValueError(
+            f"{os.fspath(path)!r} holds {other[:5]} besides a saved team's files; a save replaces the folder as a "
+            "whole: move them out or save into another folder"
+        )
+
+
+def _save_tensors(obj: Any, file: str) -> None:
+    # Through a Python file, so that a full disk is an OSError (torch's own writer raises a RuntimeError).
+    with open(file, "wb") as f:
+        th.save(obj, f)
+
+
 def save_agents(models: dict[str, DecoOnPolicyAlgorithm], path: str, include_replay: bool = False) -> None:
     """Write the files of ``models`` (agent -> learner): zips, replays, random streams, into folder ``path``."""
     check_save_path(path)
@@ -123,10 +183,33 @@ def save_agents(models: dict[str, DecoOnPolicyAlgorithm], path: str, include_rep
         model.save(os.path.join(path, f"{agent}.zip"))
         replay = getattr(model, "_reward_replay", None)
         if include_replay and replay is not None:
-            th.save(replay, os.path.join(path, agent + REPLAY_SUFFIX))
+            _save_tensors(replay, os.path.join(path, agent + REPLAY_SUFFIX))
         if model.random_state is not None:
             # The agent's own streams go on where they stopped (rng_streams="agent").
-            th.save(encode_random_state(model.random_state), os.path.join(path, agent + RNG_SUFFIX))
+            _save_tensors(encode_random_state(model.random_state), os.path.join(path, agent + RNG_SUFFIX))
+
+
+def save_team(
+    models: dict[str, DecoOnPolicyAlgorithm], path: str, include_replay: bool, meta: dict[str, Any] | None
+) -> None:
+    """
+    Save a team into folder ``path`` atomically (module doc): refused before anything is written if ``path`` is
+    not a new, empty or saved team's folder (:func:`check_save_target`).
+
+    :param models: agent -> learner
+    :param path: the folder
+    :param include_replay: also write the agents' reward replays
+    :param meta: what ``team.json`` holds (None: no ``team.json``)
+    :raises OSError: on one line naming ``path`` if writing failed (a full disk); the previous save is unchanged
+    """
+    check_save_target(path)
+
+    def write(folder: str) -> None:
+        save_agents(models, folder, include_replay)
+        if meta is not None:
+            write_team_file(folder, meta)
+
+    replace_folder(path, write)
 
 
 def team_file_header(algo_class: type) -> dict[str, Any]:
@@ -143,24 +226,6 @@ def write_team_file(path: str, meta: dict[str, Any]) -> None:
     """Write ``meta`` as ``team.json`` into folder ``path``."""
     with open(os.path.join(path, TEAM_FILE), "w") as f:
         json.dump(meta, f, indent=2)
-
-
-def _fsync_tree(folder: str) -> None:
-    for name in os.listdir(folder):
-        with open(os.path.join(folder, name), "rb") as f:
-            os.fsync(f.fileno())
-    _fsync_dir(folder)
-
-
-def _fsync_dir(folder: str) -> None:
-    # A rename is durable once its folder is synced (POSIX; Windows cannot open folders).
-    if os.name != "posix":
-        return
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 _VERSION = re.compile(r"v(\d{12})(?:-(\d+))?")
@@ -224,18 +289,18 @@ def save_checkpoint(
     for name, data in (extra_json or {}).items():
         with open(os.path.join(tmp, name), "w") as f:
             json.dump(data, f, indent=2)
-    _fsync_tree(tmp)
+    fsync_tree(tmp)
     version = _new_version_name(root, steps)
     final = os.path.join(root, version)
     os.rename(tmp, final)
-    _fsync_dir(root)
+    fsync_dir(root)
     pointer_tmp = os.path.join(root, f".{LATEST_FILE}.{os.getpid()}")
     with open(pointer_tmp, "w") as f:
         f.write(version)
         f.flush()
         os.fsync(f.fileno())
     os.replace(pointer_tmp, os.path.join(root, LATEST_FILE))
-    _fsync_dir(root)
+    fsync_dir(root)
     # Leftovers of crashed saves, then older versions of this step and those beyond `keep`; never the new one.
     for name in os.listdir(root):
         if name.startswith((".tmp-", f".{LATEST_FILE}.")):
@@ -252,71 +317,6 @@ def save_checkpoint(
     for name in stale:
         _remove_version(root, name)
     return final
-
-
-class UnsafeModelFileError(ValueError):
-    """A ``safe=True`` load met a pickled object it cannot rebuild without unpickling."""
-
-
-#: Serialized entries of an SB3 zip that a fresh model rebuilds (``_setup_model``, ``learn``): never unpickled.
-REBUILT_ON_LOAD = ("lr_schedule", "critic_lr_schedule", "clip_range_schedule", "ep_info_buffer", "ep_success_buffer")
-
-
-def _subclasses(base: type) -> dict[str, type]:
-    found, stack = {}, [base]
-    while stack:
-        cls = stack.pop()
-        stack.extend(cls.__subclasses__())
-        found[f"{cls.__module__}:{cls.__qualname__}"] = cls
-    return found
-
-
-def safe_custom_objects(file: str, view: AgentVecEnv) -> dict[str, Any]:
-    """
-    :param file: an agent's zip
-    :param view: the agent's view of the env (its spaces)
-    :return: replacements for every pickled entry of the zip's ``data``, so that SB3 unpickles none
-    :raises UnsafeModelFileError: naming the entries that cannot be rebuilt
-    """
-    with zipfile.ZipFile(file) as archive:
-        data = json.loads(archive.read("data"))
-    pickled = [k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v]
-    obs_shape = view.observation_space.shape or ()
-    rebuilt: dict[str, Any] = {
-        "observation_space": view.observation_space,
-        "action_space": view.action_space,
-        "state_space": view.state_space,
-        "joint_action_spaces": list(view.joint_action_spaces),
-        "rollout_buffer_class": DecoRolloutBuffer,
-        "_last_obs": np.zeros((view.num_envs, *obs_shape), dtype=view.observation_space.dtype),
-        "_last_episode_starts": np.ones(view.num_envs, dtype=bool),
-        **dict.fromkeys(REBUILT_ON_LOAD),
-    }
-    policies = _subclasses(DecoPolicy)
-    if data.get("policy_class_path") in policies:
-        rebuilt["policy_class"] = policies[data["policy_class_path"]]
-    refused = [k for k in pickled if k not in rebuilt]
-    if refused:
-        raise UnsafeModelFileError(
-            f"{file} holds pickled objects {refused} that a safe load cannot rebuild; load it with safe=False if "
-            "you trust the file"
-            + (" (it was saved before policy_class_path was recorded: re-save it)" if "policy_class" in refused else "")
-        )
-    return {k: rebuilt[k] for k in pickled}
-
-
-def zip_problem(path: str) -> str | None:
-    """:return: why ``path`` is not a readable SB3 model zip, or None"""
-    if not zipfile.is_zipfile(path):
-        return "not a zip archive"
-    try:
-        with zipfile.ZipFile(path) as archive:
-            if "data" not in archive.namelist():
-                return "no 'data' entry (truncated or not an SB3 model)"
-            bad = archive.testzip()
-    except (zipfile.BadZipFile, OSError, EOFError) as exc:
-        return f"unreadable zip ({exc})"
-    return f"damaged entry {bad!r}" if bad else None
 
 
 def known_algorithm_class(name: str) -> type[DecoOnPolicyAlgorithm] | None:
@@ -337,15 +337,23 @@ def known_algorithm_class(name: str) -> type[DecoOnPolicyAlgorithm] | None:
     return None
 
 
-def resolve_algorithm_class(name: str, algo_class: type[DecoOnPolicyAlgorithm] | None) -> type[DecoOnPolicyAlgorithm]:
+def resolve_algorithm_class(
+    name: str, algo_class: type[DecoOnPolicyAlgorithm] | None, where: str = "the folder"
+) -> type[DecoOnPolicyAlgorithm]:
     """
     :param name: ``team.json``'s ``algorithm_class`` (``"module:Name"``)
     :param algo_class: the class the caller passed, if any (it must carry that name)
+    :param where: the saved team's folder, for the messages
     :return: the class; nothing outside sb3_deco is imported from a name read in a file
+    :raises ValueError: naming both classes, if ``algo_class`` is not the saved one
     """
     if algo_class is not None:
-        if f"{algo_class.__module__}:{algo_class.__qualname__}" != name:
-            raise ValueError(f"the team was saved by {name}, not by the algo_class {algo_class.__qualname__}")
+        if class_path(algo_class) != name:
+            saved = name.rpartition(":")[2]
+            fix = f"leave algo_class out (or pass {saved})" if known_algorithm_class(name) else f"pass {saved}"
+            raise ValueError(
+                f"{where} holds a {saved} team ({name}), but algo_class={algo_class.__qualname__} was passed: {fix}"
+            )
         return algo_class
     known = known_algorithm_class(name)
     if known is None:
@@ -376,7 +384,8 @@ def read_team_file(path: str, algo_class: type[DecoOnPolicyAlgorithm] | None = N
     :param path: a saved team's folder, or a checkpoint folder (its latest complete version is read)
     :param algo_class: the algorithm class, for one defined outside sb3_deco
     :return: the saved team's record
-    :raises ValueError: on a corrupted ``team.json``
+    :raises ValueError: on a corrupted ``team.json``, another ``algo_class`` than the saved one, or agents' zips at
+        other step counts than ``team.json``
     """
     path = team_folder(path)
     meta_path = os.path.join(path, TEAM_FILE)
@@ -385,10 +394,12 @@ def read_team_file(path: str, algo_class: type[DecoOnPolicyAlgorithm] | None = N
             meta = json.load(f)
         if meta.get("format") != TEAM_FORMAT:
             raise ValueError(f"unknown format {meta.get('format')!r}")
-        algo = resolve_algorithm_class(meta["algorithm_class"], algo_class)
-        agents, edges, consensus = meta["agents"], meta["graph_edges"], dict(meta["consensus"])
+        saved_class, agents, edges = str(meta["algorithm_class"]), meta["agents"], meta["graph_edges"]
+        consensus = dict(meta["consensus"])
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"corrupted {meta_path}: {exc}") from exc
+    algo = resolve_algorithm_class(saved_class, algo_class, repr(path))
+    check_step_counts(path, meta.get("num_timesteps"), agents)
     graph = nx.Graph()
     graph.add_nodes_from(agents)
     graph.add_edges_from(tuple(e) for e in edges)

@@ -26,10 +26,9 @@ from sb3_deco.common.persistence import (
     check_fixed_agents,
     load_agent,
     read_team_file,
-    save_agents,
+    save_team,
     saved_n_envs,
     team_file_header,
-    write_team_file,
 )
 from sb3_deco.common.team_acting import act, encode, eval_env, fresh_estimator_r2
 from sb3_deco.common.team_builder import (
@@ -395,15 +394,17 @@ class DecoTeam:
     # ------------------------------------------------------------------ persistence (sb3_deco.common.persistence)
     def save(self, path: str, include_replay: bool = False) -> None:
         """
-        Write ``<agent>.zip`` (a plain SB3 model file) for each agent and ``team.json`` in folder ``path``.
+        Write ``<agent>.zip`` (a plain SB3 model file) for each agent and ``team.json`` in folder ``path``,
+        atomically: ``path`` holds the complete previous save or the complete new one, whatever happens
+        (:mod:`~sb3_deco.common.persistence`).
 
-        :param path: the folder (created if needed); a path ending in ``.zip`` or naming a file is refused
+        :param path: the folder (created if needed, replaced as a whole); a path ending in ``.zip``, naming a file,
+            or a folder holding other files than a saved team's is refused before anything is written
         :param include_replay: also write each agent's reward replay (``<agent>.replay.pt``), so that a reloaded
             team's estimators fit on the same samples as an uninterrupted run
+        :raises OSError: on one line naming ``path`` if writing failed (e.g. a full disk); the previous save stays
         """
-        save_agents(self.models, path, include_replay)
-        if self.writes_team_file:
-            write_team_file(path, self._team_file_data())
+        save_team(self.models, path, include_replay, self._team_file_data() if self.writes_team_file else None)
 
     def _team_file_data(self) -> dict[str, Any]:
         """:return: what ``team.json`` holds: the agents, graph, consensus settings and state, spaces, step count"""
