@@ -236,6 +236,13 @@ class SumoParallelEnv(ParallelEnv, EzPickle):
         return self.action_spaces[agent]
 
     @property
+    def graph(self) -> Any:
+        """The road network's signal graph on the agents (:func:`sb3_deco_envs.sumo_graph.env_graph`)."""
+        from sb3_deco_envs.sumo_graph import env_graph
+
+        return env_graph(self)
+
+    @property
     def simulation_running(self) -> bool:
         """Whether this env's SUMO simulation is running (sumo-rl holds a connection)."""
         return getattr(getattr(self, "sumo_env", None), "sumo", None) is not None

@@ -1,6 +1,7 @@
 """Bad input fails before training with a message that names the problem and says what to do."""
 
 import io
+import re
 import shutil
 import zipfile
 
@@ -173,3 +174,101 @@ def test_an_agent_that_leaves_early_is_named_with_what_to_do():
     team = DecoTeam(QDeco, lambda: LeavingAgentEnv(), nx.path_graph(3), n_envs=1, **SMALL)
     with pytest.raises(ValueError, match=r"\['agent_2'\] ended the episode .*\['agent_0', 'agent_1'\] go on.*Keep"):
         team.learn(16)
+
+
+# ------------------------------------------------------------------ predict's observation
+@pytest.fixture(scope="module")
+def tiny_team():
+    return DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), **SMALL)
+
+
+def test_predict_names_a_missing_agent_and_acts_for_those_present_with_partial(tiny_team):
+    obs, _ = TinyTeamEnv().reset(seed=0)
+    del obs["agent_1"]
+    with pytest.raises(ValueError, match=r"observation lacks the agent\(s\) \['agent_1'\]: .*partial=True"):
+        tiny_team.predict(obs)
+    actions, _ = tiny_team.predict(obs, partial=True)
+    assert sorted(actions) == ["agent_0", "agent_2"]
+
+
+def test_predict_names_the_agent_and_the_shapes_of_a_wrong_observation(tiny_team):
+    obs, _ = TinyTeamEnv().reset(seed=0)
+    obs["agent_2"] = np.zeros(3, np.float32)
+    with pytest.raises(ValueError, match=r"agent_2's observation has shape \(3,\); .*expects \(2,\)"):
+        tiny_team.predict(obs)
+    batch = {a: np.zeros((4, 2), np.float32) for a in tiny_team.agents}  # a batch of 4 passes
+    assert np.shape(tiny_team.predict(batch)[0]["agent_0"]) == (4,)
+
+
+@pytest.mark.parametrize("observation", [[np.zeros(2)] * 3, np.zeros((3, 2)), "agent_0"])
+def test_predict_refuses_anything_but_a_dict_with_a_clear_message(tiny_team, observation):
+    with pytest.raises(ValueError, match=r"observation must be a dict agent -> observation .*got (list|ndarray|str)"):
+        tiny_team.predict(observation)
+
+
+# ------------------------------------------------------------------ range checks
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"gamma": 1.5}, r"gamma must be a number in \(0, 1\], got 1.5"),
+        ({"gamma": 0.0}, r"gamma must be a number in \(0, 1\], got 0.0"),
+        ({"gae_lambda": -0.1}, r"gae_lambda must be a number in \[0, 1\], got -0.1"),
+        ({"learning_rate": -0.1}, r"learning_rate must be a number >= 0, got -0.1"),
+        ({"learning_rate": lambda p: -p}, r"learning_rate \(a schedule, at progress 1\) must be a number >= 0"),
+        ({"critic_learning_rate": float("nan")}, r"critic_learning_rate must be a number >= 0, got nan"),
+        ({"clip_range": -1}, r"clip_range must be a number > 0, got -1"),
+        ({"ent_coef": -0.01}, r"ent_coef must be a number >= 0"),
+        ({"vf_coef": -1}, r"vf_coef must be a number >= 0"),
+        ({"max_grad_norm": 0}, r"max_grad_norm must be a number > 0"),
+        ({"n_steps": 0}, r"n_steps must be an integer >= 1, got 0"),
+        ({"batch_size": 0}, r"batch_size must be an integer >= 1, got 0"),
+        ({"n_epochs": 0}, r"n_epochs must be an integer >= 1, got 0"),
+        ({"estimator_learning_rate": -1.0}, r"estimator_learning_rate must be a number >= 0"),
+        ({"mu_learning_rate": -0.5}, r"mu_learning_rate must be a number >= 0"),
+        ({"estimator_batch_size": 0}, r"estimator_batch_size must be an integer >= 1"),
+        ({"estimator_epochs": 0}, r"estimator_epochs must be an integer >= 1"),
+        ({"estimator_buffer_size": -1}, r"estimator_buffer_size must be an integer >= 0"),
+        ({"estimator_max_grad_norm": -1.0}, r"estimator_max_grad_norm must be a number > 0"),
+        ({"n_baseline_samples": 0}, r"n_baseline_samples must be an integer >= 1"),
+        ({"env_workers": -1}, r"env_workers must be an integer >= 0"),
+        ({"torch_threads": 0}, r"torch_threads must be an integer >= 1"),
+        ({"memory_limit": 0}, r"memory_limit must be a number > 0"),
+        ({"consensus_kwargs": {"rounds": -1}}, r"rounds must be >= 0"),
+    ],
+)
+def test_out_of_range_numbers_are_refused_by_name(kwargs, message):
+    with pytest.raises(ValueError, match=message) as info:
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), **{**SMALL, **kwargs})
+    assert "\n" not in str(info.value)
+
+
+def test_a_batch_larger_than_the_rollout_is_warned_about_once_as_sb3_does():
+    with pytest.warns(UserWarning, match=r"batch_size=16 is larger than the rollout \(n_steps \* n_envs = 8 \* 1"):
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), **SMALL)
+    with pytest.warns(UserWarning, match=r"batch_size=12 does not divide the rollout .* truncated minibatch of 4"):
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), n_envs=2, **{**SMALL, "batch_size": 12})
+
+
+@pytest.mark.parametrize("steps", [0, -5, 2.5])
+def test_learn_refuses_fewer_than_one_step(steps):
+    team = DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), n_envs=2, **SMALL)
+    with pytest.raises(ValueError, match=rf"total_timesteps must be an integer >= 1 .*got {steps}"):
+        team.learn(steps)
+    assert team.num_timesteps == 0
+
+
+@pytest.mark.parametrize(
+    ("graph", "fix"), [(nx.DiGraph(nx.path_graph(3)), "G.to_undirected()"), (nx.MultiGraph(nx.path_graph(3)), "")]
+)
+def test_directed_and_multi_graphs_are_refused_with_the_conversion(graph, fix):
+    fix = re.escape(fix or "networkx.Graph(G)")
+    with pytest.raises(
+        ValueError, match=rf"graph must be an undirected networkx.Graph, got a {type(graph).__name__}.*{fix}"
+    ):
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), graph, **SMALL)
+
+
+@pytest.mark.parametrize("n_episodes", [0, -1])
+def test_evaluate_refuses_no_episodes(tiny_team, n_episodes):
+    with pytest.raises(ValueError, match=rf"n_episodes must be an integer >= 1 .*got {n_episodes}"):
+        tiny_team.evaluate(n_episodes=n_episodes)

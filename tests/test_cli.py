@@ -188,3 +188,156 @@ def test_envs_are_found_by_their_entry_points_and_a_renamed_module_still_resolve
     # A run configured before the test beds' package was renamed names the old module.
     spec, factory = resolve_env("envs.spread:parallel_env")
     assert spec == "sb3_deco_envs.spread:parallel_env" and factory is sb3_deco_envs.spread.parallel_env
+
+
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        (["gamma:1.5"], r"argument -params: gamma must be a number in \(0, 1\], got 1.5$"),
+        (["learning_rate:-0.1"], r"argument -params: learning_rate must be a number >= 0, got -0.1$"),
+        (["clip_range:-1"], r"argument -params: clip_range must be a number > 0, got -1$"),
+        (["batch_size:0"], r"argument -params: batch_size must be an integer >= 1, got 0$"),
+        (["n_steps:0"], r"argument -params: n_steps must be an integer >= 1, got 0$"),
+        (["env_workers:-1"], r"argument -params: cannot build a QDeco team .*env_workers must be an integer >= 0"),
+    ],
+)
+def test_out_of_range_hyperparameters_are_refused_before_the_run_folder(tmp_path, capsys, params, message):
+    logs = tmp_path / "logs"
+    assert main(["train", "-f", str(logs), "--timesteps", "64", "-params", *params]) == 2
+    err = capsys.readouterr().err.strip()
+    assert re.search(message, err) and "\n" not in err, err
+    assert not logs.exists()
+
+
+def test_out_of_range_yaml_hyperparameters_name_the_file(tmp_path, capsys):
+    hyper = tmp_path / "h.yml"
+    hyper.write_text("qdeco:\n  n_envs: 2\n  gae_lambda: 1.2\n")
+    assert main(["train", "--hyperparams", str(hyper), "-f", str(tmp_path / "logs"), "--timesteps", "64"]) == 2
+    err = capsys.readouterr().err
+    assert re.search(
+        rf"argument --hyperparams \({re.escape(str(hyper))}\): gae_lambda must be a number in \[0, 1\]", err
+    )
+    assert not (tmp_path / "logs").exists()
+
+
+#: A module beside the user (in the working folder): envs without render_mode, with a graph, and one that is
+#: interrupted (Ctrl-C) once at its 40th step.
+LOCAL_MODULE = """
+import networkx as nx
+from tests.conftest import TinyTeamEnv
+
+INTERRUPT = [40]
+
+
+class GraphEnv(TinyTeamEnv):
+    graph = nx.Graph([("agent_0", "agent_2"), ("agent_2", "agent_1")])
+
+
+class InterruptedEnv(TinyTeamEnv):
+    steps = 0
+
+    def step(self, actions):
+        InterruptedEnv.steps += 1
+        if INTERRUPT and InterruptedEnv.steps == INTERRUPT[0]:
+            INTERRUPT.clear()
+            raise KeyboardInterrupt
+        return super().step(actions)
+
+
+def plain(n_agents=3):
+    return TinyTeamEnv(n_agents=n_agents)
+
+
+def with_graph():
+    return GraphEnv()
+
+
+def interrupted():
+    return InterruptedEnv()
+
+
+def star(env):
+    return nx.star_graph(len(env.possible_agents) - 1)
+
+
+def directed(env):
+    return nx.DiGraph(nx.path_graph(len(env.possible_agents)))
+"""
+SMALL_RUN = ["--timesteps", "64", "--n-envs", "1", "-params", "n_steps:16", "batch_size:16", "--verbose", "0"]
+
+
+@pytest.fixture
+def local_module(tmp_path, monkeypatch):
+    """:return: the name of a fresh module in the working folder (not on the path until the CLI puts it there)"""
+    import sys
+
+    name = "user_envs_" + re.sub(r"\W", "_", tmp_path.name)  # one per test: no module cached from another
+    (tmp_path / f"{name}.py").write_text(LOCAL_MODULE)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    yield name
+    sys.modules.pop(name, None)
+
+
+def test_an_env_module_in_the_working_folder_is_found_and_render_needs_render_mode(local_module, capsys):
+    assert main(["train", "--env", f"{local_module}:plain", "-f", "logs", *SMALL_RUN]) == 0
+    run = os.path.join("logs", f"qdeco_{local_module}_plain_1")
+    assert os.path.exists(os.path.join(run, "team", "team.json"))
+    assert main(["render", run, "--out", "ep.gif"]) == 2
+    err = capsys.readouterr().err
+    assert re.search(
+        rf"^sb3-deco render: error: the env factory {local_module}:plain has no render_mode parameter", err
+    )
+    assert err.count("\n") == 1 and not os.path.exists("ep.gif")
+
+
+def test_graph_env_and_a_graph_function_pick_the_graph(local_module, capsys):
+    assert main(["train", "--env", f"{local_module}:with_graph", "--graph", "env", "-f", "logs", *SMALL_RUN]) == 0
+    config = yaml.safe_load(open(os.path.join("logs", f"qdeco_{local_module}_with_graph_1", "config.yml")))
+    assert sorted(map(sorted, config["graph_edges"])) == [["agent_0", "agent_2"], ["agent_1", "agent_2"]]
+    assert (
+        main(["train", "--env", f"{local_module}:plain", "--graph", f"{local_module}:star", "-f", "g", *SMALL_RUN]) == 0
+    )
+    config = yaml.safe_load(open(os.path.join("g", f"qdeco_{local_module}_plain_1", "config.yml")))
+    assert sorted(map(sorted, config["graph_edges"])) == [["agent_0", "agent_1"], ["agent_0", "agent_2"]]
+    refused = [
+        ("env", r"argument --graph: env has no graph of its own \(TinyTeamEnv"),
+        (f"{local_module}:directed", r"argument --graph: .*got a DiGraph.*G.to_undirected\(\)"),
+    ]
+    for graph, message in refused:
+        assert main(["train", "--env", f"{local_module}:plain", "--graph", graph, "-f", "refused", *SMALL_RUN]) == 2
+        err = capsys.readouterr().err
+        assert re.search(message, err) and err.count("\n") == 1, err
+    assert not os.path.exists("refused")
+
+
+def test_ctrl_c_saves_says_how_to_resume_and_resume_continues_the_step_count(local_module, capsys):
+    args = ["train", "--env", f"{local_module}:interrupted", "-f", "logs", "--save-freq", "1000", *SMALL_RUN]
+    assert main([*args, "--timesteps", "96"]) == 130  # the last --timesteps counts
+    run = os.path.join("logs", f"qdeco_{local_module}_interrupted_1")
+    err = capsys.readouterr().err
+    assert re.fullmatch(
+        rf"sb3-deco train: interrupted at (\d+) joint steps; saved \S+checkpoints\S+; resume with: "
+        rf"sb3-deco resume {re.escape(run)}\n",
+        err,
+    ), err
+    steps = int(re.search(r"at (\d+) joint", err).group(1))
+    assert 32 <= steps < 96 and not os.path.exists(os.path.join(run, "team"))
+    assert main(["resume", run, "--verbose", "0"]) == 0
+    saved = json.load(open(os.path.join(run, "team", "team.json")))
+    assert saved["num_timesteps"] == steps + 64  # continued from the checkpoint's count to the run's 96, whole rollouts
+    monitor = open(os.path.join(run, "team.monitor.csv")).read().splitlines()
+    assert sum(line.startswith("r,") for line in monitor) == 1  # one CSV, appended to
+    assert main(["resume", run]) == 2
+    err = capsys.readouterr().err
+    assert re.search(r"resume: error: argument --timesteps: .* has trained \d+ of its 96 .*pass a larger total", err)
+
+
+def test_sumo_copies_get_their_worker_processes_and_the_road_network_graph(tmp_path):
+    sumo = pytest.importorskip("sb3_deco_envs.sumo", reason="needs sumo-rl and SUMO: pip install sb3_deco[sumo]")
+    args = ["train", "--env", "sb3_deco_envs.sumo:grid4x4", "--n-envs", "2", "--graph", "env", "-f", str(tmp_path)]
+    env_kwargs = ["--env-kwargs", "num_seconds:10", "sumo_warnings:False"]  # episodes of 2 steps
+    assert main([*args, *env_kwargs, "--timesteps", "4", "-params", "n_steps:2", "batch_size:4", "--verbose", "0"]) == 0
+    config = yaml.safe_load((tmp_path / "qdeco_sumo_grid4x4_1" / "config.yml").read_text())
+    assert config["hyperparams"]["env_workers"] == sumo.copies_kwargs(2)["env_workers"]
+    assert len(config["graph_edges"]) == 24  # the 4x4 grid's signal graph: 2 * 4 * 3 streets between signals

@@ -37,7 +37,7 @@ from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
 from stable_baselines3.common.utils import obs_as_tensor
 
-from sb3_deco.common import agent_rng, agent_setup, agent_update, divergence, estimation
+from sb3_deco.common import agent_rng, agent_setup, agent_update, divergence, estimation, param_checks
 from sb3_deco.common.agent_setup import CRITIC_INPUTS as CRITIC_INPUTS
 from sb3_deco.common.agent_setup import CRITIC_SEED_OFFSET as CRITIC_SEED_OFFSET
 from sb3_deco.common.agent_setup import MU_SOURCES as MU_SOURCES
@@ -216,6 +216,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
+        # Out-of-range numbers fail here, by name, not in the middle of a rollout.
+        param_checks.check_learner_numbers(locals())
         super().__init__(
             policy,  # type: ignore[arg-type]
             env,  # type: ignore[arg-type]
@@ -259,8 +261,6 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         #: Running statistics of the inputs and rewards (None unless ``normalize``); kept by a reload.
         self.normalizer: AgentNormalizer | None = None
         self.n_baseline_samples = n_baseline_samples
-        if not (isinstance(critic_epochs, int) and critic_epochs >= 0):
-            raise ValueError(f"critic_epochs must be an integer >= 0, got {critic_epochs!r}")
         self.critic_epochs = critic_epochs
         self.q_advantage = q_advantage
         self.estimator_seed = estimator_seed
@@ -283,6 +283,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
                     "sb3_deco.DecoTeam(...), or pass state_space and joint_action_spaces"
                 )
             self._check_spaces()
+            if _init_setup_model:  # not for load's placeholder, whose settings are the defaults
+                param_checks.warn_truncated_minibatch(batch_size, n_steps, self.n_envs, type(self).__name__)
         if _init_setup_model:
             self._setup_model()
 

@@ -28,11 +28,21 @@ def check_n_envs(n_envs: Any) -> int:
 
 
 def check_graph(graph: Any, n_agents: int) -> None:
-    """:raises ValueError: if ``graph`` is not a networkx graph (the consensus manager checks its nodes and edges)"""
+    """
+    :raises ValueError: if ``graph`` is not a plain undirected networkx graph (the consensus manager checks its
+        nodes and edges); a directed or multi-graph is refused rather than silently made undirected
+    """
     if not isinstance(graph, nx.Graph):
         raise ValueError(
             f"graph must be a networkx.Graph whose nodes are the agents (names, or 0..{n_agents - 1}), e.g. "
             f"networkx.cycle_graph({n_agents}); got {type(graph).__name__}"
+        )
+    if graph.is_directed() or graph.is_multigraph():
+        # Consensus exchanges both ways over every edge: a one-way link cannot be honoured.
+        fix = "G.to_undirected()" if not graph.is_multigraph() else "networkx.Graph(G)"
+        raise ValueError(
+            f"graph must be an undirected networkx.Graph, got a {type(graph).__name__}: consensus exchanges over "
+            f"each edge both ways; pass {fix} if that is what you mean"
         )
 
 

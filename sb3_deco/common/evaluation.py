@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 from pettingzoo import ParallelEnv
 
+from sb3_deco.common.param_checks import check_n_episodes
+
 ActFn = Callable[[dict[str, Any]], dict[str, Any]]
 
 
@@ -78,7 +80,9 @@ def run_episodes(
         env's own ``info_keys``, :func:`env_info_keys`)
     :param team_agents: the agents whose mean reward is ``r̄`` (all of them by default)
     :return: the per-episode statistics
+    :raises ValueError: for ``n_episodes < 1`` (the mean of no episodes is not a result)
     """
+    n_episodes = check_n_episodes(n_episodes)
     agents = list(env.possible_agents)
     info_keys = env_info_keys(env) if info_keys is None else tuple(info_keys)
     team = list(team_agents) if team_agents is not None else agents

@@ -31,7 +31,7 @@ from sb3_deco.common.persistence import (
     team_file_header,
     write_team_file,
 )
-from sb3_deco.common.team_acting import act, encode, eval_env, fresh_estimator_r2
+from sb3_deco.common.team_acting import act, check_observation, encode, eval_env, fresh_estimator_r2
 from sb3_deco.common.team_builder import (
     JointEnv,
     build_joint_env,
@@ -297,6 +297,7 @@ class DecoTeam:
         state: Any = None,
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
+        partial: bool = False,
     ) -> tuple[dict[str, np.ndarray], Any]:
         """
         Every agent acts on its own observation (decentralised execution).
@@ -306,13 +307,12 @@ class DecoTeam:
         :param state: unused (no recurrent policies), returned as is
         :param episode_start: unused
         :param deterministic: take each policy's mode instead of sampling
+        :param partial: act only for the agents present, where a PettingZoo env has dropped those that left the
+            episode (by default every agent's observation is required)
         :return: agent -> action (or batch of actions), and ``state``
+        :raises ValueError: for a missing or unknown agent, or an observation of the wrong shape, named
         """
-        unknown = set(observation) - set(self.env_agents)
-        if unknown:
-            raise ValueError(
-                f"observation has keys {sorted(unknown)} that are not agents of this env {self.env_agents}"
-            )
+        check_observation(self, observation, partial)
         encoded = {
             a: encode(self.joint_env.raw_observation_spaces[self._env_index[a]], o) for a, o in observation.items()
         }
@@ -367,7 +367,8 @@ class DecoTeam:
         :return: the statistics (:class:`~sb3_deco.common.evaluation.EpisodeStats`)
         """
         env = self._eval_env()
-        policy = lambda obs: self.predict(obs, deterministic=deterministic)[0]  # noqa: E731
+        # An env whose agents leave mid-episode gives only the live agents' observations.
+        policy = lambda obs: self.predict(obs, deterministic=deterministic, partial=True)[0]  # noqa: E731
         stats = run_episodes(env, policy, n_episodes, seed, info_keys=info_keys, team_agents=self.agents)
         if self._factory is None:
             # The training env itself was used: the next learn() must start a fresh episode.

@@ -7,7 +7,7 @@ how well the agents' reward estimators know the team reward.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -31,6 +31,42 @@ def encode(space: spaces.Space, obs: Any) -> Any:
     if isinstance(obs, list):
         return np.stack([encode_observation(space, o) for o in obs])
     return encode_observation(space, obs)
+
+
+def check_observation(team: Any, observation: Any, partial: bool) -> None:
+    """
+    :param team: the team (its env agents, learners held here and fixed policies)
+    :param observation: what :meth:`~sb3_deco.common.team.DecoTeam.predict` was given
+    :param partial: accept a dict without some agents (PettingZoo envs drop the agents that have left)
+    :raises ValueError: for anything but a dict, keys that are not the env's agents, a missing agent (unless
+        ``partial``), or an observation of the wrong shape, naming the agent and the shape expected
+    """
+    if not isinstance(observation, Mapping):
+        raise ValueError(
+            f"observation must be a dict agent -> observation (as the env's reset and step return), got "
+            f"{type(observation).__name__}; e.g. team.predict(dict(zip({team.env_agents[:2]}, ...)))"
+        )
+    unknown = sorted(set(observation) - set(team.env_agents), key=str)
+    if unknown:
+        raise ValueError(f"observation has keys {unknown} that are not agents of this env {team.env_agents}")
+    # The agents this process acts for: all of them, or a split team's own (and the fixed policies).
+    acting = [a for a in team.env_agents if a in team.models or a in team.fixed_policies]
+    missing = [a for a in acting if a not in observation]
+    if missing and not partial:
+        raise ValueError(
+            f"observation lacks the agent(s) {missing}: pass every agent's observation, or predict(..., "
+            "partial=True) to act only for the agents present (e.g. where agents have left the episode)"
+        )
+    for agent, obs in observation.items():
+        space = team.joint_env.raw_observation_spaces[team._env_index[agent]]
+        if isinstance(space, STRUCTURED_SPACES) or space.shape is None:
+            continue  # Dict / Tuple observations: their encoding checks them
+        shape, expected = np.shape(obs), tuple(space.shape)
+        if shape != expected and shape[1:] != expected:
+            raise ValueError(
+                f"{agent}'s observation has shape {shape}; its observation space {space} expects {expected} "
+                f"(one observation) or (n, *{expected}) (a batch)"
+            )
 
 
 def fixed_action(policy: Any, obs: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from sb3_deco.common.env_resolution import check_n_envs
+from sb3_deco.common.param_checks import check_team_numbers
 
 #: How the agents draw their random numbers (``DecoTeam(rng_streams=...)``).
 RNG_STREAMS = ("global", "agent")
@@ -101,6 +102,7 @@ class TeamConfig:
         self.rng_streams = check_rng_streams(self.rng_streams)
         self.estimator_kappa = check_kappa(self.estimator_kappa)
         self.stack_agents = bool(self.stack_agents)
+        check_team_numbers(self.env_workers, self.torch_threads, self.memory_limit)
 
     def saved(self) -> dict[str, Any]:
         """:return: the options ``team.json`` records, ``name -> value``"""

@@ -21,6 +21,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.normalization import set_team_reward_scale
+from sb3_deco.common.param_checks import check_total_timesteps
 from sb3_deco.common.stacked_estimation import finish_rollouts, local_updates
 from sb3_deco.common.stacked_update import StackedActors, acting_obstacle, stacking_obstacle, train_stacked
 from sb3_deco.common.team_acting import fixed_action
@@ -90,6 +91,7 @@ class TeamLoop:
     ) -> None:
         """:meth:`DecoTeam.learn <sb3_deco.common.team.DecoTeam.learn>`: set up every agent as SB3's ``learn``
         does, then :meth:`run`."""
+        total_timesteps = check_total_timesteps(total_timesteps)
         team = self.team
         tb_log_name = tb_log_name or team.algo_class.__name__
         models = list(team.models.values())

@@ -1,0 +1,209 @@
+"""``sb3-deco train`` and ``sb3-deco resume``: a team trained into a run folder, and a run continued from it.
+
+``train`` checks every argument, builds the env once and constructs the team before the run folder exists, so a
+refused command leaves nothing behind. Both save checkpoints while training (and on Ctrl-C, after which they say
+where and how to resume) and the final team at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+from typing import Any
+
+import numpy as np
+import yaml
+
+import sb3_deco
+from sb3_deco.cli_checks import CLIError, check_hyperparams, env_short_name, next_run_dir, parse_kwargs
+from sb3_deco.cli_setup import (
+    ALGOS,
+    CONFIG_FILE,
+    ENVS,
+    env_copies_kwargs,
+    find_run,
+    latest_team,
+    load_hyperparams,
+    make_graph,
+    one_line,
+    resolve_env,
+    run_env,
+    saved_steps,
+)
+from sb3_deco.common.callbacks import BEST_FILE, TeamCheckpointCallback, TeamEvalCallback
+from sb3_deco.common.consensus import ConsensusManager
+from sb3_deco.common.env_resolution import probe_agents
+from sb3_deco.common.param_checks import check_learner_numbers
+from sb3_deco.common.persistence import team_folder
+from sb3_deco.common.team import DecoTeam
+
+#: ``train``'s options that ``resume`` reuses, as ``config.yml`` records them (with ``train``'s defaults).
+RUN_OPTIONS = {"save_freq": 100_000, "eval_freq": 0, "eval_episodes": 20, "eval_seed": 10_000, "tensorboard": False}
+#: The team's own keys of a run's hyperparameters that a load takes again (the others are saved with the team).
+LOAD_KEYS = ("env_workers", "torch_threads", "memory_limit")
+
+
+class TrainingInterrupted(Exception):
+    """Ctrl-C during ``train`` or ``resume``: the message says where the checkpoint is and how to go on."""
+
+
+def cmd_train(args: argparse.Namespace) -> str:
+    # Everything is checked, the env built once and the team constructed before the run folder exists.
+    if args.algo not in ALGOS:
+        raise CLIError(f"argument --algo: unknown algorithm {args.algo!r}: use one of {sorted(ALGOS)}")
+    algo_class = ALGOS[args.algo]
+    env_spec, factory = resolve_env(args.env)
+    params = load_hyperparams(args.env, args.algo, args.hyperparams)
+    overrides = parse_kwargs(args.hyperparams_override, "-params/--hyperparams-override")
+    params.update(overrides)
+    file = f"--hyperparams ({args.hyperparams})" if args.hyperparams else f"the shipped hyperparameters of {args.env}"
+
+    def source(key: str) -> str:
+        if key == "n_envs" and args.n_envs is not None:
+            return "--n-envs"
+        return "-params" if key in overrides else file
+
+    check_hyperparams(algo_class, DecoTeam, params, source)
+    try:
+        check_learner_numbers(params)
+    except ValueError as exc:
+        raise CLIError(f"argument {source(str(exc).split()[0])}: {one_line(exc)}") from exc  # it names the key
+    cli_env_kwargs = parse_kwargs(args.env_kwargs, "--env-kwargs")
+    env_kwargs = {**(params.pop("env_kwargs", None) or {}), **cli_env_kwargs}
+    if args.n_envs is not None:
+        params["n_envs"] = args.n_envs
+    if "env_workers" not in params:  # an env that needs a process per copy (SUMO with libsumo) gets them
+        params.update(env_copies_kwargs(factory, int(params.get("n_envs", 1))))
+    try:
+        agents = probe_agents(factory, env_kwargs)
+    except ValueError as exc:
+        argument = "--env-kwargs" if cli_env_kwargs else "--env"
+        raise CLIError(
+            f"argument {argument}: {env_spec}(**{env_kwargs}) failed ({exc}); pass keywords that the env accepts"
+        ) from exc
+    graph = make_graph(args.graph, agents, args.graph_seed, lambda: factory(**env_kwargs))
+    try:
+        ConsensusManager(graph, agents)
+    except ValueError as exc:
+        raise CLIError(f"argument --graph: {one_line(exc)}") from exc
+    run_dir = next_run_dir(args.log_folder, f"{args.algo}_{args.env if args.env in ENVS else env_short_name(env_spec)}")
+    try:
+        team = DecoTeam(
+            algo_class,
+            lambda: factory(**env_kwargs),
+            graph,
+            seed=args.seed,
+            verbose=args.verbose,
+            tensorboard_log=os.path.join(run_dir, "tb") if args.tensorboard else None,
+            monitor_dir=run_dir,
+            **params,
+        )
+    except (ValueError, TypeError, AssertionError) as exc:
+        text = one_line(exc)
+        # The constructors name the parameter they refuse: point at the argument that set it.
+        named = [key for key in params if re.search(rf"\b{re.escape(key)}\b", text)]
+        where = f"argument {source(named[0])}: " if named else ""
+        raise CLIError(f"{where}cannot build a {algo_class.__name__} team on {env_spec}: {text}") from exc
+    os.makedirs(run_dir)
+    config = {
+        "algo": args.algo,
+        "env": env_spec,
+        "env_kwargs": env_kwargs,
+        "graph": args.graph,
+        "graph_edges": [
+            [agents[u] if isinstance(u, int) else u, agents[v] if isinstance(v, int) else v] for u, v in graph.edges()
+        ],
+        "timesteps": args.timesteps,
+        "seed": args.seed,
+        "hyperparams": params,
+        "options": {key: getattr(args, key) for key in RUN_OPTIONS},
+        "sb3_deco_version": sb3_deco.__version__,
+    }
+    write_config(run_dir, config)
+    train_run(team, run_dir, config, args.timesteps, args, resuming=False)
+    print(f"trained {args.algo} on {env_spec} for {team.num_timesteps} joint steps; run folder {run_dir}")
+    return run_dir
+
+
+def cmd_resume(args: argparse.Namespace) -> str:
+    run_dir, config = find_run(args.path)
+    if os.path.abspath(args.path) != run_dir:
+        raise CLIError(f"argument path: {args.path!r} is inside the run folder {run_dir!r}; pass the run folder")
+    folder = latest_team(run_dir)
+    done, total = saved_steps(folder), args.timesteps or int(config["timesteps"])
+    if done >= total:
+        raise CLIError(
+            f"argument --timesteps: {run_dir} has trained {done} of its {total} joint steps; pass a larger total "
+            "--timesteps to train on"
+        )
+    options = {**RUN_OPTIONS, **(config.get("options") or {})}
+    hyper = config.get("hyperparams") or {}
+    team = DecoTeam.load(
+        team_folder(folder),
+        env=run_env(config),
+        verbose=args.verbose,
+        tensorboard_log=os.path.join(run_dir, "tb") if options["tensorboard"] else None,
+        monitor_dir=run_dir,
+        **{key: hyper[key] for key in LOAD_KEYS if key in hyper},
+    )
+    if total != config["timesteps"]:
+        write_config(run_dir, {**config, "timesteps": total})
+    train_run(team, run_dir, config, total - done, argparse.Namespace(**options, **vars(args)), resuming=True)
+    print(f"resumed {run_dir} from {done} to {team.num_timesteps} joint steps")
+    return run_dir
+
+
+def write_config(run_dir: str, config: dict[str, Any]) -> None:
+    with open(os.path.join(run_dir, CONFIG_FILE), "w") as f:
+        yaml.safe_dump(config, f, sort_keys=False)
+
+
+def train_run(
+    team: DecoTeam, run_dir: str, config: dict[str, Any], steps: int, args: argparse.Namespace, resuming: bool
+) -> None:
+    """
+    Train ``team`` for ``steps`` more joint steps with the run's checkpoints and evaluations, then save it.
+
+    :raises TrainingInterrupted: on Ctrl-C, once the checkpoint callback has saved the team
+    """
+    checkpoints = TeamCheckpointCallback(args.save_freq, os.path.join(run_dir, "checkpoints"))
+    callbacks: list[Any] = [checkpoints]
+    if args.eval_freq:
+        evaluation = TeamEvalCallback(
+            args.eval_freq,
+            n_eval_episodes=args.eval_episodes,
+            eval_seed=args.eval_seed,
+            best_model_save_path=os.path.join(run_dir, "best"),
+            log_path=os.path.join(run_dir, "eval"),
+            verbose=args.verbose,
+        )
+        if resuming:
+            restore_evaluations(evaluation, run_dir)
+        callbacks.append(evaluation)
+    try:
+        team.learn(steps, callback=callbacks, progress_bar=args.progress_bar, reset_num_timesteps=not resuming)
+        team.save(os.path.join(run_dir, "team"))
+    except KeyboardInterrupt:
+        team.close()
+        where = checkpoints.last_saved or "no checkpoint (interrupted before training started)"
+        raise TrainingInterrupted(
+            f"interrupted at {team.num_timesteps} joint steps; saved {where}; resume with: sb3-deco resume {run_dir}"
+        ) from None
+    team.close()
+
+
+def restore_evaluations(evaluation: TeamEvalCallback, run_dir: str) -> None:
+    """Give a resumed run's evaluation callback the earlier rows of ``evaluations.npz`` and the best return."""
+    path = os.path.join(run_dir, "eval", "evaluations.npz")
+    if os.path.exists(path):
+        with np.load(path) as data:
+            evaluation.timesteps = [int(t) for t in data["timesteps"]]
+            evaluation.results = data["results"].tolist()
+            evaluation.scores = data["scores"].tolist()
+            evaluation.ep_lengths = data["ep_lengths"].tolist()
+    try:
+        with open(os.path.join(team_folder(os.path.join(run_dir, "best")), BEST_FILE)) as f:
+            evaluation.best_mean_return = float(yaml.safe_load(f)["mean_return"])
+    except FileNotFoundError:
+        pass  # no best team yet: the first evaluation sets it
