@@ -5,9 +5,10 @@ given. The learner's constructor (:func:`check_learner_numbers`), the team's opt
 ``learn`` (:func:`check_total_timesteps`) and the evaluations (:func:`check_n_episodes`) call them, so a bad value
 fails where it is passed, not in the middle of a rollout.
 
-Learning rates may be 0 (a frozen network, which the studies use to switch a part off); every other step size and
-count must be in its range. A ``batch_size`` that does not divide the rollout ``n_steps * n_envs`` (larger than it
-included) trains on a truncated minibatch: that is warned about, as SB3's PPO does, not refused.
+Learning rates and epochs may be 0 (a frozen network or no update, which the studies and tests use to switch a
+part off), gradient norms ``inf`` (no clipping); every other step size and count must be in its range. A
+``batch_size`` that does not divide the rollout ``n_steps * n_envs`` (larger than it included) trains on a
+truncated minibatch: that is warned about, as SB3's PPO does, not refused.
 """
 
 from __future__ import annotations
@@ -39,17 +40,21 @@ def check_int(name: str, value: Any, low: int) -> int:
     return int(value)
 
 
-def check_number(name: str, value: Any, low: float, high: float = math.inf, low_open: bool = False) -> float:
+def check_number(
+    name: str, value: Any, low: float, high: float = math.inf, low_open: bool = False, allow_inf: bool = False
+) -> float:
     """
     :param name: the parameter's name
     :param value: its value
     :param low: the lower bound
     :param high: the upper bound (included)
     :param low_open: exclude ``low`` itself
+    :param allow_inf: accept ``inf`` too (a gradient norm that never clips)
     :return: ``value`` as a float
-    :raises ValueError: unless ``value`` is a finite number in the range
+    :raises ValueError: unless ``value`` is a finite number (or ``inf``, with ``allow_inf``) in the range
     """
-    number = float(value) if _is_number(value) else math.nan
+    infinite = allow_inf and isinstance(value, Real) and float(value) == math.inf
+    number = float(value) if _is_number(value) or infinite else math.nan
     if not ((number > low if low_open else number >= low) and number <= high):
         if high == math.inf:
             where = f"{'>' if low_open else '>='} {low:g}"
@@ -97,18 +102,18 @@ def check_learner_numbers(params: dict[str, Any]) -> None:
         "gae_lambda": (0.0, 1.0, False),
         "ent_coef": (0.0, math.inf, False),
         "vf_coef": (0.0, math.inf, False),
-        "max_grad_norm": (0.0, math.inf, True),
     }
     for name, (low, high, low_open) in ranges.items():
         if name in params:
             check_number(name, params[name], low, high, low_open)
-    if params.get("estimator_max_grad_norm") is not None:
-        check_number("estimator_max_grad_norm", params["estimator_max_grad_norm"], 0.0, low_open=True)
+    for name in ("max_grad_norm", "estimator_max_grad_norm"):  # inf: never clip; the estimator's None: plain SGD
+        if name in params and not (name == "estimator_max_grad_norm" and params[name] is None):
+            check_number(name, params[name], 0.0, low_open=True, allow_inf=True)
     lows = {
         "n_steps": 1,
         "batch_size": 1,
-        "n_epochs": 1,
-        "estimator_epochs": 1,
+        "n_epochs": 0,  # 0: no update, a fixed policy (the tests of rollouts and of μ use it)
+        "estimator_epochs": 0,
         "estimator_batch_size": 1,
         "estimator_buffer_size": 0,
         "n_baseline_samples": 1,
