@@ -73,8 +73,16 @@ def cmd_train(args: argparse.Namespace) -> str:
     env_kwargs = {**(params.pop("env_kwargs", None) or {}), **cli_env_kwargs}
     if args.n_envs is not None:
         params["n_envs"] = args.n_envs
-    if "env_workers" not in params:  # an env that needs a process per copy (SUMO with libsumo) gets them
-        params.update(env_copies_kwargs(factory, int(params.get("n_envs", 1))))
+    # An env that needs a process per copy (SUMO with libsumo) gets them, and fewer are refused.
+    needed = env_copies_kwargs(factory, int(params.get("n_envs", 1)))
+    if "env_workers" not in params:
+        params.update(needed)
+    elif needed and isinstance(params["env_workers"], int) and params["env_workers"] < needed["env_workers"]:
+        raise CLIError(
+            f"argument {source('env_workers')}: env_workers={params['env_workers']} is too few for "
+            f"{params.get('n_envs', 1)} copies of {env_spec}, which needs {needed['env_workers']} worker processes "
+            f"(one per copy); leave env_workers out to get them"
+        )
     try:
         agents = probe_agents(factory, env_kwargs)
     except ValueError as exc:

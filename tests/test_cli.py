@@ -341,3 +341,14 @@ def test_sumo_copies_get_their_worker_processes_and_the_road_network_graph(tmp_p
     config = yaml.safe_load((tmp_path / "qdeco_sumo_grid4x4_1" / "config.yml").read_text())
     assert config["hyperparams"]["env_workers"] == sumo.copies_kwargs(2)["env_workers"]
     assert len(config["graph_edges"]) == 24  # the 4x4 grid's signal graph: 2 * 4 * 3 streets between signals
+
+
+def test_too_few_sumo_workers_are_refused_before_the_run_folder(tmp_path, capsys):
+    sumo = pytest.importorskip("sb3_deco_envs.sumo", reason="needs sumo-rl and SUMO: pip install sb3_deco[sumo]")
+    if not sumo.copies_kwargs(2)["env_workers"]:
+        pytest.skip("TraCI steps every copy in one process")
+    args = ["train", "--env", "sb3_deco_envs.sumo:grid4x4", "--n-envs", "2", "-params", "env_workers:1"]
+    assert main([*args, "-f", str(tmp_path / "logs")]) == 2
+    err = capsys.readouterr().err
+    assert re.search(r"argument -params: env_workers=1 is too few for 2 copies .*needs 2 worker processes", err), err
+    assert err.count("\n") == 1 and not (tmp_path / "logs").exists()
