@@ -5,6 +5,7 @@
     sb3-deco train --algo qdeco --env spread --graph ring --timesteps 500000 [--hyperparams file.yaml] \\
         [--seed 0] [--n-envs 8] [-f logs/] [--env-kwargs continuous_actions:True reward_mode:nearest]
     sb3-deco resume logs/qdeco_spread_1 [--timesteps 1000000]
+    sb3-deco tune --algo qdeco --env spread --trials 20 --timesteps 50000 --seeds 2 --storage qdeco.db --out qdeco.yml
     sb3-deco evaluate logs/qdeco_spread_1 --episodes 100 [--seed 0]
     sb3-deco render logs/qdeco_spread_1 --out episode.gif
     sb3-deco plot logs/qdeco_spread_1 logs/qdeco_spread_2 --out curves.png
@@ -16,7 +17,8 @@ e.g. ``qdeco_simple_reference_v3_1`` for ``mpe2.simple_reference_v3:parallel_env
 other commands take a run folder, or any team folder inside one. Every argument is checked, and the env built once,
 before the run folder is created: a bad one gives a one-line error naming it, exit code 2, and no run folder.
 
-The commands live in :mod:`sb3_deco.cli_train` and :mod:`sb3_deco.cli_report`, what they resolve (env, graph,
+The commands live in :mod:`sb3_deco.cli_train`, :mod:`sb3_deco.cli_tune` and :mod:`sb3_deco.cli_report`, what they
+resolve (env, graph,
 hyperparameters, run folders) in :mod:`sb3_deco.cli_setup`, and the argument checks in :mod:`sb3_deco.cli_checks`.
 """
 
@@ -31,6 +33,7 @@ from sb3_deco.cli_checks import CLIError, non_negative_int, positive_float, posi
 from sb3_deco.cli_report import cmd_evaluate, cmd_plot, cmd_render
 from sb3_deco.cli_setup import ALGOS, ENVS, GRAPHS, load_hyperparams, make_graph, one_line, resolve_env
 from sb3_deco.cli_train import TrainingInterrupted, cmd_resume, cmd_train
+from sb3_deco.cli_tune import add_tune_parser
 
 __all__ = ["CLIError", "build_parser", "load_hyperparams", "main", "make_graph", "resolve_env"]
 
@@ -48,6 +51,22 @@ def _training_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--verbose", type=int, default=1)
 
 
+def _team_options(parser: argparse.ArgumentParser) -> None:
+    """The options that choose the team: ``train``'s and ``tune``'s."""
+    parser.add_argument("--algo", default="qdeco", help=f"one of {sorted(ALGOS)}")
+    parser.add_argument(
+        "--env", default="spread", help=f"{sorted(ENVS)} or module:factory (the working folder is on the path)"
+    )
+    parser.add_argument("--env-kwargs", nargs="*", metavar="KEY:VALUE", help="env keywords, e.g. N:3")
+    parser.add_argument(
+        "--graph", default="ring", help=f"{list(GRAPHS)}, module:function (of the env) or an edge-list / GraphML file"
+    )
+    parser.add_argument("--graph-seed", type=int, default=0, help="seed of --graph random")
+    parser.add_argument("--hyperparams", help="a YAML file (algorithm -> keywords); the shipped one by default")
+    parser.add_argument("--hyperparams-override", "-params", nargs="*", metavar="KEY:VALUE", help="override keys")
+    parser.add_argument("--n-envs", type=positive_int)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
         prog="sb3-deco", description="Train, evaluate, render and plot networked sb3_deco teams (RL-Zoo-like)."
@@ -55,20 +74,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     train = sub.add_parser("train", help="train a team and save it in a new run folder")
-    train.add_argument("--algo", default="qdeco", help=f"one of {sorted(ALGOS)}")
-    train.add_argument(
-        "--env", default="spread", help=f"{sorted(ENVS)} or module:factory (the working folder is on the path)"
-    )
-    train.add_argument("--env-kwargs", nargs="*", metavar="KEY:VALUE", help="env keywords, e.g. N:3")
-    train.add_argument(
-        "--graph", default="ring", help=f"{list(GRAPHS)}, module:function (of the env) or an edge-list / GraphML file"
-    )
-    train.add_argument("--graph-seed", type=int, default=0, help="seed of --graph random")
+    _team_options(train)
     train.add_argument("--timesteps", type=positive_int, default=500_000, help="joint env steps (>= 1)")
-    train.add_argument("--hyperparams", help="a YAML file (algorithm -> keywords); the shipped one by default")
-    train.add_argument("--hyperparams-override", "-params", nargs="*", metavar="KEY:VALUE", help="override keys")
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--n-envs", type=positive_int)
     train.add_argument("-f", "--log-folder", default="logs")
     train.add_argument("--save-freq", type=positive_int, default=100_000, help="joint steps between team checkpoints")
     train.add_argument(
@@ -85,6 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
     resume.add_argument("--timesteps", type=positive_int, help="the run's new total of joint steps (default: its own)")
     _training_options(resume)
     resume.set_defaults(func=cmd_resume)
+
+    add_tune_parser(sub, lambda parser: (_team_options(parser), _training_options(parser)))
 
     evaluate = sub.add_parser("evaluate", help="team return (and Spread's score, landmarks, collisions) vs random")
     evaluate.add_argument("path", help="a run folder, or a team/checkpoint folder inside one")

@@ -8,10 +8,14 @@ where and how to resume) and the final team at the end.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import re
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
+import networkx as nx
 import numpy as np
 import yaml
 
@@ -31,6 +35,7 @@ from sb3_deco.cli_setup import (
     run_env,
     saved_steps,
 )
+from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.callbacks import BEST_FILE, TeamCheckpointCallback, TeamEvalCallback
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.env_resolution import probe_agents
@@ -48,8 +53,31 @@ class TrainingInterrupted(Exception):
     """Ctrl-C during ``train`` or ``resume``: the message says where the checkpoint is and how to go on."""
 
 
-def cmd_train(args: argparse.Namespace) -> str:
-    # Everything is checked, the env built once and the team constructed before the run folder exists.
+@dataclass
+class TeamSetup:
+    """What ``train`` and ``tune`` check before they build a team: the learner, the env, the graph and the keywords."""
+
+    algo_class: type[DecoOnPolicyAlgorithm]
+    env_spec: str
+    factory: Callable[..., Any]
+    env_kwargs: dict[str, Any]
+    params: dict[str, Any]
+    agents: list[str]
+    graph: nx.Graph
+    #: which argument set a hyperparameter, for the messages
+    source: Callable[[str], str]
+
+    def env_fn(self) -> Callable[[], Any]:
+        """:return: the zero-argument factory the team is given (a partial: it pickles for worker processes)"""
+        return functools.partial(self.factory, **self.env_kwargs)
+
+
+def prepare_team(args: argparse.Namespace) -> TeamSetup:
+    """
+    Check ``--algo``, ``--env``, ``--env-kwargs``, the hyperparameters and ``--graph``, building the env once.
+
+    :raises CLIError: naming the argument to change
+    """
     if args.algo not in ALGOS:
         raise CLIError(f"argument --algo: unknown algorithm {args.algo!r}: use one of {sorted(ALGOS)}")
     algo_class = ALGOS[args.algo]
@@ -95,12 +123,21 @@ def cmd_train(args: argparse.Namespace) -> str:
         ConsensusManager(graph, agents)
     except ValueError as exc:
         raise CLIError(f"argument --graph: {one_line(exc)}") from exc
-    run_dir = next_run_dir(args.log_folder, f"{args.algo}_{args.env if args.env in ENVS else env_short_name(env_spec)}")
+    return TeamSetup(algo_class, env_spec, factory, env_kwargs, params, agents, graph, source)
+
+
+def cmd_train(args: argparse.Namespace) -> str:
+    # Everything is checked, the env built once and the team constructed before the run folder exists.
+    setup = prepare_team(args)
+    algo_class, params, agents = setup.algo_class, setup.params, setup.agents
+    run_dir = next_run_dir(
+        args.log_folder, f"{args.algo}_{args.env if args.env in ENVS else env_short_name(setup.env_spec)}"
+    )
     try:
         team = DecoTeam(
             algo_class,
-            lambda: factory(**env_kwargs),
-            graph,
+            setup.env_fn(),
+            setup.graph,
             seed=args.seed,
             verbose=args.verbose,
             tensorboard_log=os.path.join(run_dir, "tb") if args.tensorboard else None,
@@ -111,16 +148,17 @@ def cmd_train(args: argparse.Namespace) -> str:
         text = one_line(exc)
         # The constructors name the parameter they refuse: point at the argument that set it.
         named = [key for key in params if re.search(rf"\b{re.escape(key)}\b", text)]
-        where = f"argument {source(named[0])}: " if named else ""
-        raise CLIError(f"{where}cannot build a {algo_class.__name__} team on {env_spec}: {text}") from exc
+        where = f"argument {setup.source(named[0])}: " if named else ""
+        raise CLIError(f"{where}cannot build a {algo_class.__name__} team on {setup.env_spec}: {text}") from exc
     os.makedirs(run_dir)
     config = {
         "algo": args.algo,
-        "env": env_spec,
-        "env_kwargs": env_kwargs,
+        "env": setup.env_spec,
+        "env_kwargs": setup.env_kwargs,
         "graph": args.graph,
         "graph_edges": [
-            [agents[u] if isinstance(u, int) else u, agents[v] if isinstance(v, int) else v] for u, v in graph.edges()
+            [agents[u] if isinstance(u, int) else u, agents[v] if isinstance(v, int) else v]
+            for u, v in setup.graph.edges()
         ],
         "timesteps": args.timesteps,
         "seed": args.seed,
@@ -130,7 +168,7 @@ def cmd_train(args: argparse.Namespace) -> str:
     }
     write_config(run_dir, config)
     train_run(team, run_dir, config, args.timesteps, args, resuming=False)
-    print(f"trained {args.algo} on {env_spec} for {team.num_timesteps} joint steps; run folder {run_dir}")
+    print(f"trained {args.algo} on {setup.env_spec} for {team.num_timesteps} joint steps; run folder {run_dir}")
     return run_dir
 
 
