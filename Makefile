@@ -6,7 +6,7 @@ TORCH_SPEC ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install demo test lint format bench docs clean
+.PHONY: install demo test lint format bench tables docs clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -37,6 +37,10 @@ format: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python examples/benchmark_spread.py
+
+# Every results table of the docs, rewritten from the run records in docs/studies/data (the tests check it).
+tables: $(STAMP)
+	$(BIN)/python examples/make_tables.py
 
 # The documentation site, docs/_build/html/index.html; warnings are errors.
 docs: $(STAMP)

@@ -1,0 +1,193 @@
+"""Write every results table of the docs from the run records kept in ``docs/studies/data/``.
+
+A generated table stands in its page between two markers, ``<!-- table: NAME -->`` and ``<!-- /table -->``; this
+script replaces what is between them with the table rendered from the records, so no table can drift from its
+data. ``make tables`` runs it; ``--check`` writes nothing and exits 1 if any page differs from its regenerated form
+(the test suite runs that check).
+
+    python examples/make_tables.py            # rewrite the tables in place
+    python examples/make_tables.py --check    # fail if a table differs from its records
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import gzip
+import json
+import os
+import re
+import sys
+from collections.abc import Callable
+
+from study_stats import difference_cells, fmt, fmt_mean_se, mean_se
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+DATA = os.path.join("docs", "studies", "data")
+MARKER = re.compile(r"(<!-- table: (?P<name>[\w-]+) -->\n)(?P<body>.*?)(<!-- /table -->)", re.S)
+
+
+def load_record(name: str, root: str = ROOT) -> dict:
+    """:return: the study JSON ``name`` under ``docs/studies/data`` (``name.json`` or ``name.json.gz``)"""
+    path = os.path.join(root, DATA, name + ".json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)
+    with gzip.open(path + ".gz", "rt") as f:
+        return json.load(f)
+
+
+def markdown(header: list[str], rows: list[list[str]]) -> str:
+    """:return: a Markdown table, one line a row, ending in a newline"""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+# --- CACC (examples/cacc_study.py) ---------------------------------------------------------------------------------
+
+CACC_LABELS = {
+    "qdeco": "Q-Deco",
+    "vdeco": "V-Deco",
+    "qdecentral": "Q-Decentral",
+    "vdecentral": "V-Decentral",
+    "qcentral": "Q-Central",
+    "vcentral": "V-Central",
+    "qindependent": "Q-Independent",
+    "vindependent": "V-Independent (IPPO)",
+    "qindependent_nbr": "Q-Independent, neighbourhood reward (α = 0.8)",
+    "vindependent_nbr": "V-Independent, neighbourhood reward (α = 0.8)",
+    "qdeco_k": "Q-Deco, κ-hop estimator (κ = 1)",
+    "vdeco_k": "V-Deco, κ-hop estimator (κ = 1)",
+    "qdeco_eq5": "Q-Deco, Eq. 5 as written",
+    "qdeco_k_eq5": "Q-Deco, κ-hop, Eq. 5 as written",
+}
+CACC_METRICS = ("team_return", "collided", "headway_error", "speed_error", "rbar")
+CACC_REFERENCES = {
+    "ovm(0.0, 0.0)": "`ovm(0, 0)` (hold speed)",
+    "ovm(0.0, 0.5)": "`ovm(0, 0.5)`",
+    "ovm(0.5, 0.0)": "`ovm(0.5, 0)`",
+    "ovm(0.5, 0.5)": "`ovm(0.5, 0.5)` (the full OVM)",
+    "uniform random": "uniform random",
+}
+#: Deco against each counterpart, then the Eq. 5 pairs.
+CACC_COMPARISONS = [
+    (f"{f}deco", f"{f}{other}")
+    for f in "qv"
+    for other in ("decentral", "central", "independent", "independent_nbr", "deco_k")
+] + [("qdeco", "qdeco_eq5"), ("qdeco_eq5", "qdecentral"), ("qdeco_k", "qdeco_k_eq5")]
+
+
+def _cacc_runs(scenario: str) -> dict[tuple[str, int], dict]:
+    return {(r["variant"], r["seed"]): r for r in load_record("cacc_study")["runs"] if r["scenario"] == scenario}
+
+
+def cacc_results(scenario: str) -> str:
+    """Every learner's evaluation (mean ± SE over seeds of the per-seed means) and the fixed references."""
+    runs, data = _cacc_runs(scenario), load_record("cacc_study")
+    rows = []
+    for variant, label in CACC_LABELS.items():
+        seeds = sorted(s for v, s in runs if v == variant)
+        if seeds:
+            rows.append(
+                [label] + [fmt_mean_se([runs[variant, s]["evaluation"][m] for s in seeds]) for m in CACC_METRICS]
+            )
+    for key, label in CACC_REFERENCES.items():
+        ref = data["summary"][scenario]["references"][key]
+        rows.append([label] + [fmt(ref[m]) for m in CACC_METRICS])
+    header = ["learner or reference", "team return", "collided", "headway error (m)", "speed error (m/s)", "R̄"]
+    return markdown(header, rows)
+
+
+def cacc_paired(scenario: str) -> str:
+    """Deco against each counterpart in team return, paired per seed over the shared evaluation episodes."""
+    runs = _cacc_runs(scenario)
+    rows = []
+    for a, b in CACC_COMPARISONS:
+        seeds = sorted(s for v, s in runs if v == a and (b, s) in runs)
+        if not seeds:
+            continue
+        score = {v: [runs[v, s]["evaluation"]["team_return"] for s in seeds] for v in (a, b)}
+        diffs = []
+        for s in seeds:
+            ea, eb = runs[a, s]["episodes"]["team_return"], runs[b, s]["episodes"]["team_return"]
+            diffs.append(mean_se([x - y for x, y in zip(ea, eb, strict=True)])[0])
+        rows.append(
+            [f"{CACC_LABELS[a]} − {CACC_LABELS[b]}", str(len(seeds))] + difference_cells(diffs, score[a], score[b])
+        )
+    header = ["A − B", "seeds", "per seed", "mean ± SE", "95 % interval", "P(A > B)"]
+    return markdown(header, rows)
+
+
+#: Every generated table: name -> (page, what renders it).
+TABLES: dict[str, tuple[str, Callable[[], str]]] = {
+    "cacc-catchup": ("docs/studies/control.md", lambda: cacc_results("catchup")),
+    "cacc-slowdown": ("docs/studies/control.md", lambda: cacc_results("slowdown")),
+    "cacc-catchup-paired": ("docs/studies/control.md", lambda: cacc_paired("catchup")),
+    "cacc-slowdown-paired": ("docs/studies/control.md", lambda: cacc_paired("slowdown")),
+}
+
+
+def regenerate(text: str, page: str) -> str:
+    """
+    :param text: a page's Markdown
+    :param page: its path, relative to the repository
+    :return: the page with every marked table rendered anew
+    :raises KeyError: for a marker whose table is not in :data:`TABLES`, or one registered for another page
+    """
+
+    def render(match: re.Match[str]) -> str:
+        name = match.group("name")
+        if name not in TABLES or TABLES[name][0] != page:
+            raise KeyError(f"{page}: no table {name!r} is registered for this page in examples/make_tables.py")
+        return match.group(1) + TABLES[name][1]() + match.group(4)
+
+    return MARKER.sub(render, text)
+
+
+def pages() -> list[str]:
+    """:return: the pages that hold generated tables"""
+    return sorted({page for page, _ in TABLES.values()})
+
+
+def missing_markers(root: str = ROOT) -> list[str]:
+    """:return: the registered tables whose page holds no marker for them"""
+    found = set()
+    for page in pages():
+        with open(os.path.join(root, page)) as f:
+            found |= {m.group("name") for m in MARKER.finditer(f.read())}
+    return sorted(set(TABLES) - found)
+
+
+def main(argv: list[str] | None = None, root: str = ROOT) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--check", action="store_true", help="write nothing; exit 1 if a table differs")
+    args = parser.parse_args(argv)
+    status = 0
+    for name in missing_markers(root):
+        print(f"{TABLES[name][0]}: no marker for table {name!r}", file=sys.stderr)
+        status = 1
+    for page in pages():
+        path = os.path.join(root, page)
+        with open(path) as f:
+            text = f.read()
+        new = regenerate(text, page)
+        if new == text:
+            continue
+        if args.check:
+            diff = difflib.unified_diff(
+                text.splitlines(), new.splitlines(), page, page + " (from records)", lineterm=""
+            )
+            print("\n".join(diff), file=sys.stderr)
+            status = 1
+        else:
+            with open(path, "w") as f:
+                f.write(new)
+            print(f"rewrote the tables of {page}")
+    if args.check and status:
+        print("a table differs from its records: run `make tables`", file=sys.stderr)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
