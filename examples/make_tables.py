@@ -119,12 +119,100 @@ def cacc_paired(scenario: str) -> str:
     return markdown(header, rows)
 
 
+# --- make bench (examples/benchmark_spread.py) ---------------------------------------------------------------------
+
+BENCH_LABELS = {
+    "recipe": "recipe (SB3 PPO, shared policy)",
+    "Q-Deco": "Q-Deco",
+    "V-Deco": "V-Deco",
+    "IPPO": "IPPO (`VIndependent`)",
+    "Q-Deco, agent by agent": "Q-Deco, agent by agent (`stack_agents=False`)",
+    "Q-Deco, batched env": "Q-Deco on `VectorSpread` (batched)",
+    "recipe, 2 env procs": "recipe, `num_cpus=2`",
+    "Q-Deco, 2 env procs": "Q-Deco, `env_workers=2`",
+    "recipe, one-pass step": "recipe on the one-pass Spread step",
+    "recipe, Box": "recipe, Box actions",
+    "recipe, Box, one-pass step": "recipe, Box, one-pass step",
+    "Q-Deco, Box": 'Q-Deco, Box, `"nearest"` (the paper\'s setting), stacked',
+    "V-Deco, Box": 'V-Deco, Box, `"nearest"`, stacked',
+    "IPPO, Box": 'IPPO, Box, `"nearest"`, stacked',
+}
+
+
+def bench() -> str:
+    """The speed table of ``make bench``: medians over the repeats, ratios as the script computes them."""
+    summary = load_record("benchmark_spread")["summary"]
+    rows = []
+    for name, label in BENCH_LABELS.items():
+        row = summary[name]
+        same = row["ratio_to_same_step_recipe"]
+        rows.append(
+            [
+                label,
+                fmt(row["learn_agent_steps_per_s"]),
+                f"{row['ratio_to_recipe']:.2f}",
+                "" if same is None else f"{same:.2f}",
+                fmt(row["collect_agent_steps_per_s"]),
+                f"{row['collect_ratio_to_raw']:.2f}",
+                fmt(row["team_return"]),
+            ]
+        )
+    header = [
+        "learner",
+        "whole `learn`",
+        "× recipe",
+        "× same step",
+        "collection",
+        "× raw",
+        "team return after 16k steps",
+    ]
+    return markdown(header, rows)
+
+
+# --- the thread study (examples/thread_study.py) -------------------------------------------------------------------
+
+THREAD_LEARNERS = {
+    "Q-Deco": "Q-Deco, mpe2 copies",
+    "Q-Deco, Box": 'Q-Deco, Box, `"nearest"`',
+    "Q-Deco, batched env": "Q-Deco, `VectorSpread`",
+}
+THREAD_COUNTS = {"one thread": "one", "torch's own": "torch's own ({threads})"}
+THREAD_CONDITIONS = ("alone", "beside a second run")
+
+
+def threads() -> str:
+    """Seconds of each phase of ``learn``, medians over the repeats, and the ratio to one thread."""
+    data = load_record("thread_study")
+    rows = []
+    for condition in THREAD_CONDITIONS:
+        for learner, label in THREAD_LEARNERS.items():
+            for count, count_label in THREAD_COUNTS.items():
+                row = data["summary"][f"{learner} | {count} | {condition}"]
+                phases = [f"{row[k]:.2f}" for k in ("learn", "collection", "rollout ends", "update")]
+                first = label if count == "one thread" else ""
+                threads_label = count_label.format(threads=int(row["threads"]))
+                rows.append([first, threads_label, condition, *phases, f"{row['ratio_to_one_thread']:.2f}"])
+    header = [
+        "learner",
+        "threads",
+        "condition",
+        "whole `learn`",
+        "collection",
+        "rollout ends",
+        "update",
+        "× one thread",
+    ]
+    return markdown(header, rows)
+
+
 #: Every generated table: name -> (page, what renders it).
 TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "cacc-catchup": ("docs/studies/control.md", lambda: cacc_results("catchup")),
     "cacc-slowdown": ("docs/studies/control.md", lambda: cacc_results("slowdown")),
     "cacc-catchup-paired": ("docs/studies/control.md", lambda: cacc_paired("catchup")),
     "cacc-slowdown-paired": ("docs/studies/control.md", lambda: cacc_paired("slowdown")),
+    "bench": ("docs/benchmarks.md", bench),
+    "threads": ("docs/benchmarks.md", threads),
 }
 
 
