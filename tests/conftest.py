@@ -94,3 +94,15 @@ class TinyTeamEnv(ParallelEnv, EzPickle):
 @pytest.fixture
 def tiny_env():
     return lambda **kw: lambda: TinyTeamEnv(**kw)
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Torch on one thread while a test builds teams: DecoTeam's ``torch_threads`` covers ``learn`` only, and the
+    networks' orthogonal initialisation on several threads crawls on a busy 2-core machine."""
+    import torch as th
+
+    previous = th.get_num_threads()
+    th.set_num_threads(1)
+    yield
+    th.set_num_threads(previous)
