@@ -22,6 +22,7 @@ import numpy as np
 import yaml
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.batched_env import is_batched_env
 from sb3_deco.common.team import DecoTeam
 
 optuna: Any
@@ -122,7 +123,8 @@ def tune(
     Search ``algo_class``'s hyperparameters on ``make_env``'s env.
 
     :param algo_class: the learner
-    :param make_env: a zero-argument env factory, as :class:`~sb3_deco.DecoTeam` takes
+    :param make_env: a zero-argument factory of the env: of a ParallelEnv, or of a batched env (each team of a
+        trial gets its own)
     :param graph: the communication graph
     :param base_params: the team's other keyword arguments (``n_envs``, ``n_steps`` ...); sampled values win
     :param settings: the budget (:class:`TuneSettings`)
@@ -149,7 +151,7 @@ def tune(
 
     def objective(trial: Any) -> float:
         params = merge_hyperparams(base, sample_hyperparams(trial, algo_class))
-        teams = [DecoTeam(algo_class, make_env, graph, seed=seed, **params) for seed in range(settings.seeds)]
+        teams = [DecoTeam(algo_class, team_env(make_env), graph, seed=seed, **params) for seed in range(settings.seeds)]
         score = -math.inf
         try:
             for step, chunk in enumerate(chunks):
@@ -171,6 +173,16 @@ def tune(
 
     study.optimize(objective, n_trials=settings.n_trials)
     return study
+
+
+def team_env(make_env: Callable[[], Any]) -> Any:
+    """:return: what one team is given: a batched env made by ``make_env`` itself (each team its own), else the
+    factory"""
+    env = make_env()
+    if is_batched_env(env):
+        return env
+    env.close()
+    return make_env
 
 
 def storage_url(storage: str | None) -> Any:

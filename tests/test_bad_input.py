@@ -173,3 +173,11 @@ def test_an_agent_that_leaves_early_is_named_with_what_to_do():
     team = DecoTeam(QDeco, lambda: LeavingAgentEnv(), nx.path_graph(3), n_envs=1, **SMALL)
     with pytest.raises(ValueError, match=r"\['agent_2'\] ended the episode .*\['agent_0', 'agent_1'\] go on.*Keep"):
         team.learn(16)
+
+
+def test_a_factory_of_a_batched_env_is_refused_with_the_form_to_use():
+    from sb3_deco_envs.spread_vec import VectorSpread
+
+    # Each of n_envs copies would itself be 8 copies: training crashed mid-rollout on a shape error.
+    with pytest.raises(ValueError, match=r"factory made a batched env \(VectorSpread with num_envs=8\).*not a factory"):
+        DecoTeam(QDeco, lambda: VectorSpread(num_envs=8), nx.cycle_graph(4), n_envs=8)

@@ -1,5 +1,5 @@
-"""``sb3_deco.tuning``: a search runs end to end at a tiny budget, resumes from its storage, prunes, and writes the
-YAML that ``sb3-deco train --hyperparams`` reads."""
+"""``sb3_deco.tuning``: a search runs end to end at a tiny budget, reports each evaluation to the pruner, resumes
+from its storage, and writes the YAML that ``sb3-deco train --hyperparams`` reads."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from sb3_deco.tuning import (
     best_hyperparams,
     merge_hyperparams,
     sample_hyperparams,
+    team_env,
     tune,
     write_hyperparams,
 )
@@ -62,3 +63,15 @@ def test_the_search_space_is_the_same_for_every_learner_plus_the_estimators():
 def test_settings_are_checked(bad):
     with pytest.raises(ValueError, match="must"):
         TuneSettings(**{**dict(timesteps=32), **bad})
+
+
+def test_each_team_gets_its_own_batched_env_or_the_factory():
+    from sb3_deco_envs.spread_vec import VectorSpread
+
+    first, second = team_env(lambda: VectorSpread(num_envs=2)), team_env(lambda: VectorSpread(num_envs=2))
+    assert isinstance(first, VectorSpread) and first is not second
+
+    def factory():
+        return TinyTeamEnv()
+
+    assert team_env(factory) is factory

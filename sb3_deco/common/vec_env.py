@@ -54,8 +54,15 @@ class JointStep:
 
 def check_parallel_env(env: Any) -> None:
     """
-    :raises ValueError: for a PettingZoo AEC env (agents acting one at a time), which the team cannot step
+    :raises ValueError: for a PettingZoo AEC env (agents acting one at a time), which the team cannot step, and for
+        a batched env that a factory made (the team would step ``n_envs`` copies of all its copies)
     """
+    # The batched interface's marker (sb3_deco.common.batched_env.is_batched_env; that module imports this one).
+    if getattr(env, "is_batched", False):
+        raise ValueError(
+            f"the env factory made a batched env ({type(env).__name__} with num_envs={getattr(env, 'num_envs', '?')}); "
+            "pass the batched env itself, DecoTeam(algo, env_instance, graph), not a factory of it"
+        )
     if isinstance(env, AECEnv):
         raise ValueError(
             f"{type(env).__name__} is a PettingZoo AEC env (agents act in turn); DecoTeam steps all agents at once "
