@@ -18,8 +18,8 @@ other commands take a run folder, or any team folder inside one. Every argument 
 before the run folder is created: a bad one gives a one-line error naming it, exit code 2, and no run folder.
 
 The commands live in :mod:`sb3_deco.cli_train`, :mod:`sb3_deco.cli_tune` and :mod:`sb3_deco.cli_report`, what they
-resolve (env, graph,
-hyperparameters, run folders) in :mod:`sb3_deco.cli_setup`, and the argument checks in :mod:`sb3_deco.cli_checks`.
+resolve (env, graph, hyperparameters, run folders) in :mod:`sb3_deco.cli_setup`, and the argument checks in
+:mod:`sb3_deco.cli_checks`.
 """
 
 from __future__ import annotations

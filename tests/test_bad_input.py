@@ -272,3 +272,11 @@ def test_directed_and_multi_graphs_are_refused_with_the_conversion(graph, fix):
 def test_evaluate_refuses_no_episodes(tiny_team, n_episodes):
     with pytest.raises(ValueError, match=rf"n_episodes must be an integer >= 1 .*got {n_episodes}"):
         tiny_team.evaluate(n_episodes=n_episodes)
+
+
+def test_a_factory_of_a_batched_env_is_refused_with_the_form_to_use():
+    from sb3_deco_envs.spread_vec import VectorSpread
+
+    # Each of n_envs copies would itself be 8 copies: training crashed mid-rollout on a shape error.
+    with pytest.raises(ValueError, match=r"factory made a batched env \(VectorSpread with num_envs=8\).*not a factory"):
+        DecoTeam(QDeco, lambda: VectorSpread(num_envs=8), nx.cycle_graph(4), n_envs=8)
