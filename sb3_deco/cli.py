@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     _training_options(resume)
     resume.set_defaults(func=cmd_resume)
 
-    add_tune_parser(sub, lambda parser: (_team_options(parser), _training_options(parser)))
+    add_tune_parser(sub, _team_options)
 
     evaluate = sub.add_parser("evaluate", help="team return (and Spread's score, landmarks, collisions) vs random")
     evaluate.add_argument("path", help="a run folder, or a team/checkpoint folder inside one")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections.abc import Callable
 from typing import Any
 
 from sb3_deco.cli_checks import CLIError
@@ -18,10 +19,11 @@ from sb3_deco.cli_train import prepare_team
 from sb3_deco.tuning import TuneSettings, best_hyperparams, require_optuna, tune, write_hyperparams
 
 
-def add_tune_parser(sub: Any, training_options: Any) -> None:
-    """The ``tune`` sub-command's options (``training_options`` adds ``--env``, ``--algo``... as for ``train``)."""
+def add_tune_parser(sub: Any, team_options: Callable[[argparse.ArgumentParser], None]) -> None:
+    """The ``tune`` sub-command's options (``team_options`` adds ``--env``, ``--algo``... as for ``train``)."""
     tune_parser = sub.add_parser("tune", help="search hyperparameters (Optuna: TPE, median pruner); write train's YAML")
-    training_options(tune_parser)
+    team_options(tune_parser)
+    tune_parser.add_argument("--verbose", type=int, default=1, help="1: a line per trial")
     tune_parser.add_argument("--trials", type=int, default=20, help="trials to run now (added to a resumed search)")
     tune_parser.add_argument("--timesteps", type=int, default=50_000, help="joint env steps per seed of a trial")
     tune_parser.add_argument("--seeds", type=int, default=2, help="training seeds per trial (0, 1, ...)")

@@ -352,3 +352,32 @@ def test_too_few_sumo_workers_are_refused_before_the_run_folder(tmp_path, capsys
     err = capsys.readouterr().err
     assert re.search(r"argument -params: env_workers=1 is too few for 2 copies .*needs 2 worker processes", err), err
     assert err.count("\n") == 1 and not (tmp_path / "logs").exists()
+
+
+def test_tune_searches_writes_train_hyperparams_and_resumes_from_its_storage(tmp_path, capsys):
+    out, storage = tmp_path / "best.yml", tmp_path / "search.db"
+    search = ["tune", "--algo", "qdeco", "--env", "spread", "--env-kwargs", "N:2", "max_cycles:5", "--n-envs", "2"]
+    search += ["-params", "n_steps:8", "batch_size:16", "--timesteps", "32", "--seeds", "1", "--evaluations", "2"]
+    search += ["--eval-episodes", "1", "--storage", str(storage), "--out", str(out), "--verbose", "0"]
+    assert main([*search, "--trials", "2"]) == 0
+    assert "best of 2 finished trials" in capsys.readouterr().out
+    best = yaml.safe_load(out.read_text())["qdeco"]
+    assert best["env_kwargs"] == {"N": 2, "max_cycles": 5} and best["n_steps"] == 8
+    assert {"learning_rate", "estimator_learning_rate", "consensus_kwargs"} <= set(best)
+    assert main([*search, "--trials", "1"]) == 0  # the same storage: one more trial, three in the study
+    assert "(3 in study 'qdeco_spread')" in capsys.readouterr().out
+    logs = tmp_path / "logs"
+    assert main(["train", "--env", "spread", "--hyperparams", str(out), "--timesteps", "16", "-f", str(logs)]) == 0
+    config = yaml.safe_load((logs / "qdeco_spread_1" / "config.yml").read_text())
+    assert config["hyperparams"]["learning_rate"] == best["learning_rate"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [(["--trials", "0"], "n_trials must be an integer >= 1"), (["--out", "no/such/folder/best.yml"], "does not exist")],
+)
+def test_tune_refuses_bad_settings_before_any_trial(tmp_path, monkeypatch, capsys, extra, message):
+    monkeypatch.chdir(tmp_path)
+    assert main(["tune", "--env", "spread", "--timesteps", "32", "--storage", "s.db", *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not os.path.exists("s.db")
