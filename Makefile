@@ -13,6 +13,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet "$(TORCH_SPEC)"
 	$(BIN)/python -m pip install --quiet -e ".[dev]" "$(TORCH_SPEC)"
+# CityLearn without its own pins (gymnasium<=0.28.1, numpy<2, scikit-learn<=1.2.2, openstudio, a CUDA torch):
+# it runs on this stack; its run-time needs come with the citylearn extra of ".[dev]".
+	$(BIN)/python -m pip install --quiet --no-deps "citylearn==3.0.2"
 	touch $(STAMP)
 
 install: $(STAMP)
