@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import json
 import re
+import socket
 from importlib.metadata import version
 from pathlib import Path
 
@@ -42,7 +43,7 @@ def test_the_installed_citylearn_is_the_one_the_makefile_installs_on_this_stack(
     assert registered_envs()["citylearn"] == "sb3_deco_envs.citylearn:parallel_env"
 
 
-def test_the_data_ship_with_the_package_and_name_only_local_files():
+def test_the_data_ship_with_the_package_and_name_only_local_files(monkeypatch):
     for dataset, n in citylearn_data.DATASETS.items():
         schema = citylearn_data.load_schema(dataset)
         assert len(schema["buildings"]) == n and Path(schema["root_directory"]) == citylearn_data.DATA_DIR
@@ -52,6 +53,16 @@ def test_the_data_ship_with_the_package_and_name_only_local_files():
     assert (citylearn_data.DATA_DIR / "LICENSE").is_file() and (citylearn_data.DATA_DIR / "README.md").is_file()
     with pytest.raises(ValueError, match="dataset must be one of"):
         parallel_env(dataset="citylearn_challenge_2021")
+
+    def no_network(*args, **kwargs):
+        raise AssertionError("the CityLearn env reached for the network")
+
+    monkeypatch.setattr(socket.socket, "connect", no_network)
+    env = parallel_env(**SHORT)
+    env.reset(seed=0)
+    while env.agents:
+        *_, infos = env.step({a: np.zeros(1, np.float32) for a in AGENTS})
+    assert set(KPIS) <= set(infos["building_0"])
 
 
 def test_it_passes_the_parallel_api_test():
@@ -207,7 +218,7 @@ def test_the_command_line_trains_and_evaluates_a_team_on_it(tmp_path, capsys):
     assert main([*args, *kwargs, *tiny]) == 0
     run = tmp_path / "qdeco_citylearn_1"
     out = tmp_path / "eval.json"
-    assert main(["evaluate", str(run), "--episodes", "1", "--json", str(out)]) == 0
+    assert main(["evaluate", str(run), "--episodes", "2", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert {f"{key} (last step)" for key in KPIS} <= set(result)
     assert result["district_cost (per episode)"]["mean"] > 0
