@@ -176,8 +176,7 @@ def tune(
 
 
 def team_env(make_env: Callable[[], Any]) -> Any:
-    """:return: what one team is given: a batched env made by ``make_env`` itself (each team its own), else the
-    factory"""
+    """:return: what one team is given: the batched env ``make_env`` makes (each team its own), else the factory"""
     env = make_env()
     if is_batched_env(env):
         return env
