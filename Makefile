@@ -38,9 +38,11 @@ format: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python examples/benchmark_spread.py
 
-# The documentation site, docs/_build/html/index.html; warnings are errors.
+# The documentation site, docs/_build/html/index.html; warnings are errors. Then every internal link and #anchor
+# of the built site must resolve (docs/check_links.py; external links are not fetched).
 docs: $(STAMP)
 	$(BIN)/python -m sphinx -W --keep-going -q -b html docs docs/_build/html
+	$(BIN)/python docs/check_links.py docs/_build/html
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache .mypy_cache docs/_build

@@ -4,8 +4,11 @@ Build: ``python -m sphinx -W --keep-going -b html docs docs/_build/html`` (warni
 The narrative pages are Markdown (MyST); the API reference is autodoc over the reST docstrings.
 """
 
+import importlib
 import os
 import sys
+
+from sphinx import addnodes
 
 # The library and its test beds import from the repository root (no install needed to build the docs).
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
@@ -34,14 +37,16 @@ exclude_patterns = ["_build", "Thumbs.db", ".DS_Store"]
 myst_enable_extensions = ["colon_fence", "deflist"]
 myst_heading_anchors = 3
 
-# autodoc: document what a user calls; members in source order; signatures with their type hints.
+# autodoc: document what a user calls; members in source order. As in SB3's reference, the signature on the class
+# line (no separate ``__init__``, nor the ``__new__`` it drags in) and each parameter's type in its description.
 autodoc_default_options = {
     "members": True,
     "member-order": "bysource",
     "show-inheritance": True,
 }
-autodoc_typehints = "signature"
-autodoc_class_signature = "separated"
+autodoc_typehints = "description"
+autodoc_typehints_description_target = "documented"
+autodoc_class_signature = "mixed"
 autoclass_content = "class"
 add_module_names = False
 python_use_unqualified_type_names = True
@@ -76,5 +81,37 @@ def _resolve_by_public_name(app, env, node, contnode):
     return None
 
 
+def _real_module(module, fullname):
+    """:return: the module that defines ``module.fullname`` (as viewcode finds it), or None"""
+    try:
+        obj = importlib.import_module(module)
+        for part in fullname.split("."):
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError):
+        return None
+    return getattr(obj, "__module__", None)
+
+
+def _viewcode_backlink_anchors(app, doctree, docname):
+    """Give each documented object the anchor its source page's "[docs]" link points to.
+
+    viewcode links back from a module's source page to ``<prefix>.<qualname>``, with one prefix per module: the
+    path of the first object of that module it met. Objects of one module documented under other paths (the
+    public ``sb3_deco.ConsensusManager`` beside ``sb3_deco.common.consensus.metropolis_weights``) would get a
+    link to an anchor that does not exist; this adds that anchor beside the object's own.
+    """
+    modules = getattr(app.env, "_viewcode_modules", {})
+    for signature in doctree.findall(addnodes.desc_signature):
+        module, fullname, ids = signature.get("module"), signature.get("fullname"), signature.get("ids")
+        if not (module and fullname and ids):
+            continue
+        entry = modules.get(_real_module(module, fullname))
+        if entry:
+            alias = f"{entry[3]}.{fullname}"
+            if alias not in ids:
+                ids.append(alias)
+
+
 def setup(app):
     app.connect("missing-reference", _resolve_by_public_name)
+    app.connect("doctree-resolved", _viewcode_backlink_anchors)

@@ -1,7 +1,10 @@
 """The documentation: its code runs, its links resolve, and every command the README shows is run somewhere."""
 
+import importlib.util
 import json
+import os
 import re
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -9,6 +12,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("check_links", ROOT / "docs" / "check_links.py")
+check_links = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(check_links)
 README = ROOT / "README.md"
 DOCS = ROOT / "docs"
 PAGES = sorted(p for p in DOCS.rglob("*.md") if "_build" not in p.parts)
@@ -115,6 +121,58 @@ def test_the_training_guide_and_callback_snippets_run(tmp_path, monkeypatch):
     assert (tmp_path / "logs" / "run" / "best").is_dir() and (tmp_path / "logs" / "run" / "eval").is_dir()
 
 
+def test_the_batched_env_snippet_runs():
+    page = DOCS / "guide" / "batched_envs.md"
+    code = next(b for b in blocks(page, "python") if "VectorSpread" in b)
+    namespace = run_snippet(
+        code, page, {"team.learn(100_000)": "team.learn(64)", "seed=0)": "seed=0, n_steps=8, batch_size=64)"}
+    )
+    assert namespace["team"].num_timesteps == 64 and namespace["team"].n_envs == 8
+
+
+def test_the_distributed_snippet_runs_as_one_rank(tmp_path):
+    # A job of one rank (the snippet's own process group, so in a process of its own) on a tiny budget.
+    page = DOCS / "guide" / "distributed.md"
+    code = next(b for b in blocks(page, "python") if "DistributedDecoTeam" in b)
+    replacements = {"team.learn(100_000)": "team.learn(16)", "n_envs=8": "n_envs=1, n_steps=16, batch_size=16"}
+    for old, new in replacements.items():
+        assert old in code, f"{page.name}: the snippet no longer contains {old!r}; update this test"
+        code = code.replace(old, new)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "RANK": "0", "WORLD_SIZE": "1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    done = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    saved = tmp_path / "models" / "spread_distributed"
+    assert (saved / "team.json").is_file()
+    assert sorted(p.name for p in saved.glob("agent_*.zip")) == [f"agent_{i}.zip" for i in range(4)]
+
+
+def test_the_link_checker_finds_missing_pages_and_anchors(tmp_path):
+    (tmp_path / "api").mkdir()
+    (tmp_path / "index.html").write_text(
+        '<a href="api/team.html#sb3_deco.DecoTeam">ok</a>\n<a href="#top" id="top">self</a>\n'
+        '<a href="https://example.org/x.html#nowhere">external, not fetched</a>\n<img src="missing.png">\n'
+    )
+    (tmp_path / "api" / "team.html").write_text(
+        '<dt id="sb3_deco.common.team.DecoTeam"><span id="sb3_deco.DecoTeam"></span></dt>\n'
+        '<a href="../index.html#top">back</a>\n<a href="../index.html#sb3_deco.DecoTeam">[docs]</a>\n'
+    )
+    problems = check_links.broken_links(tmp_path)
+    assert problems == [
+        "api/team.html:3: ../index.html#sb3_deco.DecoTeam (no anchor #sb3_deco.DecoTeam in index.html)",
+        "index.html:4: missing.png (no file missing.png)",
+    ]
+    assert check_links.main([str(tmp_path)]) == 1
+    (tmp_path / "missing.png").write_bytes(b"")
+    (tmp_path / "api" / "team.html").write_text('<span id="sb3_deco.DecoTeam"></span>')
+    assert check_links.main([str(tmp_path)]) == 0
+
+
 @pytest.mark.slow
 def test_the_demo_runs_on_a_tiny_budget(tmp_path):
     # `make demo` runs examples/train_spread.py; here with a tiny budget (the full demo takes about 5 minutes).
@@ -138,3 +196,7 @@ def test_the_docs_build_without_warnings(tmp_path):
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert (tmp_path / "index.html").exists() and (tmp_path / "api" / "team.html").exists()
+    # ... and, as `make docs` checks next, every internal link and anchor resolves (the source pages' [docs] links)
+    recipe = re.search(r"^docs:.*\n((?:\t.*\n)+)", (ROOT / "Makefile").read_text(), re.M)
+    assert recipe and "docs/check_links.py docs/_build/html" in recipe.group(1)
+    assert check_links.broken_links(tmp_path) == []

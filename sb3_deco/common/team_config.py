@@ -132,4 +132,6 @@ def config_property(name: str, doc: str) -> property:
     def set_(self: Any, value: Any) -> None:
         setattr(self.config, name, value)
 
+    # Typed as the field is (e.g. ``int | None``), so that the reference and typing.get_type_hints show it.
+    get.__annotations__["return"] = set_.__annotations__["value"] = TeamConfig.__annotations__[name]
     return property(get, set_, doc=doc)
