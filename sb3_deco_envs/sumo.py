@@ -118,6 +118,10 @@ TRIP_KEYS = (
     "vehicles_undeparted",
 )
 
+#: sumo-rl's network-wide metrics in every step's infos: vehicles stopped and their summed waiting time, the mean
+#: waiting time and the mean speed (m/s) of the vehicles in the network at that step.
+SYSTEM_KEYS = ("system_total_stopped", "system_total_waiting_time", "system_mean_waiting_time", "system_mean_speed")
+
 _libsumo_holder: weakref.ReferenceType[SumoParallelEnv] | None = None
 
 
@@ -191,6 +195,9 @@ class SumoParallelEnv(ParallelEnv, EzPickle):
     metadata = {"name": "sumo_rl_parallel_v0", "render_modes": [], "is_parallelizable": True}
     #: The global state is the agents' observations concatenated (the team builds it from them).
     state_is_concat_obs = True
+    #: The numeric infos evaluation records per episode (``DecoTeam.evaluate_episodes``, ``sb3-deco evaluate``):
+    #: the trip statistics of the last step (with ``trip_stats``) and sumo-rl's network-wide metrics of every step.
+    info_keys = TRIP_KEYS + SYSTEM_KEYS
     render_mode = None
 
     def __init__(self, net_file: str, route_file: str, trip_stats: bool = True, **sumo_kwargs: Any):

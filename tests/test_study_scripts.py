@@ -107,6 +107,11 @@ def test_traffic_study_trains_reports_and_reads_back(tmp_path):
     # ... but only if it was run with the same settings
     done = run("traffic_study.py", *elsewhere, "--budget", "24")
     assert done.returncode != 0 and "leave it out of --include" in done.stderr
+    # Runs with no Deco-counterpart pair (all read back here) print no empty A − B tables, but say why.
+    printed = run_script("traffic_study.py", *elsewhere, "--variants", "vindependent", "qindependent")
+    assert sorted(os.listdir(os.path.join(other, "runs"))) == ["grid4x4_qindependent_seed0"]
+    assert "A − B in delay" not in printed and "No A − B comparison" in printed
+    assert "V-Independent (IPPO" in printed and "Q-Independent" in printed
 
 
 def load_example(name: str):

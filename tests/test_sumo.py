@@ -215,6 +215,26 @@ def test_evaluate_trips_gives_trip_statistics_per_episode():
     assert summary["delay_mean"] == pytest.approx(stats.info_final["delay"].mean())
 
 
+def test_team_evaluation_records_the_trip_statistics_and_network_metrics():
+    team = DecoTeam(QDeco, small_env, nx.cycle_graph(["1", "2", "6", "5"]), n_envs=1, n_steps=6, seed=0)
+    team.close()  # libsumo: the training env's simulation ends before the evaluation env starts
+    stats = team.evaluate_episodes(n_episodes=1, seed=5)
+    team.close()
+    # Independently: the same greedy policy on a fresh env, read off its infos.
+    env = small_env()
+    obs, _ = env.reset(seed=5)
+    waiting = []
+    while env.agents:
+        obs, _, _, _, infos = env.step(team.predict(obs, deterministic=True)[0])
+        waiting.append(infos["1"]["system_mean_waiting_time"])
+    env.close()
+    for key in ("delay", "trip_time", "waiting_time", "vehicles_arrived"):
+        assert stats.info_final[key][0] == pytest.approx(infos["1"][key])
+    assert np.isfinite(stats.info_final["delay"][0]) and stats.info_final["trip_time"][0] > 0
+    assert stats.info_sums["system_mean_waiting_time"][0] == pytest.approx(sum(waiting))
+    assert stats.info_final["system_mean_speed"][0] == pytest.approx(infos["1"]["system_mean_speed"])
+
+
 @pytest.mark.skipif(not sumo.USES_LIBSUMO, reason="libsumo's one-simulation limit")
 def test_libsumo_refuses_a_second_running_simulation():
     env = small_env()
