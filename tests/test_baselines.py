@@ -166,3 +166,28 @@ def test_q_variants_default_to_the_return_advantage(algo):
         buf.flat("states"), buf.flat("observations"), buf.flat("joint_actions"), th.as_tensor(buf.flat("actions"))
     )
     np.testing.assert_allclose(buf.advantages.reshape(-1), buf.returns.reshape(-1) - baseline.numpy(), atol=1e-5)
+
+
+def test_v_independent_with_an_observation_critic_is_ippo_and_trains():
+    # critic_input="obs": each critic reads the agent's own observation (IPPO proper), not the global state.
+    team = make(VIndependent, critic_input="obs")
+    state_dim = team.joint_env.state_dim
+    before = {
+        a: th.nn.utils.parameters_to_vector(m.policy.parameters()).detach().clone() for a, m in team.models.items()
+    }
+    team.learn(32)
+    for agent, model in team.models.items():
+        obs_dim = int(np.prod(model.observation_space.shape))
+        assert model.policy.critic_input_dim == obs_dim < state_dim
+        after = th.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
+        assert th.isfinite(after).all() and not th.equal(after, before[agent])
+    # The values the learner bootstraps from depend on the observations alone, whatever the global state.
+    model = team.models["agent_1"]
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(6, *model.observation_space.shape)).astype(np.float32)
+    with th.no_grad():
+        expected = model.policy.critic_values(th.as_tensor(obs.reshape(6, -1)))[:, 0].numpy()
+    for states in (np.zeros((6, state_dim), np.float32), rng.normal(size=(6, state_dim)).astype(np.float32)):
+        np.testing.assert_array_equal(model._values(states, obs), expected)
+    # The default critic reads the global state.
+    assert make(VIndependent).models["agent_1"].policy.critic_input_dim == state_dim

@@ -21,8 +21,13 @@ class QIndependent(QDeco):
 
 class VIndependent(VDeco):
     """
-    V-Independent: a state-value critic and TD(λ) advantages of the agent's own reward ``r^i``; no estimator,
-    no consensus.
+    V-Independent: independent PPO-style learners, each with a value critic and TD(λ) advantages of its own
+    reward ``r^i``; no estimator, no consensus.
+
+    At the defaults (``critic_input="state"``) each critic reads the global state, ``V^i(s)``: independent actors
+    with a state critic, the critic input of MAPPO (Yu et al., 2022) on each agent's own reward. The tables that
+    call it "IPPO" ran it so. ``critic_input="obs"`` gives each critic the agent's own observation, ``V^i(o^i)``:
+    IPPO as de Witt et al. (2020) define it, fully decentralised in training too.
     """
 
     uses_reward_estimator = False
