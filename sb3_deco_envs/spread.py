@@ -1,7 +1,7 @@
-"""MPE Cooperative Spread (``mpe2.simple_spread_v3``) with a choice of reward split (paper Sec. 5.2).
+"""MPE Cooperative Spread (``mpe2.simple_spread_v4``; ``_v3`` before mpe2 1.2) with a choice of reward split (Sec. 5.2).
 
 ``N`` agents move in the plane and should cover ``N`` landmarks while avoiding each other. This module
-wraps :func:`mpe2.simple_spread_v3.parallel_env` as a PettingZoo ``ParallelEnv`` whose per-agent
+wraps mpe2's ``simple_spread_v4.parallel_env`` as a PettingZoo ``ParallelEnv`` whose per-agent
 rewards can be made *private*, so that no single agent's reward is the team objective, as the networked
 setting of the paper assumes.
 
@@ -85,7 +85,7 @@ class PrivateSpread(ParallelEnv, EzPickle):
     :param fast_step: step mpe2's ``SimpleEnv`` in one pass instead of through PettingZoo's AEC-to-parallel
         round trip (:meth:`_mpe_step`); the results are mpe2's to the bit (tested), ~1.5× faster. ``False`` uses
         ``mpe2.simple_spread.parallel_env().step`` itself.
-    :param mpe_kwargs: further keywords for :func:`mpe2.simple_spread_v3.parallel_env`.
+    :param mpe_kwargs: further keywords for mpe2's ``simple_spread_v4.parallel_env``.
     """
 
     # The team code may then build the global state from the observations it already holds.

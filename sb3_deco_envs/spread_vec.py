@@ -1,6 +1,6 @@
 """Cooperative Spread, ``num_envs`` copies stepped at once with numpy: a drop-in for :mod:`sb3_deco_envs.spread`.
 
-:class:`VectorSpread` reimplements mpe2's ``simple_spread_v3`` (world physics, discrete and continuous
+:class:`VectorSpread` reimplements mpe2's ``simple_spread_v4`` (world physics, discrete and continuous
 action mapping, observations, rewards, truncation) on arrays of shape ``(n_agents, num_envs, ...)``, with
 the three reward modes and the infos of :class:`sb3_deco_envs.spread.PrivateSpread`. Step for step it equals
 ``num_envs`` mpe2-backed :class:`~sb3_deco_envs.spread.PrivateSpread` copies reset with seeds ``seed + k``

@@ -130,6 +130,16 @@ def test_the_batched_env_snippet_runs():
     assert namespace["team"].num_timesteps == 64 and namespace["team"].n_envs == 8
 
 
+def test_the_batched_env_timing_snippet_runs(capsys):
+    # The benchmarks page's measurement of bare stepping, on 20 steps instead of 1,500.
+    page = DOCS / "benchmarks.md"
+    code = next(b for b in blocks(page, "python") if "BatchedJointEnv" in b)
+    run_snippet(code, page, {"range(1500)": "range(20)"})
+    printed = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in printed] == ["JointVecEnv", "BatchedJointEnv"]
+    assert all(line.endswith("copy-steps/s") for line in printed)
+
+
 def test_the_distributed_snippet_runs_as_one_rank(tmp_path):
     # A job of one rank (the snippet's own process group, so in a process of its own) on a tiny budget.
     page = DOCS / "guide" / "distributed.md"
@@ -175,7 +185,7 @@ def test_the_link_checker_finds_missing_pages_and_anchors(tmp_path):
 
 @pytest.mark.slow
 def test_the_demo_runs_on_a_tiny_budget(tmp_path):
-    # `make demo` runs examples/train_spread.py; here with a tiny budget (the full demo takes about 5 minutes).
+    # `make demo` runs examples/train_spread.py; here with a tiny budget (the full demo takes 5–13 minutes on 2 cores).
     recipe = re.search(r"^demo:.*\n((?:\t.*\n)+)", (ROOT / "Makefile").read_text(), re.M)
     assert recipe and "examples/train_spread.py" in recipe.group(1)
     out = tmp_path / "spread"
