@@ -26,6 +26,6 @@ def registered_envs() -> dict[str, str]:
 
 
 def current_module(module: str) -> str:
-    """:return: ``module`` under its current name (``sb3_deco_envs.spread`` was renamed ``sb3_deco_envs.spread``)"""
+    """:return: ``module`` under its current name (``envs.spread`` was renamed ``sb3_deco_envs.spread``)"""
     top, dot, rest = module.partition(".")
     return RENAMED_MODULES.get(top, top) + dot + rest

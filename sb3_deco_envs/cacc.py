@@ -464,7 +464,11 @@ class CACCEnv(ParallelEnv, EzPickle):
 
 
 def parallel_env(scenario: str = "catchup", **kwargs: Any) -> CACCEnv:
-    """:param scenario: ``"catchup"`` or ``"slowdown"``. :param kwargs: :class:`CACCEnv`'s. :return: the env"""
+    """
+    :param scenario: ``"catchup"`` or ``"slowdown"``
+    :param kwargs: :class:`CACCEnv`'s
+    :return: the env
+    """
     return CACCEnv(scenario=scenario, **kwargs)
 
 

@@ -254,5 +254,8 @@ class VectorCACC:
 
 
 def batched_env(**kwargs: Any) -> VectorCACC:
-    """:param kwargs: :class:`VectorCACC` keywords. :return: the batched env"""
+    """
+    :param kwargs: :class:`VectorCACC` keywords
+    :return: the batched env
+    """
     return VectorCACC(**kwargs)

@@ -167,11 +167,17 @@ class PrivateSpread(ParallelEnv, EzPickle):
         return self._raw.world
 
     def observation_space(self, agent: str) -> gymnasium.spaces.Space:
-        """:param agent: agent name. :return: its observation space (the same object on every call)."""
+        """
+        :param agent: agent name
+        :return: its observation space (the same object on every call).
+        """
         return self._env.observation_space(agent)
 
     def action_space(self, agent: str) -> gymnasium.spaces.Space:
-        """:param agent: agent name. :return: its action space (the same object on every call)."""
+        """
+        :param agent: agent name
+        :return: its action space (the same object on every call).
+        """
         return self._env.action_space(agent)
 
     def reset(

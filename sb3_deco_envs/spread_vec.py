@@ -156,11 +156,17 @@ class VectorSpread:
         return self.n_agents
 
     def observation_space(self, agent: str) -> spaces.Space:
-        """:param agent: agent name. :return: its observation space (the same object on every call)."""
+        """
+        :param agent: agent name
+        :return: its observation space (the same object on every call).
+        """
         return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Space:
-        """:param agent: agent name. :return: its action space (the same object on every call)."""
+        """
+        :param agent: agent name
+        :return: its action space (the same object on every call).
+        """
         return self.action_spaces[agent]
 
     @property

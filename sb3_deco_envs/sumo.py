@@ -83,12 +83,18 @@ def bridge_pettingzoo() -> None:
 bridge_pettingzoo()
 
 #: Whether sumo-rl drives SUMO through libsumo (in process, one simulation per process) rather than TraCI.
+#:
+#: :meta hide-value:
 USES_LIBSUMO: bool = bool(sumo_rl_env.LIBSUMO)
-#: The folder of sumo-rl's networks.
+#: The folder of sumo-rl's networks (in the installed sumo-rl package).
+#:
+#: :meta hide-value:
 NETS = os.path.join(os.path.dirname(sumo_rl.__file__), "nets")
 
 #: The RESCO networks sumo-rl ships (as ``sumo_rl.environment.resco_envs`` sets them up): files under
 #: :data:`NETS` ``/RESCO``, the simulated start and the episode length in seconds.
+#:
+#: :meta hide-value:
 RESCO_NETWORKS: dict[str, dict[str, Any]] = {
     "grid4x4": {"net": "grid4x4/grid4x4.net.xml", "route": "grid4x4/grid4x4_1.rou.xml", "begin": 0},
     "arterial4x4": {"net": "arterial4x4/arterial4x4.net.xml", "route": "arterial4x4/arterial4x4_1.rou.xml", "begin": 0},

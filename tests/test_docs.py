@@ -210,3 +210,6 @@ def test_the_docs_build_without_warnings(tmp_path):
     recipe = re.search(r"^docs:.*\n((?:\t.*\n)+)", (ROOT / "Makefile").read_text(), re.M)
     assert recipe and "docs/check_links.py docs/_build/html" in recipe.group(1)
     assert check_links.broken_links(tmp_path) == []
+    # No value documented from this machine's install (a package folder) leaks into the pages.
+    leaked = [p.name for p in tmp_path.rglob("*.html") if sys.prefix in p.read_text(encoding="utf-8")]
+    assert not leaked, f"pages that show this machine's Python prefix {sys.prefix}: {leaked}"

@@ -42,7 +42,10 @@ _NON_SCALAR_INFOS = ("final_obs", "done")
 
 
 def is_batched_env(obj: Any) -> bool:
-    """:param obj: an env, factory or anything else. :return: whether it declares the batched interface."""
+    """
+    :param obj: an env, factory or anything else
+    :return: whether it declares the batched interface.
+    """
     return bool(getattr(obj, "is_batched", False))
 
 

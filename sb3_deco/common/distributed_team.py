@@ -96,7 +96,10 @@ class NullPolicy:
         self.space = space
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        """:param obs: ``(n, ...)`` observations :return: ``(n, ...)`` null actions"""
+        """
+        :param obs: ``(n, ...)`` observations
+        :return: ``(n, ...)`` null actions
+        """
         return null_action(self.space, len(obs))
 
 
