@@ -46,6 +46,8 @@ autodoc_default_options = {
 }
 autodoc_typehints = "description"
 autodoc_typehints_description_target = "documented"
+# Defaults as written (``th.optim.SGD``, not ``<class 'torch.optim.sgd.SGD'>``).
+autodoc_preserve_defaults = True
 autodoc_class_signature = "mixed"
 autoclass_content = "class"
 add_module_names = False

@@ -68,7 +68,11 @@ class TeamCheckpointCallback(TeamCallback):
         self._last = self.num_timesteps
 
     def save(self) -> str:
-        """Save now; :return: the version folder written"""
+        """
+        Save now.
+
+        :return: the version folder written
+        """
         assert self.team is not None
         self.last_saved = save_checkpoint(self.team, self.save_path, self.include_replay, self.keep)
         self._last = self.num_timesteps
@@ -137,7 +141,11 @@ class TeamEvalCallback(TeamCallback):
         self._last = self.num_timesteps
 
     def evaluate(self) -> float:
-        """Evaluate now (logs, writes, keeps the best); :return: the mean team return"""
+        """
+        Evaluate now (logs, writes, keeps the best).
+
+        :return: the mean team return
+        """
         team = self.team
         assert team is not None
         stats = team.evaluate_episodes(self.n_eval_episodes, self.deterministic, self.eval_seed)
