@@ -384,25 +384,6 @@ def plot(rows: list[dict], net: str, budget: int, path: str) -> None:
     plt.close(fig)
 
 
-def print_comparisons(comparisons: list[dict]) -> None:
-    """Print Deco minus its counterparts (:func:`compare`), or why there is nothing to compare."""
-    if not comparisons:
-        print(
-            "\nNo A − B comparison: each pairs Q-Deco or V-Deco with a counterpart (or its κ-hop variant) on the "
-            "same training seeds, and these runs hold no such pair"
-        )
-        return
-    print("\nA − B in delay (s), paired per training seed on the same evaluation episodes; mean ± SE over seeds")
-    for c in comparisons:
-        per_seed = ", ".join(f"{d:+.2f}" for d in c["delay_diff_per_seed"])
-        print(f"  {c['a']:<26} − {c['b']:<36} {per_seed:<28} {c['delay_diff'][0]:+.2f} ± {c['delay_diff'][1]:.2f}")
-    print(f"\nThe same in the delay of the last {FINAL_EPISODES} training episodes, per training seed")
-    for c in comparisons:
-        per_seed = ", ".join(f"{d:+.2f}" for d in c["final_delay_diff_per_seed"])
-        mean, se = c["final_delay_diff"]
-        print(f"  {c['a']:<26} − {c['b']:<36} {per_seed:<28} {mean:+.2f} ± {se:.2f}")
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--net", default="grid4x4", choices=["grid4x4", "arterial4x4"])
@@ -492,7 +473,21 @@ def main() -> None:
         best = f", best {figures['delay_best']:.2f}" if "delay_best" in figures else ""
         trip = "" if figures["trip_time"] is None else f" / {figures['trip_time']:.2f}"
         print(f"  {algo:<18} {figures['delay']:.2f}{trip}{best}")
-    print_comparisons(comparisons)
+    if not comparisons:
+        print(
+            "\nNo A − B comparison: each pairs Q-Deco or V-Deco with a counterpart (or its κ-hop variant) on the "
+            "same training seeds, and these runs hold no such pair"
+        )
+    titles = {
+        "delay_diff": "A − B in delay (s), paired per training seed on the same evaluation episodes; mean ± SE over "
+        "seeds",
+        "final_delay_diff": f"The same in the delay of the last {FINAL_EPISODES} training episodes, per training seed",
+    }
+    for key, title in titles.items() if comparisons else ():
+        print(f"\n{title}")
+        for c in comparisons:
+            per_seed = ", ".join(f"{d:+.2f}" for d in c[f"{key}_per_seed"])
+            print(f"  {c['a']:<26} − {c['b']:<36} {per_seed:<28} {c[key][0]:+.2f} ± {c[key][1]:.2f}")
     cpu = sum(r["cpu_seconds"] for r in records)
     print(
         f"\nCPU time of all runs {cpu / 60:.1f} min; this invocation {wall / 60:.1f} min wall; wrote {stem}.json/.png"

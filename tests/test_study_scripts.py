@@ -85,6 +85,7 @@ def test_traffic_study_trains_reports_and_reads_back(tmp_path):
     common += ["--eval-episodes", "1", "--jobs", "1", "--references", "fixed_time", "--out", out]
     printed = run_script("traffic_study.py", *common, "--variants", "vdeco", "vindependent")
     assert "V-Deco" in printed and "Fixed time" in printed
+    assert "A − B in delay" in printed and "V-Deco                     − V-Independent (IPPO)" in printed
     result = json.loads(open(os.path.join(out, "traffic_grid4x4.json")).read())
     names = [row["name"] for row in result["variants"]]
     assert names == ["vdeco", "vindependent", "fixed_time"]
