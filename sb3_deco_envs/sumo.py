@@ -83,12 +83,18 @@ def bridge_pettingzoo() -> None:
 bridge_pettingzoo()
 
 #: Whether sumo-rl drives SUMO through libsumo (in process, one simulation per process) rather than TraCI.
+#:
+#: :meta hide-value:
 USES_LIBSUMO: bool = bool(sumo_rl_env.LIBSUMO)
-#: The folder of sumo-rl's networks.
+#: The folder of sumo-rl's networks (in the installed sumo-rl package).
+#:
+#: :meta hide-value:
 NETS = os.path.join(os.path.dirname(sumo_rl.__file__), "nets")
 
 #: The RESCO networks sumo-rl ships (as ``sumo_rl.environment.resco_envs`` sets them up): files under
 #: :data:`NETS` ``/RESCO``, the simulated start and the episode length in seconds.
+#:
+#: :meta hide-value:
 RESCO_NETWORKS: dict[str, dict[str, Any]] = {
     "grid4x4": {"net": "grid4x4/grid4x4.net.xml", "route": "grid4x4/grid4x4_1.rou.xml", "begin": 0},
     "arterial4x4": {"net": "arterial4x4/arterial4x4.net.xml", "route": "arterial4x4/arterial4x4_1.rou.xml", "begin": 0},
@@ -117,6 +123,10 @@ TRIP_KEYS = (
     "vehicles_running",
     "vehicles_undeparted",
 )
+
+#: sumo-rl's network-wide metrics in every step's infos: vehicles stopped and their summed waiting time, the mean
+#: waiting time and the mean speed (m/s) of the vehicles in the network at that step.
+SYSTEM_KEYS = ("system_total_stopped", "system_total_waiting_time", "system_mean_waiting_time", "system_mean_speed")
 
 _libsumo_holder: weakref.ReferenceType[SumoParallelEnv] | None = None
 
@@ -191,6 +201,9 @@ class SumoParallelEnv(ParallelEnv, EzPickle):
     metadata = {"name": "sumo_rl_parallel_v0", "render_modes": [], "is_parallelizable": True}
     #: The global state is the agents' observations concatenated (the team builds it from them).
     state_is_concat_obs = True
+    #: The numeric infos evaluation records per episode (``DecoTeam.evaluate_episodes``, ``sb3-deco evaluate``):
+    #: the trip statistics of the last step (with ``trip_stats``) and sumo-rl's network-wide metrics of every step.
+    info_keys = TRIP_KEYS + SYSTEM_KEYS
     render_mode = None
 
     def __init__(self, net_file: str, route_file: str, trip_stats: bool = True, **sumo_kwargs: Any):
