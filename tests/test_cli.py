@@ -74,7 +74,8 @@ def test_train_on_the_random_mdp_with_a_graph_file(tmp_path):
         (["--algo", "qdeko"], r"unknown algorithm 'qdeko': use one of \['qcentral'"),
         (
             ["--env", "sprad"],
-            r"unknown env 'sprad': use one of \['cacc', 'citylearn', 'credit_bed', 'factored_mdp', 'random_mdp', 'spread'\]",
+            r"unknown env 'sprad': use one of "
+            r"\['cacc', 'citylearn', 'credit_bed', 'factored_mdp', 'random_mdp', 'spread'\]",
         ),
         (["--graph", "rng"], r"unknown graph 'rng': use one of \['ring'"),
         (["-params", "n_step:64"], r"QDeco does not accept the hyperparameter\(s\) \['n_step'\]"),

@@ -306,8 +306,7 @@ class DecoTeam:
         :param state: unused (no recurrent policies), returned as is
         :param episode_start: unused
         :param deterministic: take each policy's mode instead of sampling
-        :param partial: act only for the agents present, where a PettingZoo env has dropped those that left the
-            episode (by default every agent's observation is required)
+        :param partial: act for the agents present only (a PettingZoo env drops those that left the episode)
         :return: agent -> action (or batch of actions), and ``state``
         :raises ValueError: for a missing or unknown agent, or an observation of the wrong shape, named
         """
