@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import resource
 import subprocess
 import sys
 from collections.abc import Callable
@@ -24,15 +25,18 @@ import networkx as nx
 import numpy as np
 import pytest
 import torch as th
+from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_deco import DecoTeam, QDeco, VDeco
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import is_batched_env
+from sb3_deco.common.memory import planned_memory, team_memory
+from tests.test_memory import check_estimate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: Small team settings for every case (the env keeps its own defaults).
 SMALL = dict(n_steps=32, batch_size=64, n_epochs=1, estimator_batch_size=64, estimator_epochs=1)
-#: A 64-feature CNN for pistonball's 457×120 views (NatureCNN's default 512 gives 19.5M parameters per piston).
+#: A 64-feature CNN for pistonball's 457×120 views, for the 4-piston case (the 20-piston one runs the default).
 SMALL_CNN = dict(policy="CnnPolicy", policy_kwargs={"features_extractor_kwargs": {"features_dim": 64}})
 #: The most resident memory the 20-piston case may reach.
 PISTONBALL_20_LIMIT_GIB = 4.0
@@ -119,7 +123,7 @@ ZOO = [
         "pettingzoo.butterfly.pistonball_v6",
         VDeco,
         budget=16,
-        team_kwargs={**SMALL_CNN, "n_steps": 8},
+        team_kwargs={"policy": "CnnPolicy", "n_steps": 8},  # the library's CNN, at its defaults
         requires=("pymunk", "pygame"),
     ),
     _vmas("balance"),
@@ -151,9 +155,17 @@ def build_team(case: ZooEnv, seed: int = 0, small: bool = True, **overrides: Any
     )
 
 
-def run_case(case: ZooEnv, folder: str) -> dict[str, Any]:
-    """Build, train ``case.budget`` joint steps, save, load and predict; :return: what the test checks"""
-    team = build_team(case).learn(case.budget)
+def run_case(case: ZooEnv, folder: str, measure: bool = False) -> dict[str, Any]:
+    """
+    Build, train ``case.budget`` joint steps, save, load and predict.
+
+    :param measure: also return the memory guard's estimate (bytes) and the peak resident KiB once trained
+    :return: what the test checks
+    """
+    team = build_team(case)
+    estimate = team_memory(planned_memory(list(team.models.values()), case.budget))
+    team.learn(case.budget)
+    trained_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     team.save(folder)
     env = case.make()
     loaded = DecoTeam.load(folder, env=env, fixed_policies=case.fixed_policies())
@@ -165,7 +177,9 @@ def run_case(case: ZooEnv, folder: str) -> dict[str, Any]:
     valid = all(probe.action_space(a).contains(np.asarray(after[a], dtype=probe.action_space(a).dtype)) for a in obs)
     probe.step(after)
     replay_rows = {a: len(m._reward_replay["inputs"]) for a, m in team.models.items() if hasattr(m, "_reward_replay")}
+    measured = {"estimate": estimate, "trained_kib": trained_kib} if measure else {}
     return {
+        **measured,
         "num_timesteps": team.num_timesteps,
         "episodes": len(team.ep_info_buffer),
         "agreed": agreed,
@@ -193,14 +207,18 @@ def test_zoo_env_trains_saves_loads_and_predicts_at_its_defaults(case, tmp_path)
     check_result(case, run_case(case, str(tmp_path / case.name)))
 
 
-def test_pistonball_with_20_pistons_trains_under_4_gib(tmp_path):
-    """The 20-piston default in a subprocess of its own, whose peak resident memory is the figure checked."""
+def test_pistonball_with_20_pistons_trains_under_4_gib_as_the_memory_guard_predicts(tmp_path):
+    """The 20-piston default, with the library's default CNN, in a subprocess of its own: its peak resident memory
+    (training, then a second team loaded from the save) is the figure checked; the memory guard's estimate is
+    compared with what training added to the process's baseline (:mod:`tests.test_memory`)."""
     case = next(c for c in ZOO if c.name == "pistonball_v6_20")
     _require(case)
     code = (
-        "import json, resource, sys, torch; torch.set_num_threads(1); from tests.test_zoo import ZOO, run_case; "
-        f"case = next(c for c in ZOO if c.name == {case.name!r}); result = run_case(case, sys.argv[1]); "
-        "result['max_rss_kib'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss; print(json.dumps(result))"
+        "import json, sys, torch; torch.set_num_threads(1); from tests.test_zoo import ZOO, run_case; "
+        "from tests.test_memory import kib, warm_up; "
+        f"case = next(c for c in ZOO if c.name == {case.name!r}); case.make()().reset(seed=0); warm_up(True); "
+        "baseline = kib(); result = run_case(case, sys.argv[1], measure=True); "
+        "result.update(baseline_kib=baseline, max_rss_kib=kib()); print(json.dumps(result))"
     )
     done = subprocess.run(
         [sys.executable, "-c", code, str(tmp_path / case.name)], cwd=ROOT, capture_output=True, text=True, check=False
@@ -211,6 +229,7 @@ def test_pistonball_with_20_pistons_trains_under_4_gib(tmp_path):
     peak_gib = result["max_rss_kib"] / 2**20
     print(f"pistonball_v6 with 20 pistons: peak resident memory {peak_gib:.2f} GiB")
     assert peak_gib < PISTONBALL_20_LIMIT_GIB
+    check_estimate("pistonball_v6, 20 pistons", result["baseline_kib"], result["trained_kib"], result["estimate"])
 
 
 def test_multiwalker_trains_through_falls_at_its_default_terminate_on_fall():
@@ -238,8 +257,11 @@ def test_an_image_state_is_pooled_as_image_observations_are():
 
 
 def test_a_team_too_large_for_the_memory_limit_is_refused_before_it_is_built():
-    """20 pistons with NatureCNN's default 512 features: 19.5M parameters per piston, about 6 GiB with Adam's state."""
+    """20 pistons with SB3's NatureCNN, asked for: 19.2M parameters per piston, about 6 GiB with Adam's state (the
+    default CNN pools the grid its convolutions leave to 7×7 first: 1.7M)."""
     case = next(c for c in ZOO if c.name == "pistonball_v6_20")
     _require(case)
     with pytest.raises(MemoryError, match=r"memory_limit=4 GiB: networks [0-9.]+ GiB .*features_dim"):
-        build_team(case, policy_kwargs=None, memory_limit=4)
+        build_team(case, policy_kwargs={"features_extractor_class": NatureCNN}, memory_limit=4)
+    team = build_team(case, memory_limit=4)
+    assert type(team.models["piston_0"].policy.features_extractor).__name__ == "PooledNatureCNN"

@@ -9,22 +9,19 @@ bootstrapped there once the estimated rewards ``r̂`` are known (after consensus
 
 from __future__ import annotations
 
-from collections.abc import Generator, Sequence
-from dataclasses import dataclass
-from typing import Any, NamedTuple
+import mmap
+from collections.abc import Generator
+from typing import NamedTuple
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 
-from sb3_deco.common.policies import mlp_parameter_count, policy_parameter_count
-from sb3_deco.common.utils import flat_dim
+from sb3_deco.common.memory import GIB, MemoryEstimate, check_team_memory, learner_memory
 
-#: A gibibyte, the unit of the team's memory bound (``DecoTeam(memory_limit=...)``).
-GIB = 1024**3
-#: Bytes held per parameter: its value, its gradient and Adam's two moments.
-BYTES_PER_PARAMETER = 16
+__all__ = ["GIB", "DecoRolloutBuffer", "DecoRolloutBufferSamples", "MemoryEstimate", "check_team_memory", "lazy_zeros"]
+__all__ += ["learner_memory"]
 
 #: The fields that ``get()`` flattens in place (env-major), as SB3's ``RolloutBuffer`` does.
 TRAINING_FIELDS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
@@ -79,10 +76,11 @@ class DecoRolloutBuffer(RolloutBuffer):
         self.private_rewards = np.zeros(shape, dtype=np.float32)
         self.team_rewards = np.zeros(shape, dtype=np.float32)
         self.truncated = np.zeros(shape, dtype=bool)
-        self.terminal_states = np.zeros((*shape, self.state_dim), dtype=np.float32)
-        self.terminal_obs = np.zeros((*shape, *self.obs_shape), dtype=self.observation_space.dtype)
+        # The terminal fields are written only where an episode is truncated: their pages become resident there only.
+        self.terminal_states = lazy_zeros((*shape, self.state_dim), np.float32)
+        self.terminal_obs = lazy_zeros((*shape, *self.obs_shape), self.observation_space.dtype)
         # Joint-action critics only: the joint action sampled at the terminal observation, for the bootstrap.
-        self.terminal_joint_actions = np.zeros((*shape, self.joint_action_dim), dtype=np.float32)
+        self.terminal_joint_actions = lazy_zeros((*shape, self.joint_action_dim), np.float32)
         # Set by the team at the end of a rollout: what follows the last stored step.
         self.last_obs: np.ndarray | None = None
         self.last_states: np.ndarray | None = None
@@ -92,6 +90,13 @@ class DecoRolloutBuffer(RolloutBuffer):
         # critic's standardised noise under the policy that acted (a joint one's: every agent's, set by the team).
         self.critic_actions: np.ndarray | None = None
         super().reset()
+
+    def release(self) -> None:
+        """Empty every array (what a closed team drops); ``reset()`` allocates them again."""
+        for name, value in list(vars(self).items()):
+            if isinstance(value, np.ndarray):
+                setattr(self, name, np.empty((0, *value.shape[1:]), dtype=value.dtype))
+        self.pos, self.full, self.generator_ready = 0, False, False
 
     def add_transition(
         self,
@@ -131,12 +136,12 @@ class DecoRolloutBuffer(RolloutBuffer):
         self.private_rewards[pos] = private_reward
         self.team_rewards[pos] = team_reward
         self.truncated[pos] = truncated
-        if terminal_state is not None:
-            self.terminal_states[pos] = terminal_state
-        if terminal_obs is not None and np.any(truncated):
-            # Only the truncated rows are ever read (the bootstrap); the others stay untouched, so that large image
-            # observations cost memory only where an episode was truncated.
-            rows = np.asarray(truncated, dtype=bool).reshape(self.n_envs)
+        # Only the truncated rows are ever read (the bootstrap); the others stay untouched, so that the terminal
+        # fields cost memory only where an episode was truncated (lazy_zeros).
+        rows = np.asarray(truncated, dtype=bool).reshape(self.n_envs)
+        if terminal_state is not None and rows.any():
+            self.terminal_states[pos][rows] = np.asarray(terminal_state).reshape(self.n_envs, self.state_dim)[rows]
+        if terminal_obs is not None and rows.any():
             self.terminal_obs[pos][rows] = np.asarray(terminal_obs).reshape((self.n_envs, *self.obs_shape))[rows]
         if terminal_joint_action is not None:
             self.terminal_joint_actions[pos] = terminal_joint_action
@@ -194,154 +199,16 @@ class DecoRolloutBuffer(RolloutBuffer):
         return samples if critic is None else samples._replace(critic_actions=self.to_torch(critic[batch_inds]))
 
 
-@dataclass
-class MemoryEstimate:
-    """What an agent's learner holds, in bytes (the team's memory check, :func:`check_memory`)."""
-
-    #: parameters of the policy and the reward estimators, with their gradients and optimiser moments
-    networks: int = 0
-    #: the rollout buffer, with the copies its training makes
-    rollout: int = 0
-    #: the reward replay (``estimator_buffer_size`` rows at most)
-    replay: int = 0
-
-    @property
-    def total(self) -> int:
-        return self.networks + self.rollout + self.replay
-
-
-def rollout_buffer_bytes(
-    n_steps: int,
-    n_envs: int,
-    observation_space: spaces.Space,
-    action_space: spaces.Space,
-    state_dim: int,
-    joint_action_dim: int,
-) -> int:
+def lazy_zeros(shape: tuple[int, ...], dtype: np.dtype | type | None) -> np.ndarray:
     """
-    :return: the bytes of a :class:`DecoRolloutBuffer`: the observations (in their dtype), the terminal observations
-        and the flattened copy training makes of them; states and joint actions, each with its terminal and
-        flattened copies and the estimator's input; the scalar fields
+    :param shape: the array's shape
+    :param dtype: its dtype
+    :return: zeros in an anonymous memory map of their own, whose pages become resident only where written and go
+        back to the system when the array is freed (``np.zeros`` may take them from reused heap memory, which the
+        C library clears, so resident, once an array of that size was freed)
     """
-    rows = int(n_steps) * int(n_envs)
-    obs = int(np.prod(observation_space.shape or (1,))) * np.dtype(observation_space.dtype or np.float32).itemsize
-    actions = int(np.prod(action_space.shape or (1,))) * 8
-    return rows * (3 * obs + 4 * 4 * (int(state_dim) + int(joint_action_dim)) + actions + 12 * 4)
-
-
-def replay_bytes(rows: int, input_dim: int) -> int:
-    """:return: the bytes of a reward replay of ``rows`` float32 ``(input, target)`` samples"""
-    return int(rows) * 4 * (int(input_dim) + 1)
-
-
-def replay_rows(model: Any, samples: int = 0) -> int:
-    """:return: the rows of a learner's reward replay once ``samples`` more are written (0 without a replay)"""
-    if not model.uses_reward_estimator or model.estimator_buffer_size <= 0:
-        return 0
-    replay = getattr(model, "_reward_replay", None)
-    size = 0 if replay is None else int(replay["size"])
-    return min(model.estimator_buffer_size, size + int(samples))
-
-
-def learner_memory(model: Any, rows: int = 0) -> MemoryEstimate:
-    """
-    The bytes a learner holds, also before its networks and buffers are built (``_init_setup_model=False``).
-
-    :param model: a :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`
-    :param rows: rows of the reward replay to count
-    :return: networks (with gradients and optimiser moments), rollout buffer and replay
-    """
-    if getattr(model, "_estimator_action_dim", None) is None:
-        model._setup_estimator_actions()
-    estimator_input = model.state_dim + model._estimator_action_dim
-    policy = getattr(model, "policy", None)
-    if policy is not None:
-        modules = [policy, getattr(model, "reward_estimator", None), getattr(model, "truncated_estimator", None)]
-        params = sum(p.numel() for m in modules if m is not None for p in m.parameters())
-    else:
-        arch = list(model.estimator_kwargs.get("net_arch", (64, 64)))
-        params = policy_parameter_count(
-            model.policy_class,
-            model.observation_space,
-            model.action_space,
-            model._critic_input_dim(),
-            model._critic_output_dim(),
-            model.policy_kwargs,
-        )
-        if model.uses_reward_estimator:
-            params += mlp_parameter_count([estimator_input, *arch, 1])
-        if getattr(model, "uses_truncated_estimator", False):
-            params += mlp_parameter_count([model.state_dim + flat_dim(model.action_space), *arch, 1])
-    rollout = rollout_buffer_bytes(
-        model.n_steps,
-        model.n_envs,
-        model.observation_space,
-        model.action_space,
-        model.state_dim,
-        model.joint_action_dim,
-    )
-    return MemoryEstimate(BYTES_PER_PARAMETER * params, rollout, replay_bytes(rows, estimator_input))
-
-
-def check_team_memory(models: Sequence[Any], samples: int, limit_gib: float | None, state_of: str | None) -> None:
-    """
-    Refuse learners that would hold more than ``limit_gib``, before they allocate it.
-
-    :param models: the learners, built or not
-    :param samples: samples each will write into its reward replay
-    :param limit_gib: the bound in GiB (``DecoTeam(memory_limit=...)``); None checks nothing
-    :param state_of: the env's name where the global state is its own ``state()``, else None
-    :raises MemoryError: naming the parts, the settings behind them and ``memory_limit``
-    """
-    if limit_gib is None:
-        return
-    estimates = [learner_memory(m, replay_rows(m, samples)) for m in models]
-    first = models[0]
-    params = max(e.networks for e in estimates) // BYTES_PER_PARAMETER
-    replay = (
-        f"estimator_buffer_size={first.estimator_buffer_size} samples of {first.state_dim} state floats plus the "
-        "joint action"
-    )
-    if state_of is not None:
-        replay += (
-            f"; the state is {state_of}'s state(): set state_is_concat_obs = True on the env (env.unwrapped) to use "
-            "the observations"
-        )
-    knobs = {
-        "replay": replay,
-        "networks": f"{params / 1e6:.1f}M parameters in the largest learner; a CNN's features_dim sets most of them: "
-        "policy_kwargs={'features_extractor_kwargs': {'features_dim': 64}}",
-        "rollout": f"n_steps={first.n_steps} x {first.n_envs} env copies of observations and states",
-    }
-    check_memory(estimates, limit_gib, knobs)
-
-
-def check_memory(estimates: Sequence[MemoryEstimate], limit_gib: float | None, knobs: dict[str, str]) -> None:
-    """
-    Refuse a team whose learners would hold more than ``limit_gib``, before it allocates it.
-
-    :param estimates: one per learner
-    :param limit_gib: the bound in GiB; None checks nothing
-    :param knobs: the settings behind each part (``"replay"``, ``"networks"``, ``"rollout"``), said in the message
-    :raises MemoryError: naming the parts, their settings and ``memory_limit``
-    """
-    if limit_gib is None:
-        return
-    total = sum(e.total for e in estimates)
-    if total <= limit_gib * GIB:
-        return
-    parts = {
-        "replay": sum(e.replay for e in estimates),
-        "networks": sum(e.networks for e in estimates),
-        "rollout": sum(e.rollout for e in estimates),
-    }
-    said = "; ".join(
-        f"{name} {size / GIB:.2f} GiB ({knobs[name]})"
-        for name, size in sorted(parts.items(), key=lambda item: -item[1])
-        if size
-    )
-    raise MemoryError(
-        f"the team's {len(estimates)} learners would hold about {total / GIB:.2f} GiB, above memory_limit="
-        f"{limit_gib:g} GiB: {said}. Lower those settings, or raise memory_limit (DecoTeam(memory_limit=...); None "
-        "checks nothing)"
-    )
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape)) * dtype.itemsize
+    if nbytes < mmap.PAGESIZE:
+        return np.zeros(shape, dtype=dtype)
+    return np.frombuffer(mmap.mmap(-1, nbytes), dtype=dtype).reshape(shape)

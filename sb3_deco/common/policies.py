@@ -20,13 +20,15 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.distributions import CategoricalDistribution, Distribution, make_proba_distribution
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.preprocessing import get_flattened_obs_dim
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, NatureCNN, create_mlp
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor, create_mlp
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_deco.common.critics import CRITIC_ARCHITECTURES, CompatibleQCritic, DecomposedQCritic
 from sb3_deco.common.distributions import BoundedDistribution, make_box_distribution
+from sb3_deco.common.torch_layers import PooledNatureCNN, SmallCNN
+
+__all__ = ["DecoCnnPolicy", "DecoPolicy", "PooledNatureCNN", "SmallCNN"]
 
 
 class DecoPolicy(BasePolicy):
@@ -361,45 +363,20 @@ def categorical_log_prob_entropy(logits: th.Tensor, actions: th.Tensor) -> tuple
     return log_prob, entropy
 
 
-class SmallCNN(BaseFeaturesExtractor):
-    """
-    A CNN for small channel-first images, where SB3's ``NatureCNN`` (8×8 stride-4 first layer) needs at least
-    36×36 pixels: two 3×3 convolutions (the second with stride 2), then a linear layer.
-
-    :param observation_space: a channel-first image Box
-    :param features_dim: size of the output features
-    """
-
-    def __init__(self, observation_space: spaces.Box, features_dim: int = 128):
-        super().__init__(observation_space, features_dim)
-        channels = observation_space.shape[0]
-        self.cnn = nn.Sequential(
-            nn.Conv2d(channels, 16, kernel_size=3, stride=1, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(16, 32, kernel_size=3, stride=2, padding=1),
-            nn.ReLU(),
-            nn.Flatten(),
-        )
-        with th.no_grad():
-            n_flat = self.cnn(th.zeros(1, *observation_space.shape)).shape[1]
-        self.linear = nn.Sequential(nn.Linear(n_flat, features_dim), nn.ReLU())
-
-    def forward(self, observations: th.Tensor) -> th.Tensor:
-        return self.linear(self.cnn(observations))
-
-
 class DecoCnnPolicy(DecoPolicy):
     """
     :class:`DecoPolicy` with a CNN features extractor for the actor's image observations (``policy="CnnPolicy"``):
-    SB3's ``NatureCNN`` for images of at least 36×36 pixels, :class:`SmallCNN` for smaller ones. The team hands the
-    model channel-first images (channel-last ones are transposed, as SB3's ``VecTransposeImage`` does) and the
-    pixels are scaled to ``[0, 1]``. The critics and the reward estimator read the global state: the env's own
-    ``state()`` where it has a ``state_space`` (average-pooled to 8×8 per channel if it is an image), else the
-    agents' observations, each image average-pooled the same way.
+    :class:`~sb3_deco.common.torch_layers.PooledNatureCNN` (SB3's ``NatureCNN`` whose convolutions' output is pooled
+    to the 7×7 grid of SB3's 84×84 Atari frames) for images of at least 36×36 pixels,
+    :class:`~sb3_deco.common.torch_layers.SmallCNN` for smaller ones; ``policy_kwargs={"features_extractor_class":
+    NatureCNN}`` gives SB3's own. The team hands the model channel-first images (channel-last ones are transposed,
+    as SB3's ``VecTransposeImage`` does) and the pixels are scaled to ``[0, 1]``. The critics and the reward
+    estimator read the global state: the env's own ``state()`` where it has a ``state_space`` (average-pooled to
+    8×8 per channel if it is an image), else the agents' observations, each image average-pooled the same way.
 
-    ``NatureCNN``'s linear layer grows with the image: on a 457×120 view (PettingZoo's pistonball) it holds 19
-    million of its 19.5 million parameters at the default ``features_dim=512``, and 2.4 million at
-    ``policy_kwargs={"features_extractor_kwargs": {"features_dim": 64}}``.
+    The pooling keeps the linear layer at the Atari recipe's size whatever the image: on a 457×120 view
+    (PettingZoo's pistonball) the actor's extractor holds 1.7 million parameters, where ``NatureCNN``'s holds 19.2
+    million, 19 million of them in its linear layer; a team holds one per agent.
 
     Parameters as :class:`DecoPolicy`.
     """
@@ -416,7 +393,7 @@ class DecoCnnPolicy(DecoPolicy):
             shape = getattr(observation_space, "shape", ()) or ()
             if len(shape) != 3:
                 raise ValueError(f"CnnPolicy needs image observations (a 3-d Box), got {observation_space}")
-            features_extractor_class = NatureCNN if min(shape[1:]) >= 36 else SmallCNN
+            features_extractor_class = PooledNatureCNN if min(shape[1:]) >= 36 else SmallCNN
         super().__init__(
             observation_space, action_space, lr_schedule, features_extractor_class=features_extractor_class, **kwargs
         )
@@ -424,66 +401,3 @@ class DecoCnnPolicy(DecoPolicy):
 
 #: :meth:`DecoPolicy.forward` takes its fast Discrete path only where a subclass keeps this distribution.
 _GET_DISTRIBUTION = DecoPolicy.get_distribution
-
-
-def mlp_parameter_count(sizes: list[int]) -> int:
-    """:return: the parameters of fully connected layers of the given sizes (input first), with biases"""
-    return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=False))
-
-
-def policy_parameter_count(
-    policy_class: type[DecoPolicy],
-    observation_space: spaces.Space,
-    action_space: spaces.Space,
-    critic_input_dim: int,
-    critic_output_dim: int,
-    policy_kwargs: dict[str, Any] | None = None,
-) -> int:
-    """
-    The size of a policy before it is built (the team's memory estimate). The MLP policy is counted from its
-    layer sizes; any other (CNNs, custom extractors) is built on torch's ``meta`` device, which allocates nothing.
-
-    :param policy_class: the policy class
-    :param observation_space: the agent's (encoded) observation space
-    :param action_space: its action space
-    :param critic_input_dim: size of the critic's input
-    :param critic_output_dim: number of critic outputs
-    :param policy_kwargs: the policy's keyword arguments
-    :return: the number of parameters (actor, critic and features extractor)
-    """
-    kwargs = dict(policy_kwargs or {})
-    extractor = kwargs.get("features_extractor_class", FlattenExtractor)
-    if policy_class is DecoPolicy and extractor is FlattenExtractor:
-        arch = kwargs.get("net_arch") or dict(pi=[64, 64], vf=[64, 64])
-        pi, vf = (arch["pi"], arch["vf"]) if isinstance(arch, dict) else (arch, arch)
-        features = get_flattened_obs_dim(observation_space)
-        latent = pi[-1] if pi else features
-        if isinstance(action_space, spaces.Box):
-            dim = int(np.prod(action_space.shape))
-            head = latent * 2 * dim + 2 * dim  # Beta's two layers; a bound on the Gaussian's mean layer and log-std
-        else:
-            head = mlp_parameter_count([latent, flat_action_size(action_space)])
-        return (
-            mlp_parameter_count([features, *pi])
-            + head
-            + mlp_parameter_count([int(critic_input_dim), *vf, int(critic_output_dim)])
-        )
-    with th.device("meta"):
-        policy = policy_class(
-            observation_space,
-            action_space,
-            lambda _: 0.0,
-            critic_input_dim=critic_input_dim,
-            critic_output_dim=critic_output_dim,
-            **kwargs,
-        )
-    return sum(p.numel() for p in policy.parameters())
-
-
-def flat_action_size(space: spaces.Space) -> int:
-    """:return: the number of logits (Discrete, MultiDiscrete) or outputs (MultiBinary) of an action head"""
-    if isinstance(space, spaces.Discrete):
-        return int(space.n)
-    if isinstance(space, spaces.MultiDiscrete):
-        return int(np.sum(space.nvec))
-    return int(np.prod(space.shape or (1,)))

@@ -33,10 +33,12 @@ from sb3_deco.common.persistence import (
 )
 from sb3_deco.common.team_acting import act, encode, eval_env, fresh_estimator_r2
 from sb3_deco.common.team_builder import (
+    ClosableTeam,
     JointEnv,
     build_joint_env,
     build_models,
     check_action_spaces,
+    close_team,
     team_agents,
     tie_critics,
 )
@@ -55,7 +57,7 @@ __all__ = ["DEFAULT_MEMORY_LIMIT", "RNG_STREAMS", "DecoTeam", "check_rng_streams
 SelfDecoTeam = TypeVar("SelfDecoTeam", bound="DecoTeam")
 
 
-class DecoTeam:
+class DecoTeam(ClosableTeam):
     """
     A networked team: one SB3-style learner per agent, one joint env, one consensus manager.
 
@@ -251,9 +253,8 @@ class DecoTeam:
         )
 
     def close(self) -> None:
-        """Close the env copies (and stop their worker processes, with ``env_workers``) and the monitor file."""
-        self.joint_env.close()
-        self.monitor.close()
+        """Close the env copies, their workers and the monitor, free the buffers (``with DecoTeam(...)`` too)."""
+        close_team(self)
 
     # ------------------------------------------------------------------ learning (sb3_deco.common.team_loop)
     def learn(

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import networkx as nx
 import numpy as np
@@ -18,13 +18,17 @@ from pettingzoo import ParallelEnv
 from sb3_deco.common.agent_vec_env import AgentVecEnv
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import BatchedJointEnv, is_batched_env
-from sb3_deco.common.buffers import check_team_memory
 from sb3_deco.common.env_resolution import EnvSpec, env_factory
+from sb3_deco.common.memory import GIB, check_team_memory, learner_memory, release_memory, team_memory
 from sb3_deco.common.subproc_vec_env import SubprocJointVecEnv
 from sb3_deco.common.team_config import TeamConfig
 from sb3_deco.common.vec_env import JointVecEnv
 
 JointEnv = JointVecEnv | BatchedJointEnv | SubprocJointVecEnv
+SelfClosable = TypeVar("SelfClosable", bound="ClosableTeam")
+#: Learners planned to hold this much first collect unreachable teams and hand freed memory back
+#: (:func:`~sb3_deco.common.memory.release_memory`, a tenth of a second: not worth it for small teams).
+RELEASE_BEFORE_GIB = 0.25
 
 
 @dataclass
@@ -160,6 +164,8 @@ def build_models(
         for agent, kwargs in per_agent.items()
     ]
     check_memory(joint_env, plans, 0, config.memory_limit)
+    if team_memory([learner_memory(plan) for plan in plans]) >= RELEASE_BEFORE_GIB * GIB:
+        release_memory()  # a team trained before, and dropped, leaves no garbage nor heap behind for this one
     models = {}
     for agent, kwargs in per_agent.items():
         i = team.index(agent)
@@ -176,6 +182,34 @@ def build_models(
         models[agent] = model
     check_joint_compatible(joint_env, team, local, models)
     return models
+
+
+class ClosableTeam:
+    """A team's ``with`` block: ``with DecoTeam(...) as team:`` closes it at the block's end (its ``close()``)."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self: SelfClosable) -> SelfClosable:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+
+def close_team(team: Any) -> None:
+    """
+    :meth:`DecoTeam.close <sb3_deco.common.team.DecoTeam.close>`: close the env copies (stopping their worker
+    processes) and the monitor file, empty the learners' rollout buffers, and hand the freed memory back
+    (:func:`~sb3_deco.common.memory.release_memory`). The policies stay: a closed team predicts and saves.
+
+    :param team: the team
+    """
+    team.joint_env.close()
+    team.monitor.close()
+    for model in team.models.values():
+        model.rollout_buffer.release()
+    release_memory()
 
 
 def check_joint_compatible(

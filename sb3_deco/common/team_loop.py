@@ -20,6 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.memory import release_heap
 from sb3_deco.common.normalization import set_team_reward_scale
 from sb3_deco.common.stacked_estimation import finish_rollouts, local_updates
 from sb3_deco.common.stacked_update import StackedActors, acting_obstacle, stacking_obstacle, train_stacked
@@ -341,3 +342,6 @@ class TeamLoop:
         for model in models:
             with model.random_streams():
                 model.train()
+            # What its update freed goes back before the next one runs, so that the team's peak holds one update's
+            # activations, not the heap left by all (a CNN's minibatch holds 0.2 GiB on pistonball's views).
+            release_heap()
