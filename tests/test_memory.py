@@ -22,9 +22,13 @@ import networkx as nx
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.torch_layers import NatureCNN
 from torch import nn
 
 from sb3_deco import DecoTeam, QDeco
+from sb3_deco.common.policies import DecoCnnPolicy
+from sb3_deco.common.torch_layers import PooledNatureCNN
 from sb3_deco_envs.spread_vec import VectorSpread
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -147,3 +151,25 @@ def test_a_closed_team_holds_no_rollout_buffers_and_still_predicts():
     assert all(value.size == 0 for value in vars(buffer).values() if isinstance(value, np.ndarray))
     after, _ = team.predict(obs, deterministic=True)
     assert all(np.array_equal(before[a], after[a]) for a in obs), "the policies stay"
+
+
+def test_the_default_cnn_is_nature_cnn_with_its_grid_pooled_to_the_atari_one():
+    """On 84×84 frames it is SB3's NatureCNN, weight for weight; on larger views its linear layer keeps the Atari
+    recipe's size; NatureCNN itself when asked for."""
+    atari = spaces.Box(0, 255, (4, 84, 84), np.uint8)
+    th.manual_seed(0)
+    nature = NatureCNN(atari)
+    th.manual_seed(0)
+    pooled = PooledNatureCNN(atari)
+    frames = th.rand(3, 4, 84, 84)
+    assert th.equal(nature(frames), pooled(frames))
+    assert nature.state_dict().keys() == pooled.state_dict().keys()
+    view, action = spaces.Box(0, 255, (3, 120, 120), np.uint8), spaces.Box(-1, 1, (1,), np.float32)
+    policies = [
+        DecoCnnPolicy(view, action, lambda _: 3e-4, critic_input_dim=4, ortho_init=False, **kwargs)
+        for kwargs in ({}, {"features_extractor_class": NatureCNN})
+    ]
+    default, asked = (p.features_extractor for p in policies)
+    assert type(default) is PooledNatureCNN and type(asked) is NatureCNN
+    assert default.linear[0].in_features == 64 * 7 * 7 == nature.linear[0].in_features
+    assert asked.linear[0].in_features == 64 * 11 * 11, "NatureCNN's grid on 120×120 views"

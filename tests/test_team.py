@@ -641,7 +641,9 @@ def test_the_memory_estimate_counts_the_networks_before_they_are_built(algo, env
     assert planned.rollout == actual.rollout and planned.replay == actual.replay > 0
     exact = not env_kwargs  # a Box head is counted with Beta's two layers, an upper bound on the Gaussian's
     assert planned.networks == actual.networks if exact else actual.networks < planned.networks < 1.2 * actual.networks
-    n_arrays = sum(v.nbytes for v in vars(built.rollout_buffer).values() if isinstance(v, np.ndarray))
+    # The terminal fields are memory maps, resident only where an episode is truncated (the estimate counts one).
+    arrays = vars(built.rollout_buffer).items()
+    n_arrays = sum(v.nbytes for k, v in arrays if isinstance(v, np.ndarray) and not k.startswith("terminal_"))
     assert n_arrays <= actual.rollout, "the buffer's arrays are within the estimate"
 
 

@@ -263,5 +263,3 @@ def test_a_team_too_large_for_the_memory_limit_is_refused_before_it_is_built():
     _require(case)
     with pytest.raises(MemoryError, match=r"memory_limit=4 GiB: networks [0-9.]+ GiB .*features_dim"):
         build_team(case, policy_kwargs={"features_extractor_class": NatureCNN}, memory_limit=4)
-    team = build_team(case, memory_limit=4)
-    assert type(team.models["piston_0"].policy.features_extractor).__name__ == "PooledNatureCNN"
