@@ -44,30 +44,6 @@ def mlp_parameter_count(sizes: list[int]) -> int:
     return sum(a * b + b for a, b in zip(sizes[:-1], sizes[1:], strict=False))
 
 
-def policy_parameter_count(
-    policy_class: type[DecoPolicy],
-    observation_space: spaces.Space,
-    action_space: spaces.Space,
-    critic_input_dim: int,
-    critic_output_dim: int,
-    policy_kwargs: dict[str, Any] | None = None,
-) -> int:
-    """
-    The size of a policy before it is built (the team's memory estimate): :func:`policy_footprint`'s first part.
-
-    :param policy_class: the policy class
-    :param observation_space: the agent's (encoded) observation space
-    :param action_space: its action space
-    :param critic_input_dim: size of the critic's input
-    :param critic_output_dim: number of critic outputs
-    :param policy_kwargs: the policy's keyword arguments
-    :return: the number of parameters (actor, critic and features extractor)
-    """
-    return policy_footprint(
-        policy_class, observation_space, action_space, critic_input_dim, critic_output_dim, policy_kwargs
-    ).parameters
-
-
 class PolicyFootprint(NamedTuple):
     """The size of a policy, and the floats one sample's pass through it holds (:func:`policy_footprint`)."""
 
