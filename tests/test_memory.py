@@ -1,8 +1,8 @@
 """The memory guard against the peak resident memory a team adds to a process, measured in a subprocess.
 
 Each measurement runs in a fresh Python process that imports everything and takes torch's first training step on a
-tiny network (torch loads its kernels and the autograd engine then: about 0.1 GiB, 0.15 GiB with
-a convolution, that any process training anything holds). Its peak resident memory (``ru_maxrss``) there is the
+tiny network (torch loads its kernels and the autograd engine then: about 0.1 GiB, 0.15 GiB with a convolution,
+that any process training anything holds). Its peak resident memory there (Linux's ``VmHWM``, :func:`kib`) is the
 baseline; the team's figure is the peak after building and training it, less that baseline. The guard
 (:func:`~sb3_deco.common.memory.team_memory` of :func:`~sb3_deco.common.memory.planned_memory`, what
 ``memory_limit`` is checked against) counts what the learners hold, so the two must agree.
@@ -52,8 +52,15 @@ def spread(n_agents, num_envs, n_steps):
 
 
 def kib() -> int:
-    """:return: this process's peak resident memory so far, in KiB"""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    """
+    :return: this process's peak resident memory so far, in KiB: Linux's ``VmHWM``, of this program alone
+        (``ru_maxrss`` keeps across ``exec`` what the forking process held, here the test process's own size)
+    """
+    try:
+        with open("/proc/self/status") as status:
+            return next(int(line.split()[1]) for line in status if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def warm_up(image: bool) -> None:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import importlib
 import json
 import os
-import resource
 import subprocess
 import sys
 from collections.abc import Callable
@@ -31,13 +30,13 @@ from sb3_deco import DecoTeam, QDeco, VDeco
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import is_batched_env
 from sb3_deco.common.memory import planned_memory, team_memory
-from tests.test_memory import check_estimate
+from tests.test_memory import check_estimate, kib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 #: Small team settings for every case (the env keeps its own defaults).
 SMALL = dict(n_steps=32, batch_size=64, n_epochs=1, estimator_batch_size=64, estimator_epochs=1)
-#: A 64-feature CNN for pistonball's 457×120 views, for the 4-piston case (the 20-piston one runs the default).
-SMALL_CNN = dict(policy="CnnPolicy", policy_kwargs={"features_extractor_kwargs": {"features_dim": 64}})
+#: Pistonball's 457×120 views with the library's CNN at its defaults.
+CNN = dict(policy="CnnPolicy")
 #: The most resident memory the 20-piston case may reach.
 PISTONBALL_20_LIMIT_GIB = 4.0
 
@@ -115,7 +114,7 @@ ZOO = [
         VDeco,
         budget=32,
         env_kwargs={"n_pistons": 4},
-        team_kwargs={**SMALL_CNN, "n_steps": 16},
+        team_kwargs={**CNN, "n_steps": 16},
         requires=("pymunk", "pygame"),
     ),
     ZooEnv(
@@ -123,7 +122,7 @@ ZOO = [
         "pettingzoo.butterfly.pistonball_v6",
         VDeco,
         budget=16,
-        team_kwargs={"policy": "CnnPolicy", "n_steps": 8},  # the library's CNN, at its defaults
+        team_kwargs={**CNN, "n_steps": 8},
         requires=("pymunk", "pygame"),
     ),
     _vmas("balance"),
@@ -165,7 +164,7 @@ def run_case(case: ZooEnv, folder: str, measure: bool = False) -> dict[str, Any]
     team = build_team(case)
     estimate = team_memory(planned_memory(list(team.models.values()), case.budget))
     team.learn(case.budget)
-    trained_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    trained_kib = kib()
     team.save(folder)
     env = case.make()
     loaded = DecoTeam.load(folder, env=env, fixed_policies=case.fixed_policies())
