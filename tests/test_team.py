@@ -631,7 +631,7 @@ def test_memory_above_the_limit_is_refused_before_it_is_allocated(tmp_path):
 )
 def test_the_memory_estimate_counts_the_networks_before_they_are_built(algo, env_kwargs, policy):
     from sb3_deco.common.agent_vec_env import AgentVecEnv
-    from sb3_deco.common.buffers import learner_memory
+    from sb3_deco.common.memory import learner_memory
 
     env = ImageObsEnv if policy == "CnnPolicy" else (lambda: TinyTeamEnv(**env_kwargs))
     team = DecoTeam(algo, env, nx.path_graph(len(env().possible_agents)), seed=0, policy=policy, **SMALL)

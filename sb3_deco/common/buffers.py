@@ -18,11 +18,6 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import RolloutBuffer
 
-from sb3_deco.common.memory import GIB, MemoryEstimate, check_team_memory, learner_memory
-
-__all__ = ["GIB", "DecoRolloutBuffer", "DecoRolloutBufferSamples", "MemoryEstimate", "check_team_memory", "lazy_zeros"]
-__all__ += ["learner_memory"]
-
 #: The fields that ``get()`` flattens in place (env-major), as SB3's ``RolloutBuffer`` does.
 TRAINING_FIELDS = ("observations", "actions", "values", "log_probs", "advantages", "returns")
 

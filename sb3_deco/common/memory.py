@@ -300,7 +300,7 @@ def planned_memory(models: Sequence[Any], samples: int = 0) -> list[MemoryEstima
     return [learner_memory(m, replay_rows(m, samples)) for m in models]
 
 
-def check_team_memory(models: Sequence[Any], samples: int, limit_gib: float | None, state_of: str | None) -> None:
+def check_team_memory(models: Sequence[Any], samples: int, limit_gib: float | None, state_of: str | None) -> int:
     """
     Refuse learners that would hold more than ``limit_gib``, before they allocate it.
 
@@ -308,11 +308,12 @@ def check_team_memory(models: Sequence[Any], samples: int, limit_gib: float | No
     :param samples: samples each will write into its reward replay
     :param limit_gib: the bound in GiB (``DecoTeam(memory_limit=...)``); None checks nothing
     :param state_of: the env's name where the global state is its own ``state()``, else None
+    :return: the bytes they will hold (:func:`team_memory`)
     :raises MemoryError: naming the parts, the settings behind them and ``memory_limit``
     """
-    if limit_gib is None:
-        return
     estimates = planned_memory(models, samples)
+    if limit_gib is None:
+        return team_memory(estimates)
     first = models[0]
     params = max(e.networks for e in estimates) // BYTES_PER_PARAMETER
     replay = (
@@ -332,6 +333,7 @@ def check_team_memory(models: Sequence[Any], samples: int, limit_gib: float | No
         "working": f"one update's activations: batch_size={first.batch_size} samples, or the whole rollout",
     }
     check_memory(estimates, limit_gib, knobs)
+    return team_memory(estimates)
 
 
 def check_memory(estimates: Sequence[MemoryEstimate], limit_gib: float | None, knobs: dict[str, str]) -> None:

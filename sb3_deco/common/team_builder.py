@@ -19,7 +19,7 @@ from sb3_deco.common.agent_vec_env import AgentVecEnv
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import BatchedJointEnv, is_batched_env
 from sb3_deco.common.env_resolution import EnvSpec, env_factory
-from sb3_deco.common.memory import GIB, check_team_memory, learner_memory, release_memory, team_memory
+from sb3_deco.common.memory import GIB, check_team_memory, release_memory
 from sb3_deco.common.subproc_vec_env import SubprocJointVecEnv
 from sb3_deco.common.team_config import TeamConfig
 from sb3_deco.common.vec_env import JointVecEnv
@@ -102,13 +102,13 @@ def check_action_spaces(algo_class: type[DecoOnPolicyAlgorithm], joint_env: Join
 
 def check_memory(
     joint_env: JointEnv, models: list[DecoOnPolicyAlgorithm], samples: int, memory_limit: float | None
-) -> None:
+) -> int:
     """
-    :raises MemoryError: if ``models`` (built or not), with ``samples`` more replay samples each, would hold more
-        than ``memory_limit`` GiB (:func:`~sb3_deco.common.buffers.check_team_memory`)
+    :return: the bytes ``models`` (built or not) will hold with ``samples`` more replay samples each
+    :raises MemoryError: if that is more than ``memory_limit`` GiB (:func:`~sb3_deco.common.memory.check_team_memory`)
     """
     state_of = joint_env.env_name if joint_env.uses_env_state else None
-    check_team_memory(models, samples, memory_limit, state_of)
+    return check_team_memory(models, samples, memory_limit, state_of)
 
 
 def build_models(
@@ -163,8 +163,7 @@ def build_models(
         )
         for agent, kwargs in per_agent.items()
     ]
-    check_memory(joint_env, plans, 0, config.memory_limit)
-    if team_memory([learner_memory(plan) for plan in plans]) >= RELEASE_BEFORE_GIB * GIB:
+    if check_memory(joint_env, plans, 0, config.memory_limit) >= RELEASE_BEFORE_GIB * GIB:
         release_memory()  # a team trained before, and dropped, leaves no garbage nor heap behind for this one
     models = {}
     for agent, kwargs in per_agent.items():
