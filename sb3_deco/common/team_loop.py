@@ -20,6 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.memory import release_heap
 from sb3_deco.common.normalization import set_team_reward_scale
 from sb3_deco.common.param_checks import check_total_timesteps
 from sb3_deco.common.stacked_estimation import finish_rollouts, local_updates
@@ -343,3 +344,6 @@ class TeamLoop:
         for model in models:
             with model.random_streams():
                 model.train()
+            # What its update freed goes back before the next one runs, so that the team's peak holds one update's
+            # activations, not the heap left by all (a CNN's minibatch holds 0.2 GiB on pistonball's views).
+            release_heap()
