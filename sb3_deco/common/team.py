@@ -269,10 +269,9 @@ class DecoTeam(ClosableTeam):
         Train every agent for ``total_timesteps`` joint env steps.
 
         :param total_timesteps: joint env steps (one step of one env copy, all agents acting)
-        :param callback: an SB3 callback, a function, or a list; each agent gets its own copy
-            (agent 0 the original). One that returns False stops the whole team at the same step. Team-level
-            callbacks (:mod:`~sb3_deco.common.callbacks`: ``TeamCheckpointCallback``, ``TeamEvalCallback``) in the
-            list run once for the team, after every rollout's update.
+        :param callback: an SB3 callback, a function, or a list; each agent gets its own copy (agent 0 the
+            original). One that returns False stops the whole team at the same step. Team-level callbacks
+            (:mod:`~sb3_deco.common.callbacks`) in the list run once for the team, after every rollout's update.
         :param log_interval: rollouts between two log dumps
         :param tb_log_name: name of the TensorBoard run (the algorithm's name by default)
         :param reset_num_timesteps: start the step counters (and episodes) afresh; False after ``load`` continues
