@@ -158,14 +158,8 @@ def bench() -> str:
             ]
         )
     header = [
-        "learner",
-        "whole `learn`",
-        "× recipe",
-        "× same step",
-        "collection",
-        "× raw",
-        "team return after 16k steps",
-    ]
+        "learner", "whole `learn`", "× recipe", "× same step", "collection", "× raw", "team return after 16k steps",
+    ]  # fmt: skip
     return markdown(header, rows)
 
 
@@ -193,15 +187,8 @@ def threads() -> str:
                 threads_label = count_label.format(threads=int(row["threads"]))
                 rows.append([first, threads_label, condition, *phases, f"{row['ratio_to_one_thread']:.2f}"])
     header = [
-        "learner",
-        "threads",
-        "condition",
-        "whole `learn`",
-        "collection",
-        "rollout ends",
-        "update",
-        "× one thread",
-    ]
+        "learner", "threads", "condition", "whole `learn`", "collection", "rollout ends", "update", "× one thread",
+    ]  # fmt: skip
     return markdown(header, rows)
 
 
