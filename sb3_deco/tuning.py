@@ -137,15 +137,13 @@ def tune(
     opt = require_optuna()
     settings = settings or TuneSettings()
     base = dict(base_params or {})
-    sampler = opt.samplers.TPESampler(seed=settings.sampler_seed, n_startup_trials=settings.n_startup_trials)
     pruner = opt.pruners.MedianPruner(n_startup_trials=settings.n_startup_trials, n_warmup_steps=1)
     study = opt.create_study(
-        study_name=study_name,
-        storage=storage_url(storage),
-        load_if_exists=True,
-        direction="maximize",
-        sampler=sampler,
-        pruner=pruner,
+        study_name=study_name, storage=storage_url(storage), load_if_exists=True, direction="maximize", pruner=pruner
+    )
+    # Seeded by the trials already there: a resumed search draws new points, and a rerun the same ones.
+    study.sampler = opt.samplers.TPESampler(
+        seed=settings.sampler_seed + len(study.trials), n_startup_trials=settings.n_startup_trials
     )
     chunks = np.diff(np.linspace(0, settings.timesteps, settings.n_evaluations + 1).round().astype(int))
 

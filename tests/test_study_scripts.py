@@ -12,6 +12,7 @@ import sys
 
 import numpy as np
 import pytest
+import yaml
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -167,3 +168,23 @@ def test_thread_study_times_each_setting_in_its_own_process_and_writes_its_table
         assert 0 < row["collection"] + row["rollout ends"] + row["update"] <= row["learn"]
     assert abs(own["ratio_to_one_thread"] - own["learn"] / one["learn"]) < 1e-12
     assert os.path.getsize(os.path.join(out, "thread_study.png")) > 10_000
+
+
+def test_tune_spread_gives_every_learner_the_same_trials_and_resumes(tmp_path):
+    out = str(tmp_path)
+    tiny = ["--learners", "qdeco", "vindependent", "--timesteps", "512", "--seeds", "1", "--evaluations", "1",
+            "--eval-episodes", "1", "--out", out]  # fmt: skip
+    printed = run_script("tune_spread.py", "--trials", "1", *tiny)
+    assert "qdeco" in printed and "vindependent" in printed
+    printed = run_script("tune_spread.py", "--trials", "1", *tiny)  # resumes from the journals
+    result = json.loads(open(os.path.join(out, "tune_spread.json")).read())
+    assert result["settings"]["timesteps"] == 512
+    for learner in ("qdeco", "vindependent"):
+        trials = result["learners"][learner]["trials"]
+        assert [t["number"] for t in trials] == [0, 1] and trials[0]["params"] != trials[1]["params"]
+        best = yaml.safe_load(open(os.path.join(out, f"{learner}.yml")).read())[learner]
+        assert best["env_kwargs"] == {"N": 4, "max_cycles": 30} and best["n_envs"] == 8
+    # The same search space for every learner; the estimator's and consensus's options only where they exist.
+    deco, ippo = (set(result["learners"][k]["trials"][0]["params"]) for k in ("qdeco", "vindependent"))
+    assert ippo < deco and deco - ippo == {"estimator_learning_rate", "estimator_epochs", "consensus_rounds"}
+    assert os.path.getsize(os.path.join(out, "tune_spread.png")) > 10_000

@@ -37,9 +37,10 @@ def test_a_search_runs_resumes_from_its_storage_and_writes_train_hyperparams(tmp
         assert sorted(trial.intermediate_values) == [0, 1]
         assert trial.value == trial.intermediate_values[1]
     # A second call on the same storage adds its trials to the first call's.
-    one_more = TuneSettings(n_trials=1, timesteps=16, seeds=1, n_evaluations=1, eval_episodes=1, n_startup_trials=1)
+    one_more = TuneSettings(n_trials=1, timesteps=16, seeds=1, n_evaluations=1, eval_episodes=1, n_startup_trials=5)
     again = tune(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), BASE, one_more, storage=storage, study_name="tiny")
     assert len(again.trials) == 2
+    assert again.trials[1].params != again.trials[0].params  # the resumed search drew a new point
     params = best_hyperparams(again, QDeco, BASE)
     assert params["consensus_kwargs"] == {"rounds": again.best_trial.params["consensus_rounds"], "fit_blocks": 1}
     assert params["learning_rate"] == again.best_trial.params["learning_rate"]
