@@ -24,6 +24,7 @@ README_COMMANDS = {
     "make demo": "tests/test_docs.py::test_the_demo_runs_on_a_tiny_budget (slow), run by .ci/run",
     "make test": ".ci/run",
     "make docs": ".ci/run, and tests/test_docs.py::test_the_docs_build_without_warnings (slow)",
+    "make tables": "tests/test_tables.py runs its script, examples/make_tables.py (--check, and on a copy)",
 }
 
 
