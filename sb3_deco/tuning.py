@@ -77,13 +77,16 @@ def require_optuna() -> Any:
     return optuna
 
 
-def sample_hyperparams(trial: Any, algo_class: type[DecoOnPolicyAlgorithm]) -> dict[str, Any]:
+def sample_hyperparams(
+    trial: Any, algo_class: type[DecoOnPolicyAlgorithm], base: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """
     The search space: the same for every learner, plus the estimator's and consensus's options for learners that
     have them.
 
     :param trial: an ``optuna.Trial``
     :param algo_class: the learner being tuned
+    :param base: the hyperparameters the search starts from; the consensus rounds start at its ``fit_blocks``
     :return: keyword arguments for :class:`~sb3_deco.DecoTeam` (nested ``consensus_kwargs`` where sampled)
     """
     params: dict[str, Any] = {
@@ -97,7 +100,9 @@ def sample_hyperparams(trial: Any, algo_class: type[DecoOnPolicyAlgorithm]) -> d
         params["estimator_learning_rate"] = trial.suggest_float("estimator_learning_rate", 1e-3, 0.3, log=True)
         params["estimator_epochs"] = trial.suggest_int("estimator_epochs", 1, 16)
     if algo_class.consensus_on:
-        params["consensus_kwargs"] = {"rounds": trial.suggest_int("consensus_rounds", 1, 60)}
+        # A round follows each of the estimator's fit blocks (ConsensusManager's fit_blocks): at least that many.
+        low = int(((base or {}).get("consensus_kwargs") or {}).get("fit_blocks", 1))
+        params["consensus_kwargs"] = {"rounds": trial.suggest_int("consensus_rounds", low, low + 59)}
     return params
 
 
@@ -148,7 +153,7 @@ def tune(
     chunks = np.diff(np.linspace(0, settings.timesteps, settings.n_evaluations + 1).round().astype(int))
 
     def objective(trial: Any) -> float:
-        params = merge_hyperparams(base, sample_hyperparams(trial, algo_class))
+        params = merge_hyperparams(base, sample_hyperparams(trial, algo_class, base))
         teams = [DecoTeam(algo_class, team_env(make_env), graph, seed=seed, **params) for seed in range(settings.seeds)]
         score = -math.inf
         try:

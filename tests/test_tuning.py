@@ -76,3 +76,12 @@ def test_each_team_gets_its_own_batched_env_or_the_factory():
         return TinyTeamEnv()
 
     assert team_env(factory) is factory
+
+
+def test_the_consensus_rounds_are_never_fewer_than_the_fit_blocks():
+    # Every fit block is followed by a mixing round: a sampled count below fit_blocks would refuse to build.
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    base = {"consensus_kwargs": {"rounds": 40, "fit_blocks": 32}}
+    rounds = [sample_hyperparams(study.ask(), QDeco, base)["consensus_kwargs"]["rounds"] for _ in range(50)]
+    assert min(rounds) >= 32 and max(rounds) <= 91 and len(set(rounds)) > 10
+    assert sample_hyperparams(study.ask(), QDeco)["consensus_kwargs"]["rounds"] >= 1
