@@ -367,6 +367,7 @@ def test_tune_searches_writes_train_hyperparams_and_resumes_from_its_storage(tmp
     assert {"learning_rate", "estimator_learning_rate", "consensus_kwargs"} <= set(best)
     assert main([*search, "--trials", "1"]) == 0  # the same storage: one more trial, three in the study
     assert "(3 in study 'qdeco_spread')" in capsys.readouterr().out
+    best = yaml.safe_load(out.read_text())["qdeco"]  # the best of the three now
     logs = tmp_path / "logs"
     assert main(["train", "--env", "spread", "--hyperparams", str(out), "--timesteps", "16", "-f", str(logs)]) == 0
     config = yaml.safe_load((logs / "qdeco_spread_1" / "config.yml").read_text())
