@@ -89,6 +89,17 @@ def one_round(job: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def code_version() -> dict[str, str | None]:
+    """:return: the library's version and the repository's commit (None outside a git checkout), for the record"""
+    import subprocess
+
+    import sb3_deco
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    done = subprocess.run(["git", "-C", here, "rev-parse", "HEAD"], capture_output=True, text=True)
+    return {"sb3_deco": sb3_deco.__version__, "git": done.stdout.strip() if done.returncode == 0 else None}
+
+
 def best_so_far(trials: list[dict[str, Any]]) -> list[float]:
     """:return: the best finished score up to each trial (pruned and failed trials repeat the best before them)"""
     best, curve = float("-inf"), []
@@ -143,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
     settings = dict(timesteps=args.timesteps, seeds=args.seeds, n_evaluations=args.evaluations,
                     eval_episodes=args.eval_episodes)  # fmt: skip
     jobs = [{"learner": learner, "out": args.out, "settings": settings} for learner in args.learners]
-    summary: dict[str, Any] = {"settings": settings, "cpu_seconds": 0.0, "learners": {}}
+    summary: dict[str, Any] = {"settings": settings, "code": code_version(), "cpu_seconds": 0.0, "learners": {}}
     start = time.time()
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=get_context("spawn")) as pool:
         for round_ in range(args.trials):

@@ -178,7 +178,7 @@ def test_tune_spread_gives_every_learner_the_same_trials_and_resumes(tmp_path):
     assert "qdeco" in printed and "vindependent" in printed
     printed = run_script("tune_spread.py", "--trials", "1", *tiny)  # resumes from the journals
     result = json.loads(open(os.path.join(out, "tune_spread.json")).read())
-    assert result["settings"]["timesteps"] == 512
+    assert result["settings"]["timesteps"] == 512 and result["code"]["sb3_deco"]
     for learner in ("qdeco", "vindependent"):
         trials = result["learners"][learner]["trials"]
         assert [t["number"] for t in trials] == [0, 1] and trials[0]["params"] != trials[1]["params"]
