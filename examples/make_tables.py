@@ -281,6 +281,33 @@ def traffic_queue() -> str:
     return markdown(header, rows)
 
 
+# --- the equal tuning of the Spread learners (examples/tune_spread.py) --------------------------------------------
+
+TUNE_KEYS = ("learning_rate", "critic_learning_rate", "n_epochs", "ent_coef", "gae_lambda",
+             "estimator_learning_rate", "estimator_epochs", "consensus_rounds")  # fmt: skip
+
+
+def _value(x: object) -> str:
+    return f"{x:.3g}" if isinstance(x, float) else str(x)
+
+
+def tune_spread() -> str:
+    """Each learner's search: trials run, finished and pruned, the best score and the best trial's values."""
+    data = load_record(os.path.join("tune_spread", "tune_spread"))
+    rows = []
+    for learner, part in data["learners"].items():
+        trials = part["trials"]
+        finished = [t for t in trials if t["state"] == "COMPLETE"]  # a pruned trial's value is its last report
+        pruned = sum(t["state"] == "PRUNED" for t in trials)
+        best = max(finished, key=lambda t: t["value"]) if finished else None
+        values = [_value(best["params"][k]) if best and k in best["params"] else "" for k in TUNE_KEYS]
+        score = fmt(best["value"]) if best else "n/a"
+        rows.append([learner, str(len(trials)), str(len(finished)), str(pruned), score, *values])
+    header = ["learner", "trials", "finished", "pruned", "best score", "actor lr", "critic lr", "epochs", "entropy",
+              "λ", "estimator lr", "estimator epochs", "consensus rounds"]  # fmt: skip
+    return markdown(header, rows)
+
+
 #: Every generated table: name -> (page, what renders it).
 TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "cacc-catchup": ("docs/studies/control.md", lambda: cacc_results("catchup")),
@@ -291,6 +318,7 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "threads": ("docs/benchmarks.md", threads),
     "traffic-kept": ("docs/studies/control.md", traffic_kept),
     "traffic-queue": ("docs/studies/control.md", traffic_queue),
+    "tune-spread": ("docs/studies/spread.md", tune_spread),
 }
 
 

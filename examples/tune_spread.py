@@ -74,7 +74,7 @@ def one_round(job: dict[str, Any]) -> dict[str, Any]:
         storage=os.path.join(out, f"{learner}.log"),
         study_name=f"{learner}_spread",
     )
-    finished = [t for t in study.trials if t.value is not None]
+    finished = [t for t in study.trials if t.state.name == "COMPLETE"]  # a pruned trial keeps its last report
     if finished:
         params = best_hyperparams(study, algo_class, base_params(learner))
         env_kwargs = {"N": N_AGENTS, "max_cycles": MAX_CYCLES}
@@ -104,7 +104,7 @@ def best_so_far(trials: list[dict[str, Any]]) -> list[float]:
     """:return: the best finished score up to each trial (pruned and failed trials repeat the best before them)"""
     best, curve = float("-inf"), []
     for trial in sorted(trials, key=lambda t: t["number"]):
-        if trial["value"] is not None:
+        if trial["state"] == "COMPLETE":
             best = max(best, trial["value"])
         curve.append(best)
     return curve
@@ -117,7 +117,7 @@ def report(summary: dict[str, Any], out: str) -> None:
     print(f"{'learner':<14}{'trials':>8}{'finished':>10}{'pruned':>8}{'best score':>12}  best trial's values")
     for learner, part in summary["learners"].items():
         trials = part["trials"]
-        finished = [t for t in trials if t["value"] is not None]
+        finished = [t for t in trials if t["state"] == "COMPLETE"]  # a pruned trial's value is its last report
         pruned = sum(t["state"] == "PRUNED" for t in trials)
         best = max(finished, key=lambda t: t["value"]) if finished else None
         score = f"{best['value']:.3f}" if best else "n/a"

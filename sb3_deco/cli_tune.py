@@ -69,7 +69,7 @@ def cmd_tune(args: argparse.Namespace) -> str:
         verbose=args.verbose,
     )
     params = {**best_hyperparams(study, setup.algo_class, setup.params), "env_kwargs": setup.env_kwargs}
-    finished = [t for t in study.trials if t.value is not None]
+    finished = [t for t in study.trials if t.state.name == "COMPLETE"]  # a pruned trial keeps its last report
     comment = (
         f"sb3-deco tune --algo {args.algo} --env {args.env}: best of {len(finished)} finished trials "
         f"({len(study.trials)} in study {name!r}), {settings.timesteps} joint steps x {settings.seeds} seeds each, "
