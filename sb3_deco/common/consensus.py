@@ -1,16 +1,21 @@
 """Consensus over a communication graph: the mixing step ``λ^i ← Σ_j c_t(i, j) λ̃^j``.
 
-Line 14 of Alg. 1 and 2 of the paper. ``C_t`` must be doubly stochastic and put weight only on
-the graph's edges (Assumption 4.3 of Zhang et al., ICML 2018). With ``edge_drop_prob > 0`` each
-round drops every edge independently and rebuilds the weights on the surviving edges, so ``C_t``
-is i.i.d. over time and stays doubly stochastic; the network average is then still preserved
-every round and reached in the limit.
+Line 14 of Alg. 1 and 2 of the paper. The rule itself lives here once, for every caller: :func:`aggregate` is one
+agent's step of a round (the weighted mean, or :func:`wmsr_aggregate`), :func:`mix_stacked` one round of agents
+whose vectors are rows of one tensor, and :class:`RoundSchedule` the order of a rollout's local fits and rounds.
+:class:`ConsensusManager` (one process), :class:`~sb3_deco.common.distributed.DistributedConsensus` (messages
+between processes) and the linear study's batched team only move the vectors and pick the weights.
+
+``C_t`` must be doubly stochastic and put weight only on the graph's edges (Assumption 4.3 of Zhang et al., ICML
+2018). With ``edge_drop_prob > 0`` each round drops every edge independently and rebuilds the weights on the
+surviving edges, so ``C_t`` is i.i.d. over time and stays doubly stochastic; the network average is then still
+preserved every round and reached in the limit.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable, Iterator, Sequence
 
 import networkx as nx
 import numpy as np
@@ -53,6 +58,95 @@ def wmsr_aggregate(own: th.Tensor, received: th.Tensor, trim: int) -> th.Tensor:
     # Select, never multiply by the mask: a trimmed inf times 0 would be NaN.
     total = own + th.where(keep, ordered, th.zeros_like(ordered)).sum(dim=0)
     return total / (1 + keep.sum(dim=0))
+
+
+def aggregate(
+    own: th.Tensor,
+    received: Sequence[th.Tensor],
+    weights: Sequence[float] | np.ndarray,
+    own_weight: float,
+    aggregation: str = "mean",
+    trim: int = 1,
+) -> th.Tensor:
+    """
+    One agent's step of a mixing round, from its own vector and those its neighbours sent it this round.
+
+    ``"mean"`` is ``c(i, i) x^i + Σ_k c(i, j_k) x^{j_k}``, summed in that order (own term first, then the
+    neighbours as given); ``"wmsr"`` is :func:`wmsr_aggregate` and ignores the weights.
+
+    :param own: ``(p,)`` the agent's vector
+    :param received: its neighbours' ``(p,)`` vectors (only those that arrived: a lost neighbour is left out and its
+        weight belongs in ``own_weight``)
+    :param weights: ``c(i, j_k)``, one per received vector
+    :param own_weight: ``c(i, i)``
+    :param aggregation: one of :data:`AGGREGATIONS`
+    :param trim: ``F`` of ``"wmsr"``
+    :return: ``(p,)`` the agent's new vector
+    :raises ValueError: for an aggregation not in :data:`AGGREGATIONS`
+    """
+    if aggregation == "wmsr":
+        stacked = th.stack(list(received)) if received else own.new_zeros((0, own.numel()))
+        return wmsr_aggregate(own, stacked, trim)
+    if aggregation != "mean":
+        raise ValueError(f"unknown aggregation {aggregation!r}; choose one of {AGGREGATIONS}")
+    acc = own * float(own_weight)
+    for weight, vector in zip(weights, received, strict=True):
+        acc = acc + float(weight) * vector
+    return acc
+
+
+def senders(weights: np.ndarray) -> list[np.ndarray]:
+    """
+    :param weights: a round's ``(N, N)`` matrix ``C_t``
+    :return: each agent's neighbours this round, the ``j ≠ i`` with ``c(i, j) > 0``, in increasing order
+    """
+    off_diagonal = (weights > 0.0) & ~np.eye(len(weights), dtype=bool)
+    return [np.flatnonzero(row) for row in off_diagonal]
+
+
+def mix_stacked(vectors: th.Tensor, weights: np.ndarray, aggregation: str = "mean", trim: int = 1) -> th.Tensor:
+    """
+    One mixing round of agents whose vectors are the rows of one tensor, all at hand (no messages).
+
+    The mean is the product ``C_t X``: the same weighted sums as :func:`aggregate`'s, in one call instead of one
+    per agent and edge (what the batched linear team needs over 100k iterations), with the sums rounded in the
+    product's order, so the last bit may differ from :func:`aggregate`'s. Any other rule is :func:`aggregate`,
+    agent by agent, over the neighbours of :func:`senders`.
+
+    :param vectors: ``(N, p)`` one row per agent
+    :param weights: the round's ``(N, N)`` matrix ``C_t``
+    :param aggregation: one of :data:`AGGREGATIONS`
+    :param trim: ``F`` of ``"wmsr"``
+    :return: ``(N, p)`` the mixed rows
+    """
+    if aggregation == "mean":
+        return th.as_tensor(weights, dtype=vectors.dtype) @ vectors
+    rows = [
+        aggregate(vectors[i], [vectors[j] for j in js], weights[i, js], weights[i, i], aggregation, trim)
+        for i, js in enumerate(senders(weights))
+    ]
+    return th.stack(rows)
+
+
+class RoundSchedule:
+    """
+    The order of a rollout's local fits and mixing rounds, the same for a team and the batched linear team: the
+    local estimator fit runs in ``fit_blocks`` blocks, each followed by one round (decentralised gradient descent);
+    the remaining ``rounds - fit_blocks`` rounds only mix. ``rounds=0`` is one fit and no mixing (an ablation).
+
+    :param rounds: mixing rounds (``0`` where the algorithm does not mix)
+    :param fit_blocks: blocks of the local fit (``1`` without mixing)
+    """
+
+    def __init__(self, rounds: int, fit_blocks: int = 1) -> None:
+        self.rounds = int(rounds)
+        # Without mixing there is nothing to interleave the local fit with.
+        self.fit_blocks = int(fit_blocks) if self.rounds > 0 else 1
+
+    def __iter__(self) -> Iterator[tuple[int, bool, bool]]:
+        """:return: per step ``(r, fits, mixes)``: ``fits`` runs fit block ``r``, then ``mixes`` runs a round"""
+        for r in range(max(self.rounds, 1)):
+            yield r, r < self.fit_blocks, self.rounds > 0
 
 
 def _adjacency(graph: nx.Graph, n: int) -> np.ndarray:
@@ -128,8 +222,8 @@ class ConsensusManager:
         :class:`~sb3_deco.common.team.DecoTeam`, an ablation in which each estimator fits only its own reward
     :param fit_blocks: in a team, the local estimator fit is split into this many blocks, each followed by one
         of the first ``fit_blocks`` rounds (decentralised gradient descent); the remaining rounds only mix, which
-        brings every agent to the network average of the fitted parameters. ``1`` (default) is the paper's
-        order: fit, then mix
+        brings every agent to the network average of the fitted parameters (:class:`RoundSchedule`). ``1``
+        (default) is the paper's order: fit, then mix
     :param edge_drop_prob: probability that each edge is down in a round (time-varying ``C_t``)
     :param seed: seed of the edge-drop random stream
     :param allow_disconnected: accept a disconnected graph (consensus then only holds per component)
@@ -175,8 +269,7 @@ class ConsensusManager:
             raise ValueError(f"trim must be >= 0, got {trim}")
         self.aggregation, self.trim = aggregation, int(trim)
         self.rounds = int(rounds)
-        # Without mixing there is nothing to interleave the local fit with.
-        self.fit_blocks = int(fit_blocks) if self.rounds > 0 else 1
+        self.fit_blocks = RoundSchedule(self.rounds, fit_blocks).fit_blocks
         self.edge_drop_prob = float(edge_drop_prob)
         self.seed = seed
         self.allow_disconnected = allow_disconnected
@@ -253,31 +346,27 @@ class ConsensusManager:
 
     def mix_once(self, vectors: list[th.Tensor], weights: np.ndarray) -> list[th.Tensor]:
         """
-        One round of ``x^i ← Σ_j c(i, j) x^j``, with every off-diagonal term sent over an edge.
+        One round of :func:`aggregate` for every agent, with every off-diagonal term sent over an edge.
 
         :param vectors: one 1-D tensor per agent, in agent order
         :param weights: the round's matrix ``C_t``
         :return: the mixed vectors
         """
-        n = len(vectors)
-        # Each agent's neighbours this round, in increasing order: the loops below then run over edges only.
-        off_diagonal = (weights > 0.0) & ~np.eye(n, dtype=bool)
-        senders_to = [np.flatnonzero(row) for row in off_diagonal]  # j with c(i, j) > 0: i receives from j
-        receivers_of = [np.flatnonzero(col) for col in off_diagonal.T]  # j with c(j, i) > 0: i sends to j
-        for i in range(n):
-            for j in receivers_of[i]:
-                self.communicator.send(i, int(j), vectors[i])
-        mixed = []
-        for i in range(n):
-            if self.aggregation == "wmsr":
-                received = [self.communicator.recv(i, int(j)) for j in senders_to[i]]
-                stacked = th.stack(received) if received else vectors[i].new_zeros((0, vectors[i].numel()))
-                mixed.append(wmsr_aggregate(vectors[i], stacked, self.trim))
-                continue
-            acc = vectors[i] * float(weights[i, i])
-            for j in senders_to[i]:
-                acc = acc + float(weights[i, j]) * self.communicator.recv(i, int(j))
-            mixed.append(acc)
+        senders_to = senders(weights)  # j with c(i, j) > 0: i receives from j
+        for j, receivers in enumerate(senders(weights.T)):  # i with c(i, j) > 0: j sends to i
+            for i in receivers:
+                self.communicator.send(j, int(i), vectors[j])
+        mixed = [
+            aggregate(
+                vectors[i],
+                [self.communicator.recv(i, int(j)) for j in senders_to[i]],
+                weights[i, senders_to[i]],
+                weights[i, i],
+                self.aggregation,
+                self.trim,
+            )
+            for i in range(len(vectors))
+        ]
         self.num_rounds += 1
         return mixed
 

@@ -44,7 +44,7 @@ import numpy as np
 import torch as th
 import torch.distributed as dist
 
-from sb3_deco.common.consensus import AGGREGATIONS, ConsensusManager, wmsr_aggregate
+from sb3_deco.common.consensus import AGGREGATIONS, ConsensusManager, aggregate
 
 logger = logging.getLogger(__name__)
 FAILURE_MODES = ("raise", "drop")
@@ -193,7 +193,8 @@ class DistributedConsensus:
     :param edge_drop_prob: probability that an edge is down in a round (drawn from ``seed`` on every rank alike)
     :param seed: seed of the edge-drop draws; must be equal on all ranks
     :param aggregation: ``"mean"`` (Metropolis weights) or ``"wmsr"`` (resilient, see
-        :func:`~sb3_deco.common.consensus.wmsr_aggregate`)
+        :func:`~sb3_deco.common.consensus.wmsr_aggregate`); either is applied by
+        :func:`~sb3_deco.common.consensus.aggregate`, as in one process
     :param trim: ``F`` of ``"wmsr"``
     :param timeout: seconds without a heartbeat before a peer's rank counts as failed (a rank that is only slow
         keeps beating and is waited for; see the module doc)
@@ -344,16 +345,10 @@ class DistributedConsensus:
         for i in self.local:
             neighbours = [int(j) for j in np.flatnonzero(live[i]) if self.owners[j] not in failed_ranks]
             messages = [incoming[(j, i)] for j in neighbours]
-            if self.aggregation == "wmsr":
-                received = th.stack([m[:-1] for m in messages]) if messages else current[i].new_zeros((0, size - 1))
-                mixed[i] = wmsr_aggregate(current[i], received, self.trim)
-                continue
             # Metropolis weights from both ends' degrees as sent; a lost edge's weight stays on the diagonal.
-            acc, total = th.zeros_like(current[i]), 0.0
-            for m in messages:
-                c = 1.0 / (1.0 + max(float(degree[i]), float(m[-1])))
-                acc, total = acc + c * m[:-1], total + c
-            mixed[i] = acc + (1.0 - total) * current[i]
+            weights = [1.0 / (1.0 + max(float(degree[i]), float(m[-1]))) for m in messages]
+            received = [m[:-1] for m in messages]
+            mixed[i] = aggregate(current[i], received, weights, 1.0 - sum(weights), self.aggregation, self.trim)
         self.num_rounds += 1
         return mixed
 

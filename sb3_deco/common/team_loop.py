@@ -20,6 +20,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.consensus import RoundSchedule
 from sb3_deco.common.memory import release_heap
 from sb3_deco.common.normalization import set_team_reward_scale
 from sb3_deco.common.param_checks import check_total_timesteps
@@ -308,20 +309,19 @@ class TeamLoop:
         # The local fits run in `fit_blocks` blocks, each followed by a mixing round; then the remaining rounds
         # only mix (rounds=0: no mixing at all, an ablation).
         consensus = team.consensus
-        rounds = consensus.rounds if team.algo_class.uses_consensus() else 0
-        blocks = consensus.fit_blocks if rounds > 0 else 1
-        for r in range(max(rounds, 1)):
-            if r < blocks:
-                local_updates(models, r, blocks, stack=team.stack_agents)
-            if rounds == 0:
+        schedule = RoundSchedule(consensus.rounds if team.algo_class.uses_consensus() else 0, consensus.fit_blocks)
+        for r, fits, mixes in schedule:
+            if fits:
+                local_updates(models, r, schedule.fit_blocks, stack=team.stack_agents)
+            if not mixes:
                 continue
             vectors = {a: m.consensus_vector() for a, m in team.models.items()}
             mixed = consensus.mix(vectors, rounds=1)  # type: ignore[arg-type]
             for agent, model in team.models.items():
                 model.load_consensus_vector(mixed[agent])
-            if r == blocks - 1 and team.logs_disagreement:
+            if r == schedule.fit_blocks - 1 and team.logs_disagreement:
                 team.monitor.record_disagreement("disagreement_before_mixing", vectors)
-        if rounds > 0 and team.logs_disagreement:
+        if schedule.rounds > 0 and team.logs_disagreement:
             team.monitor.record_disagreement("consensus_disagreement", mixed)
         finish_rollouts(models, stack=team.stack_agents)
 

@@ -31,7 +31,7 @@ import numpy as np
 import torch as th
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.consensus import ConsensusManager
+from sb3_deco.common.consensus import ConsensusManager, RoundSchedule, mix_stacked
 from sb3_deco.common.linear_features import LinearFeaturePolicy, feature_logits
 from sb3_deco.common.losses import counterfactual_advantage, critic_loss, policy_gradient_loss, track_average
 from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, NLMS_EPSILON
@@ -242,8 +242,8 @@ class BatchedLinearTeam:
         parts = self._consensus_parts()
         with th.no_grad():
             stacked = th.cat([p.detach() for p in parts], dim=1)
-            weights = th.as_tensor(self.consensus.weight_matrix(), dtype=stacked.dtype)
-            stacked = weights @ stacked
+            consensus = self.consensus
+            stacked = mix_stacked(stacked, consensus.weight_matrix(), consensus.aggregation, consensus.trim)
             offset = 0
             for name, part in zip(self.algo_class.consensus_on, parts, strict=True):
                 chunk = stacked[:, offset : offset + part.shape[1]]
@@ -277,20 +277,19 @@ class BatchedLinearTeam:
         phi_sa = self.estimator_features[s, (actions * self._place).sum()]  # (K',)
 
         # 2–3. Local fits interleaved with the consensus rounds, as the team loop's end_rollout does them.
-        rounds = self.consensus.rounds if algo.uses_consensus() else 0
-        blocks = self.consensus.fit_blocks if rounds > 0 else 1
-        for r in range(max(rounds, 1)):
+        schedule = RoundSchedule(self.consensus.rounds if algo.uses_consensus() else 0, self.consensus.fit_blocks)
+        for r, fits, mixes in schedule:
             if r == 0:
                 source = team if algo.reward_source == "team" else rewards
                 if self.mu_source == "estimate" and self.lam is not None:
                     source = (self.lam @ phi_sa).detach()  # r̂ before this step's fit
                 self.mu = th.as_tensor(track_average(self.mu, source, rate["mu"]))
-            if r < blocks and self.lam is not None:
+            if fits and self.lam is not None:
                 errors = critic_loss(rewards, self.lam @ phi_sa)
                 if self.nlms:
                     errors = errors / (NLMS_EPSILON + phi_sa @ phi_sa)
                 self._sgd(errors.sum(), [(self.lam, rate["estimator"])])
-            if rounds > 0:
+            if mixes:
                 self._mix()
 
         # 4. The critic's reward and the bootstrap at s' (expected value under π(· | s')).
