@@ -110,12 +110,18 @@ def test_batched_path_matches_the_per_agent_path_with_each_option(algo, options)
     compare_paths(algo, options, iterations=100)
 
 
-def compare_paths(algo, options, iterations):
+@pytest.mark.parametrize("algo", [QDeco, VDecentral])
+def test_batched_path_matches_the_per_agent_path_with_wmsr(algo):
+    # The batched team's W-MSR trims as the per-agent team's manager does (λ and μ; V-Decentral's critics too).
+    compare_paths(algo, {}, iterations=50, aggregation="wmsr")
+
+
+def compare_paths(algo, options, iterations, aggregation="mean"):
     env = make_env()
     graph = random_mdp.random_connected_graph(env.n_agents, 0.5, seed=1)
     # Large rates, so that the policies move well away from uniform within the iterations.
     actor, critic = StepDecay(2.0, 0.5), StepDecay(1.0, 0.6)
-    consensus = {"rounds": 2, "edge_drop_prob": 0.3}
+    consensus = {"rounds": 2, "edge_drop_prob": 0.3, "aggregation": aggregation}
     log = {"act": [], "bootstrap": []}
     kwargs = {**online_linear_kwargs(env, actor, critic), **options}
     team = DecoTeam(algo, make_env, graph, n_envs=1, seed=7, consensus_kwargs=consensus, **kwargs)

@@ -5,7 +5,11 @@ import numpy as np
 import pytest
 import torch as th
 
+from sb3_deco import QDeco
+from sb3_deco.common import consensus
 from sb3_deco.common.consensus import ConsensusManager, laplacian_weights, metropolis_weights, validate_weights
+from sb3_deco.contrib.linear import batched_team
+from sb3_deco_envs import random_mdp
 
 AGENTS = [f"agent_{i}" for i in range(8)]
 
@@ -126,3 +130,37 @@ def test_the_disconnected_graph_error_names_what_to_pass_where():
     )
     assert team.consensus.allow_disconnected
     ConsensusManager(nx.empty_graph(3), AGENTS[:3], allow_disconnected=True)
+
+
+def _counting(monkeypatch, module, name, calls):
+    """Replace ``module.name`` by a wrapper that records the aggregation of each call and runs the original."""
+    original = getattr(module, name)
+
+    def wrapper(*args, **kwargs):
+        calls.append(args[4] if name == "aggregate" else args[2])
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, wrapper)
+
+
+def test_the_manager_and_the_linear_team_mix_with_the_one_rule(monkeypatch):
+    calls: list[str] = []
+    _counting(monkeypatch, consensus, "aggregate", calls)
+    ConsensusManager(GRAPHS["ring"], AGENTS, rounds=3).mix(_vectors())
+    assert calls == ["mean"] * 3 * len(AGENTS)  # one call per agent and round
+
+    def linear_team(aggregation):
+        env = random_mdp.parallel_env(n_agents=5, n_states=6, seed=3)
+        graph = random_mdp.random_connected_graph(5, 0.5, seed=1)
+        options = {"rounds": 2, "aggregation": aggregation}
+        return batched_team.BatchedLinearTeam(QDeco, env, graph, 0.1, 0.1, 0.1, 0.1, consensus_kwargs=options)
+
+    calls.clear()
+    linear_team("wmsr").step()
+    assert calls == ["wmsr"] * 2 * 5
+    # The mean of a stacked batch is one product inside mix_stacked, the linear team's way in.
+    assert batched_team.mix_stacked is consensus.mix_stacked
+    calls.clear()
+    _counting(monkeypatch, batched_team, "mix_stacked", calls)
+    linear_team("mean").step()
+    assert calls == ["mean"] * 2

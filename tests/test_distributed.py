@@ -57,6 +57,14 @@ def worker(rank, world, port, out, job):
     start = poisoned(start_vectors(n), job.get("poison", {}))
     local = {a: v for a, v in start.items() if a in {agents[i] for i in consensus.local}}
     result: dict = {}
+    if job.get("count_rule"):  # count the calls of the consensus module's rule
+        from sb3_deco.common import consensus as rule
+        from sb3_deco.common import distributed
+
+        result["same_rule"] = distributed.aggregate is rule.aggregate
+        calls = result["rule_calls"] = []
+        original = distributed.aggregate
+        distributed.aggregate = lambda *args: calls.append(args[4]) or original(*args)
     try:
         if rank == job.get("dies", -1):
             consensus.mix(local, rounds=job["die_after"])
@@ -155,3 +163,10 @@ def test_distributed_wmsr_trims_non_finite_values_from_a_faulty_agent(tmp_path):
     assert (final >= initial.min(axis=0) - 1e-6).all() and (final <= initial.max(axis=0) + 1e-6).all()
     for agent in honest:  # the same rule in both paths (float64 on the wire, float32 vectors: within 1e-6)
         np.testing.assert_allclose(got[agent].numpy(), want[agent].numpy(), atol=1e-6)
+
+
+def test_distributed_mixing_calls_the_consensus_module_rule(tmp_path):
+    results = run(2, {"n_agents": 4, "rounds": 3, "aggregation": "wmsr", "count_rule": True}, tmp_path)
+    assert sorted(results) == [0, 1]
+    for result in results.values():
+        assert result["same_rule"] and result["rule_calls"] == ["wmsr"] * 2 * 3  # two agents per rank, three rounds

@@ -8,6 +8,8 @@ import torch as th
 from sb3_deco import ConsensusManager, DecoTeam, QDeco
 from sb3_deco.common.communicators import InProcessCommunicator
 from sb3_deco.common.consensus import wmsr_aggregate
+from sb3_deco.contrib.linear.batched_team import BatchedLinearTeam
+from sb3_deco_envs import random_mdp
 from tests.conftest import TinyTeamEnv
 
 
@@ -157,3 +159,24 @@ def test_wmsr_team_with_non_finite_broadcasters_agrees_inside_the_honest_range(t
     assert np.isfinite(final).all()
     assert (final >= honest.min(axis=0) - 1e-9).all() and (final <= honest.max(axis=0) + 1e-9).all()
     assert np.ptp(final, axis=0).max() < 1e-6
+
+
+@pytest.mark.parametrize("sent", [np.inf, 1e30])
+def test_the_batched_linear_team_trims_an_inf_and_a_huge_neighbour(sent):
+    # K5 is 3-robust, so W-MSR with F = 1 keeps agents 0-3 inside their range whatever agent 4 holds.
+    env = random_mdp.parallel_env(n_agents=5, n_states=6, seed=3)
+    wmsr = {"aggregation": "wmsr", "trim": 1}
+    team = BatchedLinearTeam(QDeco, env, nx.complete_graph(5), 0.1, 0.1, 0.1, 0.1, consensus_kwargs=wmsr)
+    assert team.lam is not None
+    rng = np.random.default_rng(0)
+    with th.no_grad():
+        team.lam.copy_(th.as_tensor(rng.normal(size=team.lam.shape)))
+        team.lam[4] = sent
+    team.mu = th.as_tensor(rng.normal(size=5), dtype=th.float32)
+    team.mu[4] = -sent
+    honest = th.cat([team.lam, team.mu[:, None]], dim=1)[:4].detach().clone()
+    team._mix()  # one consensus round of [λ, μ]
+    mixed = th.cat([team.lam, team.mu[:, None]], dim=1)[:4].detach()
+    assert th.isfinite(mixed).all()
+    assert (mixed >= honest.min(dim=0).values - 1e-6).all() and (mixed <= honest.max(dim=0).values + 1e-6).all()
+    assert not th.equal(mixed, honest), "the round moved the honest agents"
