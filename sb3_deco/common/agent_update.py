@@ -1,35 +1,39 @@
-"""The actor-critic side of a Deco learner: the critic's inputs and targets at the rollout's end, and ``train()``.
+"""The actor-critic side of a Deco learner: the critic's inputs and targets at the rollout's end, and its update.
 
 - the rewards the critic learns from (``r̂ = R(s, a; λ^i)``, or the true team or private reward of the
   baselines), the average-reward shift ``r − μ`` and SB3's GAE / TD(λ) on them (docs/algorithms.md, steps 4–5);
 - the critic's inputs, the encoding of the own action in them and ``Q(x, a^i)``;
-- step 6, the policy-gradient and critic update, with SB3's ``train/`` records.
+- step 6, the policy-gradient and critic update: the learning rates, one agent's minibatches
+  (:class:`AgentMinibatches`) for the loop of :mod:`~sb3_deco.common.update_loop`, and SB3's ``train/`` records.
 
-Each function takes the learner first (``model``, not described again below) and is bound in
+Each function takes the learner first (``model``, a :class:`~sb3_deco.common.learner.Learner`, not described again
+below) and is bound in
 :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm` as the method of the same name, with a leading
 underscore for the private ones (``gae`` is ``_gae``; ``update_learning_rate`` is SB3's
 ``_update_learning_rate``); the functions call each other through those methods, so that a subclass's override
 still applies. The algorithms' own ``finish_rollout`` (Q-Deco, V-Deco) builds on these pieces.
 
 It is apart from the reward estimator (:mod:`~sb3_deco.common.estimation`) because the two meet only through
-``r̂``; the stacked team update (:mod:`~sb3_deco.common.stacked_update`) reproduces this module's ``train`` for
-alike agents.
+``r̂``; the stacked team update (:mod:`~sb3_deco.common.stacked_update`) forms the same minibatches for alike
+agents at once.
 """
 
-from typing import Any
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.utils import explained_variance
 
-from sb3_deco.common.losses import actor_critic_loss, critic_loss
 from sb3_deco.common.schedules import StepDecay
+from sb3_deco.common.update_loop import ForwardPass
 from sb3_deco.common.utils import encode_policy_actions, flat_dim, flatten_batch
 
-#: The learner these functions take: a :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`, whose methods
-#: they are. Annotated loosely, because base_algorithm imports this module (a typed import would be a cycle).
-Learner = Any
+if TYPE_CHECKING:
+    from sb3_deco.common.learner import Learner
 
 
 # ------------------------------------------------------------------ rollout-end targets (steps 4–5)
@@ -214,74 +218,39 @@ def batch_actions(model: Learner, batch: Any) -> th.Tensor:
     return batch.actions.long().flatten() if isinstance(model.action_space, spaces.Discrete) else batch.actions
 
 
-def train(model: Learner) -> None:
+class AgentMinibatches:
     """
-    Step 6: policy-gradient steps on ``Ã^i`` (PPO-clip, or the plain step) and a critic MSE.
+    One agent's minibatches for :func:`~sb3_deco.common.update_loop.run_update`: SB3's ``get()`` on its rollout
+    buffer (a fresh order per epoch, from the streams it runs in), its policy's ``evaluate_actions`` and its critic
+    through :meth:`q_values`, torch's ``clip_grad_norm_`` and its own optimiser.
+
+    :param model: the learner
     """
-    model.policy.set_training_mode(True)
-    model._update_learning_rate(model.policy.optimizer)
-    clip_range = (
-        None if model.clip_range_schedule is None else model.clip_range_schedule(model._current_progress_remaining)
-    )
-    pg_losses, value_losses, entropy_losses, clip_fractions = [], [], [], []
-    for _ in range(model.n_epochs):
+
+    def __init__(self, model: Learner):
+        self.model = model
+        self.optimizer = model.policy.optimizer
+        # Only the parameters its optimiser steps: a shared critic may hold another agent's gradients.
+        self.parameters = model._optimized_parameters()
+        self.critic_parameters = list(model.policy.critic.parameters())
+
+    def passes(self, epoch: int, critic_only: bool) -> Iterator[ForwardPass]:
+        model = self.model
         for batch in model.rollout_buffer.get(model.batch_size):
             actions = batch_actions(model, batch)
-            log_prob, entropy = model.policy.evaluate_actions(batch.observations, actions)
-            values = (
-                model.q_values(model._critic_batch_input(batch), actions, batch.critic_actions)
-                if model.trains_critic
-                else None
-            )
-            terms = actor_critic_loss(
-                log_prob,
-                entropy,
-                batch.old_log_prob,
-                batch.advantages,
-                values,
-                batch.returns,
-                clip_range,
-                model.normalize_advantage,
-                model.ent_coef,
-                model.vf_coef,
-            )
-            model.policy.optimizer.zero_grad()
-            terms.loss.backward()
-            # Only the parameters this optimiser steps (a shared critic may hold another agent's gradients).
-            th.nn.utils.clip_grad_norm_(model._optimized_parameters(), model.max_grad_norm)
-            model.policy.optimizer.step()
-            pg_losses.append(terms.policy_loss.item())
-            entropy_losses.append(terms.entropy_loss.item())
-            if terms.value_loss is not None:
-                value_losses.append(terms.value_loss.item())
-            if terms.clip_fraction is not None:
-                clip_fractions.append(terms.clip_fraction.item())
-    if model.trains_critic:
-        value_losses.extend(model._train_critic_only())
-    model._record_train(pg_losses, value_losses, entropy_losses, clip_fractions, clip_range)
+            log_prob = entropy = None
+            if not critic_only:
+                log_prob, entropy = model.policy.evaluate_actions(batch.observations, actions)
+            values = None
+            if model.trains_critic:
+                values = model.q_values(model._critic_batch_input(batch), actions, batch.critic_actions)
+            yield ForwardPass(log_prob, entropy, batch.old_log_prob, batch.advantages, values, batch.returns)
 
+    def clip_gradients(self, max_norm: float, critic_only: bool) -> None:
+        th.nn.utils.clip_grad_norm_(self.critic_parameters if critic_only else self.parameters, max_norm)
 
-def train_critic_only(model: Learner) -> list[float]:
-    """
-    The ``critic_epochs`` passes over the rollout that fit only the critic to the same TD(λ) targets.
-
-    The actor's parameters get no gradient (``None``), so the optimiser leaves them and their moments alone.
-
-    :return: the critic losses of the minibatches
-    """
-    losses = []
-    critic_params = list(model.policy.critic.parameters())
-    for _ in range(model.critic_epochs):
-        for batch in model.rollout_buffer.get(model.batch_size):
-            actions = batch_actions(model, batch)
-            values = model.q_values(model._critic_batch_input(batch), actions, batch.critic_actions)
-            loss = critic_loss(batch.returns, values).mean()
-            model.policy.optimizer.zero_grad(set_to_none=True)
-            (model.vf_coef * loss).backward()
-            th.nn.utils.clip_grad_norm_(critic_params, model.max_grad_norm)
-            model.policy.optimizer.step()
-            losses.append(loss.item())
-    return losses
+    def finish(self) -> None:
+        """Nothing to write back: the agent's own tensors were stepped."""
 
 
 def record_train(
@@ -293,7 +262,8 @@ def record_train(
     clip_range: float | None,
 ) -> None:
     """
-    The end of :func:`train` (also of a stacked team update): counters, SB3's ``train/`` records, the checks.
+    The end of an update (:func:`~sb3_deco.common.update_loop.run_update`): counters, SB3's ``train/`` records, the
+    checks.
 
     :param pg_losses: the policy-gradient losses of the minibatches
     :param value_losses: the critic losses (empty when the agent does not train its critic)

@@ -20,7 +20,8 @@ with one rollout per iteration the difference is one mixing step of lag, and usi
 This module keeps the constructor, SB3's hooks and the views of the agent's spaces. The rest is in modules
 whose functions take the learner, bound here as methods under their former names: the settings' checks and
 ``_setup_model`` (:mod:`~sb3_deco.common.agent_setup`), the reward estimator, its fits and the consensus vector
-(:mod:`~sb3_deco.common.estimation`), the critic targets and ``train`` (:mod:`~sb3_deco.common.agent_update`).
+(:mod:`~sb3_deco.common.estimation`), the critic targets and ``train``'s minibatches
+(:mod:`~sb3_deco.common.agent_update`; the update's loop is :mod:`~sb3_deco.common.update_loop`).
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ from sb3_deco.common.normalization import AgentNormalizer, normalize_config
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 from sb3_deco.common.reward_estimators import RewardEstimator
 from sb3_deco.common.schedules import StepDecay
+from sb3_deco.common.update_loop import run_update
 from sb3_deco.common.utils import flat_dim
 
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
@@ -472,9 +474,18 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     _critic_batch_input = agent_update.critic_batch_input
     _standardised_rollout_actions = agent_update.standardised_rollout_actions
     _optimized_parameters = agent_update.optimized_parameters
-    train = agent_update.train
     _record_train = agent_update.record_train
-    _train_critic_only = agent_update.train_critic_only
+
+    def train(self) -> None:
+        """
+        SB3's ``train()``, step 6: ``n_epochs`` passes of policy-gradient steps on the advantages (PPO-clip, or the
+        plain step without ``clip_range``) with the critic's MSE, then ``critic_epochs`` passes on the critic
+        alone. The loop is :func:`~sb3_deco.common.update_loop.run_update`, on this agent's minibatches; a team of
+        alike agents runs the same loop on all of theirs at once (:mod:`~sb3_deco.common.stacked_update`).
+        """
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        run_update([self], agent_update.AgentMinibatches(self))
 
     @property
     def agent_name(self) -> str:

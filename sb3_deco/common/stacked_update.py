@@ -3,7 +3,8 @@
 A team of N agents runs N small updates per minibatch: N forward passes, N backward passes and N optimiser
 steps, each dominated by per-call overhead for these small networks. Where the agents are alike (same
 algorithm, same MLP architecture, same update settings) :func:`train_stacked` stacks their parameters along a
-leading agent dimension and runs, per minibatch:
+leading agent dimension and runs the loop of the per-agent update (:func:`~sb3_deco.common.update_loop.run_update`)
+once for all, on :class:`StackedMinibatches`, which gives per minibatch:
 
 - one batched matrix product per layer (``baddbmm`` over the agent dimension),
 - one backward pass of the summed losses (the agents' parameters are disjoint, so each receives the gradient of
@@ -35,7 +36,8 @@ order as the agents' own draws one after the other.
 from __future__ import annotations
 
 import copy
-from typing import Any
+from collections.abc import Iterator, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -51,8 +53,11 @@ from sb3_deco.common.distributions import (
     SquashedGaussianDistribution,
     _DiagGaussian,
 )
-from sb3_deco.common.losses import actor_critic_loss
 from sb3_deco.common.policies import DecoPolicy, categorical_log_prob_entropy, sample_categorical
+from sb3_deco.common.update_loop import ForwardPass, current_clip_range, run_update
+
+if TYPE_CHECKING:
+    from sb3_deco.common.learner import Learner
 
 #: The Box distributions whose stacked evaluation is covered (exact classes, not subclasses).
 BOX_DISTRIBUTIONS = (SquashedGaussianDistribution, BetaDistribution, ClippedGaussianDistribution)
@@ -94,7 +99,7 @@ def _optimizer_options(optimizer: th.optim.Optimizer) -> list[dict[str, Any]]:
     return [{k: v for k, v in group.items() if k != "params"} for group in optimizer.param_groups]
 
 
-def _network_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
+def _network_obstacle(models: Sequence[Learner]) -> str | None:
     """:return: why the agents' actors cannot be stacked (None if they can)"""
     if len(models) < 2:
         return "a single learner"
@@ -117,7 +122,7 @@ def _network_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
     return None
 
 
-def _action_obstacle(model: DecoOnPolicyAlgorithm, first: DecoOnPolicyAlgorithm) -> str | None:
+def _action_obstacle(model: Learner, first: Learner) -> str | None:
     """:return: why ``model``'s actions cannot be stacked with ``first``'s (None if they can)"""
     dist, reference = model.policy.action_dist, first.policy.action_dist
     if type(model.policy).get_distribution is not DecoPolicy.get_distribution:
@@ -134,7 +139,7 @@ def _action_obstacle(model: DecoOnPolicyAlgorithm, first: DecoOnPolicyAlgorithm)
     return None
 
 
-def _own_method_obstacle(models: list[DecoOnPolicyAlgorithm], methods: dict[type, tuple[str, ...]]) -> str | None:
+def _own_method_obstacle(models: Sequence[Learner], methods: dict[type, tuple[str, ...]]) -> str | None:
     for owner, names in methods.items():
         for model in models:
             obj = model if owner is DecoOnPolicyAlgorithm else model.policy
@@ -144,7 +149,7 @@ def _own_method_obstacle(models: list[DecoOnPolicyAlgorithm], methods: dict[type
     return None
 
 
-def stacking_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
+def stacking_obstacle(models: Sequence[Learner]) -> str | None:
     """
     :param models: a team's learners, after their learning rates are set for this update
     :return: why their update cannot be stacked (None if it can): the first difference found
@@ -161,7 +166,7 @@ def stacking_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
         for name in UPDATE_SETTINGS:
             if getattr(model, name) != getattr(first, name):
                 return f"different {name}"
-        if _clip_range(model) != _clip_range(first):
+        if current_clip_range(model) != current_clip_range(first):
             return "different clip_range"
         optimizer = model.policy.optimizer
         if type(optimizer) is not type(first.policy.optimizer) or not isinstance(optimizer, ELEMENTWISE_OPTIMIZERS):
@@ -173,7 +178,7 @@ def stacking_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
     return None
 
 
-def acting_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
+def acting_obstacle(models: Sequence[Learner]) -> str | None:
     """:return: why the agents cannot act in one stacked pass (None if they can)"""
     obstacle = _network_obstacle(models) or _own_method_obstacle(models, _ACTING_METHODS)
     if obstacle is None and any(m.random_state is not None for m in models):
@@ -181,12 +186,7 @@ def acting_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
     return obstacle
 
 
-def _clip_range(model: DecoOnPolicyAlgorithm) -> float | None:
-    schedule = model.clip_range_schedule
-    return None if schedule is None else float(schedule(model._current_progress_remaining))
-
-
-def _parameters(model: DecoOnPolicyAlgorithm) -> list[th.Tensor]:
+def _parameters(model: Learner) -> list[th.Tensor]:
     return [p for group in model.policy.optimizer.param_groups for p in group["params"]]
 
 
@@ -341,7 +341,7 @@ class StackedActors(_Stack):
     :param models: alike learners that draw from the global streams
     """
 
-    def __init__(self, models: list[DecoOnPolicyAlgorithm]):
+    def __init__(self, models: Sequence[Learner]):
         self.policy = models[0].policy
         self.dist = copy.copy(self.policy.action_dist)
         per_agent = [m.policy.actor_parameters() for m in models]
@@ -380,7 +380,7 @@ class StackedActors(_Stack):
 
 
 def _training_data(
-    models: list[DecoOnPolicyAlgorithm],
+    models: Sequence[Learner],
 ) -> tuple[dict[str, th.Tensor], list[list[th.Tensor]], list[list[th.Tensor]]]:
     """:return: the agents' rollouts stacked, ``(N, n_samples, ...)`` per field; each agent's sample order per
     epoch, drawn as its own ``get()`` draws them; and each agent's entropy noise per minibatch (squashed Gaussian
@@ -414,35 +414,41 @@ def _training_data(
     return fields, orders, noises
 
 
-def train_stacked(models: list[DecoOnPolicyAlgorithm]) -> None:
+class StackedMinibatches:
     """
-    Run every agent's ``train()`` (the actor-critic step of each iteration) as one stacked update. The caller checks
-    :func:`stacking_obstacle` first.
+    Alike agents' minibatches stacked, for :func:`~sb3_deco.common.update_loop.run_update`: each agent's samples in
+    the order its own ``get()`` draws them, one batched pass of all actors and critics, each agent's own
+    gradient-norm clip and one optimiser step over the stacked parameters, written back at the end.
 
     :param models: alike learners whose rollout buffers are ready for training
     """
-    first = models[0]
-    policy = first.policy
-    n_agents = len(models)
-    clip_range = _clip_range(first)
-    # Like train(), which flattens the buffer in its first get(): with no epochs, nothing is touched.
-    fields, orders, noises = _training_data(models) if first.n_epochs > 0 else ({}, [], [])
-    # Every agent's samples in one flat block, agent i's at rows i * n_samples + j: each minibatch is then one
-    # index_select per field, about twice as fast as indexing (agent, sample) pairs.
-    n_samples = len(fields["obs"][0]) if fields else 0
-    flat = {name: data.reshape(n_agents * n_samples, *data.shape[2:]) for name, data in fields.items()}
-    offsets = th.arange(n_agents, device=first.device).unsqueeze(1) * n_samples
-    stack = _StackedParameters([m.policy.optimizer for m in models])
-    dist = copy.copy(policy.action_dist)
-    minibatch = 0
-    stats: list[list[th.Tensor]] = [[], [], [], []]  # policy, entropy, value losses, clip fractions: (N,) each
-    for epoch in range(first.n_epochs):
-        order = th.stack([agent_orders[epoch] for agent_orders in orders])
+
+    def __init__(self, models: Sequence[Learner]):
+        first = models[0]
+        self.first, self.policy, self.n_agents = first, first.policy, len(models)
+        # Like the per-agent update, which flattens the buffer in its first get(): with no epochs, nothing is touched.
+        fields, self.orders, self.noises = _training_data(models) if first.n_epochs > 0 else ({}, [], [])
+        # Every agent's samples in one flat block, agent i's at rows i * n_samples + j: each minibatch is then one
+        # index_select per field, about twice as fast as indexing (agent, sample) pairs.
+        n_samples = len(fields["obs"][0]) if fields else 0
+        self.flat = {name: data.reshape(self.n_agents * n_samples, *data.shape[2:]) for name, data in fields.items()}
+        self.offsets = th.arange(self.n_agents, device=first.device).unsqueeze(1) * n_samples
+        self.stack = _StackedParameters([m.policy.optimizer for m in models])
+        self.optimizer = self.stack.optimizer
+        self.dist = copy.copy(self.policy.action_dist)
+        self.minibatch = 0
+
+    def passes(self, epoch: int, critic_only: bool) -> Iterator[ForwardPass]:
+        if critic_only:
+            raise ValueError("critic-only epochs are not stacked: stacking_obstacle() sends such teams agent by agent")
+        first, policy, stack, dist, n_agents = self.first, self.policy, self.stack, self.dist, self.n_agents
+        order = th.stack([agent_orders[epoch] for agent_orders in self.orders])
         for start in range(0, order.shape[1], first.batch_size):
             index = order[:, start : start + first.batch_size]
-            rows = (index + offsets).reshape(-1)  # agent i's samples index[i]
+            rows = (index + self.offsets).reshape(-1)  # agent i's samples index[i]
             mini = {
-                name: data.index_select(0, rows).reshape(n_agents, -1, *data.shape[1:]) for name, data in flat.items()
+                name: data.index_select(0, rows).reshape(n_agents, -1, *data.shape[1:])
+                for name, data in self.flat.items()
             }
             actions = mini["actions"]
             params = stack.action_params(policy, mini["obs"])
@@ -452,7 +458,7 @@ def train_stacked(models: list[DecoOnPolicyAlgorithm]) -> None:
                 box = stack.box_distribution(policy, dist, params)
                 log_prob = box.log_prob(actions)
                 if isinstance(box, SquashedGaussianDistribution):
-                    entropy = box.entropy(th.stack([agent_noise[minibatch] for agent_noise in noises]))
+                    entropy = box.entropy(th.stack([agent_noise[self.minibatch] for agent_noise in self.noises]))
                 else:
                     entropy = box.entropy()
                 if first._q_takes_action and not first.joint_critic:
@@ -460,32 +466,28 @@ def train_stacked(models: list[DecoOnPolicyAlgorithm]) -> None:
                     critic_x = th.cat([critic_x, own], dim=-1)
             else:
                 log_prob, entropy = categorical_log_prob_entropy(_normalised(params), actions)
-            minibatch += 1
+            self.minibatch += 1
             values = stack.mlp(policy.critic, critic_x)  # type: ignore[arg-type]
             if first.critic_kind == "q" and not first.joint_critic and not first._q_takes_action:
                 values = values.gather(-1, actions.unsqueeze(-1))
-            terms = actor_critic_loss(
-                log_prob,
-                entropy,
-                mini["old_log_prob"],
-                mini["advantages"],
-                values.squeeze(-1),
-                mini["returns"],
-                clip_range,
-                first.normalize_advantage,
-                first.ent_coef,
-                first.vf_coef,
+            yield ForwardPass(
+                log_prob, entropy, mini["old_log_prob"], mini["advantages"], values.squeeze(-1), mini["returns"]
             )
-            stack.optimizer.zero_grad()
-            terms.loss.sum().backward()
-            stack.clip_gradients(first.max_grad_norm)
-            stack.optimizer.step()
-            for sink, value in zip(
-                stats, (terms.policy_loss, terms.entropy_loss, terms.value_loss, terms.clip_fraction), strict=True
-            ):
-                if value is not None:
-                    sink.append(value.detach())
-    stack.write_back()
-    per_agent = [th.stack(s).T.tolist() if s else [[] for _ in models] for s in stats]
-    for i, model in enumerate(models):
-        model._record_train(per_agent[0][i], per_agent[2][i], per_agent[1][i], per_agent[3][i], clip_range)
+
+    def clip_gradients(self, max_norm: float, critic_only: bool) -> None:
+        self.stack.clip_gradients(max_norm)
+
+    def finish(self) -> None:
+        """Write the stepped parameters and optimiser states back into every agent's own tensors."""
+        self.stack.write_back()
+
+
+def train_stacked(models: Sequence[Learner]) -> None:
+    """
+    Run every agent's ``train()`` (the actor-critic step of each iteration) as one stacked update: the loop of
+    :func:`~sb3_deco.common.update_loop.run_update` on :class:`StackedMinibatches`. The caller checks
+    :func:`stacking_obstacle` first, and sets the learning rates and the training mode.
+
+    :param models: alike learners whose rollout buffers are ready for training
+    """
+    run_update(models, StackedMinibatches(models))

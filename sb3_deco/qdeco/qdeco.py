@@ -35,6 +35,10 @@ class QDeco(DecoOnPolicyAlgorithm):
     ``"critic"``; on discrete Spread ``"critic"`` gained less than ``"return"``, and the joint critics' teams
     ended below the random policy; on the credit bed the two were level (docs/decisions.md has the numbers).
 
+    What is Q-Deco's own is :meth:`finish_rollout`: the critic's targets and Eq. 5's advantages. SB3's ``train()``
+    then reads them, the same for every variant: :meth:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm.train`,
+    whose loop is :func:`~sb3_deco.common.update_loop.run_update`.
+
     Paper: Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms, Sec. 4, Alg. 1.
     Train it through :class:`~sb3_deco.common.team.DecoTeam`; the parameters are those of
     :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`.

@@ -24,6 +24,11 @@ class VDeco(DecoOnPolicyAlgorithm):
     discounted objective, and GAE(λ) over steps). Alg. 2's listing fits ``ζ`` and then uses the TD error
     instead; we follow Eq. 8, which is what makes the advantage counterfactual.
 
+    What is V-Deco's own is :meth:`finish_rollout`: the fit of ``ζ``, the critic's targets and Eq. 8's advantages.
+    SB3's ``train()`` then reads them, the same for every variant:
+    :meth:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm.train`, whose loop is
+    :func:`~sb3_deco.common.update_loop.run_update`.
+
     Paper: Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms, Sec. 4, Alg. 2 and Eq. 8.
     Train it through :class:`~sb3_deco.common.team.DecoTeam`; the parameters are those of
     :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`.
