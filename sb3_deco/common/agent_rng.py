@@ -6,16 +6,17 @@ in-process run. It is apart from the learning code, which only runs inside :func
 kept on the learner as ``_rng_streams`` (not saved in its zip; the team's checkpoints write it separately).
 """
 
+from __future__ import annotations
+
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
 
-#: The learner these functions take: a :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`, whose methods
-#: they are. Annotated loosely, because base_algorithm imports this module (a typed import would be a cycle).
-Learner = Any
+if TYPE_CHECKING:
+    from sb3_deco.common.learner import Learner
 
 
 def own_random_streams(model: Learner, state: tuple[th.Tensor, dict[str, Any]] | None = None) -> None:

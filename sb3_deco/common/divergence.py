@@ -5,14 +5,15 @@ Both the reward estimator's fit (:mod:`~sb3_deco.common.estimation`) and the act
 :class:`TrainingDivergedError` and :data:`DIVERGENCE_ADVICE` are importable from ``base_algorithm`` as before.
 """
 
-from typing import Any
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
 
 import torch as th
 from torch import nn
 
-#: The learner these functions take: a :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`, whose methods
-#: they are. Annotated loosely, because base_algorithm imports this module (a typed import would be a cycle).
-Learner = Any
+if TYPE_CHECKING:
+    from sb3_deco.common.learner import Learner
 
 
 class TrainingDivergedError(FloatingPointError):

@@ -1,7 +1,7 @@
 """What the actor-critic update reads and calls on a learner, as a typed protocol.
 
 The update's functions (:mod:`~sb3_deco.common.agent_update`, :mod:`~sb3_deco.common.update_loop`,
-:mod:`~sb3_deco.common.stacked_update`) are bound as methods of
+:mod:`~sb3_deco.common.stacked_update`, and the random streams and divergence check they use) are bound as methods of
 :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`, which imports them: they cannot import the class
 back without a cycle. They take a :class:`Learner` instead, the part of that class they use, and mypy checks
 that the class has it wherever one of them is called as a method. Its imports are for the type checker only, so
@@ -45,6 +45,8 @@ class Learner(Protocol):
     action_space: spaces.Space
     joint_action_spaces: list[spaces.Space] | None
     agent_index: int
+    #: environment steps so far (all copies)
+    num_timesteps: int
     device: th.device
     policy: DecoPolicy
     rollout_buffer: DecoRolloutBuffer
@@ -73,6 +75,11 @@ class Learner(Protocol):
     actor_warmup_steps: int
     _current_progress_remaining: float
     _n_updates: int
+    #: its own (torch, numpy) random states, or None (:mod:`~sb3_deco.common.agent_rng`)
+    _rng_streams: tuple[th.Tensor, dict[str, Any]] | None
+
+    @property
+    def agent_name(self) -> str: ...
 
     @property
     def logger(self) -> Logger: ...
