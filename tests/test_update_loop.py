@@ -26,23 +26,17 @@ def steps(monkeypatch):
     return seen
 
 
-@pytest.mark.parametrize(
-    "stack, expected",
-    [
-        (True, [("StackedMinibatches", (3,), False)] * 4),  # one step for all three agents per minibatch
-        (False, [("AgentMinibatches", (), False)] * 12),  # one per agent and minibatch
-    ],
-)
-def test_the_per_agent_and_the_stacked_update_run_the_same_loop(tiny_env, one_torch_thread, steps, stack, expected):
-    team = DecoTeam(QDeco, tiny_env(), nx.cycle_graph(3), stack_agents=stack, **SETTINGS)
+def test_the_stacked_update_runs_the_loop_once_for_all_agents(tiny_env, one_torch_thread, steps):
+    team = DecoTeam(QDeco, tiny_env(), nx.cycle_graph(3), **SETTINGS)
     team.learn(32)
-    assert steps == expected
+    # One step for all three agents per minibatch, on their (3,) losses.
+    assert steps == [("StackedMinibatches", (3,), False)] * 4
     assert all(model._n_updates == 2 for model in team.models.values())
 
 
-def test_critic_only_epochs_run_in_the_same_loop(tiny_env, one_torch_thread, steps):
+def test_the_per_agent_update_and_its_critic_only_epochs_run_the_same_loop(tiny_env, one_torch_thread, steps):
     team = DecoTeam(QDeco, tiny_env(), nx.cycle_graph(3), critic_epochs=1, **SETTINGS)
     team.learn(32)
     # Agent by agent (critic-only epochs are not stacked): four actor-critic steps, then two on the critic alone.
     assert steps == ([("AgentMinibatches", (), False)] * 4 + [("AgentMinibatches", (), True)] * 2) * 3
-    assert "train/value_loss" in team.models[team.agents[0]].logger.name_to_value
+    assert all(model._n_updates == 2 for model in team.models.values())
