@@ -8,13 +8,16 @@ from sb3_deco.baselines import QCentral, QDecentral, QIndependent, VCentral, VDe
 from sb3_deco.common.base_algorithm import TrainingDivergedError
 from sb3_deco.common.callbacks import TeamCallback, TeamCheckpointCallback, TeamEvalCallback
 from sb3_deco.common.consensus import ConsensusManager
+from sb3_deco.common.consensus_config import ConsensusConfig
 from sb3_deco.common.distributed_team import DistributedDecoTeam, NullPolicy
 from sb3_deco.common.team import DecoTeam
+from sb3_deco.common.team_config import TeamConfig
 from sb3_deco.qdeco import QDeco, QDecoJointCritic
 from sb3_deco.vdeco import VDeco
 from sb3_deco.version import __version__
 
 __all__ = [
+    "ConsensusConfig",
     "ConsensusManager",
     "DecoTeam",
     "DistributedDecoTeam",
@@ -26,6 +29,7 @@ __all__ = [
     "QIndependent",
     "TeamCallback",
     "TeamCheckpointCallback",
+    "TeamConfig",
     "TeamEvalCallback",
     "TrainingDivergedError",
     "VCentral",

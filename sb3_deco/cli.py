@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import sys
 import typing
+import warnings
 from collections.abc import Sequence
 
 from sb3_deco.cli_checks import CLIError, non_negative_int, positive_float, positive_int
@@ -131,7 +132,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # argparse printed the error (2) or the help (0)
         return exc.code if isinstance(exc.code, int) else 2
     try:
-        args.func(args)
+        with warnings.catch_warnings():
+            # Python hides DeprecationWarnings outside __main__: show this package's (old hyperparameter files).
+            warnings.filterwarnings("default", category=DeprecationWarning, module=r"sb3_deco\b")
+            args.func(args)
     except (CLIError, FileNotFoundError) as exc:
         print(f"sb3-deco {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return 2

@@ -17,6 +17,9 @@ from typing import Any
 
 import yaml
 
+from sb3_deco.common.consensus_config import ConsensusConfig
+from sb3_deco.common.team_config import TeamConfig
+
 
 class CLIError(ValueError):
     """A bad command line; the message names the argument and says what is valid."""
@@ -99,7 +102,11 @@ ALGO_INTERNAL = {
     "_init_setup_model",
 }
 #: DecoTeam's own arguments that a hyperparameter file cannot give (objects, or set by the command line).
-TEAM_INTERNAL = {"self", "algo_class", "env", "graph", "monitor_dir", "algo_kwargs", "fixed_policies"}
+TEAM_INTERNAL = {"self", "algo_class", "env", "graph", "monitor_dir", "algo_kwargs", "fixed_policies", "config"}
+#: The keys of a file's ``team:`` section that the command line sets, and of ``consensus:`` that are objects.
+SECTION_INTERNAL = {"self", "monitor_dir", "communicator"}
+#: The sections of a hyperparameter file that hold a team config's options, with its class.
+SECTIONS = {"team": TeamConfig, "consensus": ConsensusConfig}
 #: Arguments set by an option of ``train``, never by a hyperparameter.
 OPTION_KEYS = {"seed": "--seed", "verbose": "--verbose", "tensorboard_log": "--tensorboard"}
 
@@ -182,7 +189,22 @@ def check_hyperparams(algo_class: type, team_class: type, params: dict[str, Any]
     :raises CLIError: naming unknown or internal keys (with the valid ones), or a value of the wrong type
     """
     accepted = user_parameters(algo_class, team_class)
-    valid = sorted({*accepted, "env_kwargs"})
+    valid = sorted({*accepted, *SECTIONS, "env_kwargs"})
+    _check_keys(algo_class.__name__, params, accepted, valid, source)
+    if "env_kwargs" in params and not isinstance(params["env_kwargs"], (dict, type(None))):
+        raise CLIError(f"argument {source('env_kwargs')}: env_kwargs must map keywords to values")
+    for section, config_class in SECTIONS.items():
+        options = params.get(section) or {}
+        if not isinstance(options, dict):
+            raise CLIError(f"argument {source(section)}: {section} must map option names to values")
+        fields = {k: v for k, v in _init_parameters(config_class).items() if k not in SECTION_INTERNAL}
+        _check_keys(f"{section}: ({config_class.__name__})", options, fields, sorted(fields), source)
+
+
+def _check_keys(
+    owner: str, params: dict[str, Any], accepted: dict[str, Argument], valid: list[str], source: Callable[[str], str]
+) -> None:
+    """:raises CLIError: naming the first key of ``params`` that is an option, unknown, or of the wrong type"""
     options = sorted(k for k in params if k in OPTION_KEYS)
     if options:
         key = options[0]
@@ -190,19 +212,17 @@ def check_hyperparams(algo_class: type, team_class: type, params: dict[str, Any]
     unknown = sorted(set(params) - set(valid))
     if unknown:
         raise CLIError(
-            f"argument {source(unknown[0])}: {algo_class.__name__} does not accept the hyperparameter(s) {unknown}; "
+            f"argument {source(unknown[0])}: {owner} does not accept the hyperparameter(s) {unknown}; "
             f"valid keys: {valid}"
         )
-    if "env_kwargs" in params and not isinstance(params["env_kwargs"], (dict, type(None))):
-        raise CLIError(f"argument {source('env_kwargs')}: env_kwargs must map keywords to values")
     for key, value in params.items():
-        if key == "env_kwargs":
-            continue
-        param, namespace, owner = accepted[key]
+        if key not in accepted:
+            continue  # env_kwargs and the sections: checked by the caller
+        param, namespace, klass = accepted[key]
         if not _fits(value, _hint(param, namespace)):
             default = "" if param.default is param.empty else f", default {param.default!r}"
             raise CLIError(
-                f"argument {source(key)}: {key}={value!r} is not a valid value; {owner} takes {key}: "
+                f"argument {source(key)}: {key}={value!r} is not a valid value; {klass} takes {key}: "
                 f"{param.annotation}{default}"
             )
 

@@ -11,6 +11,7 @@ import inspect
 import json
 import os
 import sys
+import warnings
 from collections.abc import Callable, Sequence
 from importlib import resources
 from typing import Any
@@ -26,6 +27,7 @@ from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.env_resolution import check_graph
 from sb3_deco.common.persistence import TEAM_FILE, team_folder
 from sb3_deco.common.team import DecoTeam
+from sb3_deco.common.team_config import DEPRECATED_KEYWORDS, HYPERPARAM_SECTIONS, OLD_CONSENSUS_KEYWORD
 from sb3_deco.env_registry import current_module, registered_envs
 
 ALGOS: dict[str, type[DecoOnPolicyAlgorithm]] = {
@@ -177,6 +179,45 @@ def load_hyperparams(env_name: str, algo: str, path: str | None) -> dict[str, An
     if not isinstance(entry, (dict, type(None))):
         raise CLIError(f"argument --hyperparams: {path} must map algorithm names (or default) to dicts of keywords")
     return dict(entry or {})
+
+
+def nest_hyperparams(params: dict[str, Any], where: str) -> dict[str, Any]:
+    """
+    Hyperparameters with the team's options in their sections: an old file's flat team keys move into ``team:``
+    and its ``consensus_kwargs`` becomes ``consensus:``, with one ``DeprecationWarning`` that says so; ``n_envs``
+    given in ``team:`` moves to the top (where ``--n-envs`` sets it).
+
+    :param params: one algorithm's entry of a hyperparameter file, or the ``-params`` overrides
+    :param where: the argument ``params`` came from (for the messages)
+    :return: the hyperparameters, nested
+    :raises CLIError: for a section that is not a mapping, or a key set both flat and in its section
+    """
+    out = dict(params)
+    for section in HYPERPARAM_SECTIONS:
+        if not isinstance(out.get(section) or {}, dict):
+            raise CLIError(f"argument {where}: {section} must map option names to values, got {out[section]!r}")
+        out[section] = dict(out.get(section) or {})
+    old = [key for key in out if key in DEPRECATED_KEYWORDS]
+    for key in old:
+        if key in out["team"]:
+            raise CLIError(f"argument {where}: {key} is set both flat and under team:; keep the one under team:")
+        out["team"][key] = out.pop(key)
+    if OLD_CONSENSUS_KEYWORD in out:
+        if out["consensus"]:
+            raise CLIError(f"argument {where}: consensus_kwargs and consensus: both set the consensus; keep consensus:")
+        out["consensus"] = dict(out.pop(OLD_CONSENSUS_KEYWORD) or {})
+        old.append(OLD_CONSENSUS_KEYWORD)
+    if old:
+        moves = [f"{key} under team:" for key in old if key != OLD_CONSENSUS_KEYWORD]
+        moves += ["consensus_kwargs' keys under consensus:"] * (OLD_CONSENSUS_KEYWORD in old)
+        warnings.warn(
+            f"{where}: the flat keys {old} are deprecated: put {' and '.join(moves)}", DeprecationWarning, stacklevel=2
+        )
+    if "n_envs" in out["team"]:
+        if "n_envs" in out:
+            raise CLIError(f"argument {where}: n_envs is set both at the top and under team:; keep one")
+        out["n_envs"] = out["team"].pop("n_envs")
+    return {key: value for key, value in out.items() if value != {} or key not in HYPERPARAM_SECTIONS}
 
 
 def find_run(path: str) -> tuple[str, dict[str, Any]]:

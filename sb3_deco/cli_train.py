@@ -30,6 +30,7 @@ from sb3_deco.cli_setup import (
     latest_team,
     load_hyperparams,
     make_graph,
+    nest_hyperparams,
     one_line,
     resolve_env,
     run_env,
@@ -42,6 +43,7 @@ from sb3_deco.common.env_resolution import probe_agents
 from sb3_deco.common.param_checks import check_learner_numbers
 from sb3_deco.common.persistence import team_folder
 from sb3_deco.common.team import DecoTeam
+from sb3_deco.common.team_config import HYPERPARAM_SECTIONS, team_keywords
 
 #: ``train``'s options that ``resume`` reuses, as ``config.yml`` records them (with ``train``'s defaults).
 RUN_OPTIONS = {"save_freq": 100_000, "eval_freq": 0, "eval_episodes": 20, "eval_seed": 10_000, "tensorboard": False}
@@ -82,15 +84,18 @@ def prepare_team(args: argparse.Namespace) -> TeamSetup:
         raise CLIError(f"argument --algo: unknown algorithm {args.algo!r}: use one of {sorted(ALGOS)}")
     algo_class = ALGOS[args.algo]
     env_spec, factory = resolve_env(args.env)
-    params = load_hyperparams(args.env, args.algo, args.hyperparams)
-    overrides = parse_kwargs(args.hyperparams_override, "-params/--hyperparams-override")
-    params.update(overrides)
     file = f"--hyperparams ({args.hyperparams})" if args.hyperparams else f"the shipped hyperparameters of {args.env}"
+    params = nest_hyperparams(load_hyperparams(args.env, args.algo, args.hyperparams), file)
+    overrides = nest_hyperparams(parse_kwargs(args.hyperparams_override, "-params/--hyperparams-override"), "-params")
+    # An override of a section's key keeps the file's other keys of that section.
+    sections = {key: {**params.get(key, {}), **overrides[key]} for key in HYPERPARAM_SECTIONS if key in overrides}
+    params.update({**overrides, **sections})
+    overridden = {*overrides, *(k for key in HYPERPARAM_SECTIONS for k in overrides.get(key, {}))}
 
     def source(key: str) -> str:
         if key == "n_envs" and args.n_envs is not None:
             return "--n-envs"
-        return "-params" if key in overrides else file
+        return "-params" if key in overridden else file
 
     check_hyperparams(algo_class, DecoTeam, params, source)
     try:
@@ -103,11 +108,13 @@ def prepare_team(args: argparse.Namespace) -> TeamSetup:
         params["n_envs"] = args.n_envs
     # An env that needs a process per copy (SUMO with libsumo) gets them, and fewer are refused.
     needed = env_copies_kwargs(factory, int(params.get("n_envs", 1)))
-    if "env_workers" not in params:
-        params.update(needed)
-    elif needed and isinstance(params["env_workers"], int) and params["env_workers"] < needed["env_workers"]:
+    team = params.get("team", {})
+    if "env_workers" not in team:
+        if needed:
+            params["team"] = {**team, **needed}
+    elif needed and isinstance(team["env_workers"], int) and team["env_workers"] < needed["env_workers"]:
         raise CLIError(
-            f"argument {source('env_workers')}: env_workers={params['env_workers']} is too few for "
+            f"argument {source('env_workers')}: env_workers={team['env_workers']} is too few for "
             f"{params.get('n_envs', 1)} copies of {env_spec}, which needs {needed['env_workers']} worker processes "
             f"(one per copy); leave env_workers out to get them"
         )
@@ -133,6 +140,8 @@ def cmd_train(args: argparse.Namespace) -> str:
     run_dir = next_run_dir(
         args.log_folder, f"{args.algo}_{args.env if args.env in ENVS else env_short_name(setup.env_spec)}"
     )
+    keywords = team_keywords(params)
+    keywords["config"] = {**keywords.get("config", {}), "monitor_dir": run_dir}
     try:
         team = DecoTeam(
             algo_class,
@@ -141,13 +150,13 @@ def cmd_train(args: argparse.Namespace) -> str:
             seed=args.seed,
             verbose=args.verbose,
             tensorboard_log=os.path.join(run_dir, "tb") if args.tensorboard else None,
-            monitor_dir=run_dir,
-            **params,
+            **keywords,
         )
     except (ValueError, TypeError, AssertionError) as exc:
         text = one_line(exc)
         # The constructors name the parameter they refuse: point at the argument that set it.
-        named = [key for key in params if re.search(rf"\b{re.escape(key)}\b", text)]
+        keys = [*params, *(k for key in HYPERPARAM_SECTIONS for k in params.get(key, {}))]
+        named = [key for key in keys if re.search(rf"\b{re.escape(key)}\b", text)]
         where = f"argument {setup.source(named[0])}: " if named else ""
         raise CLIError(f"{where}cannot build a {algo_class.__name__} team on {setup.env_spec}: {text}") from exc
     os.makedirs(run_dir)
@@ -185,13 +194,14 @@ def cmd_resume(args: argparse.Namespace) -> str:
         )
     options = {**RUN_OPTIONS, **(config.get("options") or {})}
     hyper = config.get("hyperparams") or {}
+    # config.yml holds the team's keys under team: (flat in the runs of older versions).
+    recorded = {**hyper, **(hyper.get("team") or {})}
     team = DecoTeam.load(
         team_folder(folder),
         env=run_env(config),
         verbose=args.verbose,
         tensorboard_log=os.path.join(run_dir, "tb") if options["tensorboard"] else None,
-        monitor_dir=run_dir,
-        **{key: hyper[key] for key in LOAD_KEYS if key in hyper},
+        config={"monitor_dir": run_dir, **{key: recorded[key] for key in LOAD_KEYS if key in recorded}},
     )
     if total != config["timesteps"]:
         write_config(run_dir, {**config, "timesteps": total})

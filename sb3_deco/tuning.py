@@ -24,6 +24,7 @@ import yaml
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import is_batched_env
 from sb3_deco.common.team import DecoTeam
+from sb3_deco.common.team_config import team_keywords
 
 optuna: Any
 try:
@@ -87,7 +88,7 @@ def sample_hyperparams(
     :param trial: an ``optuna.Trial``
     :param algo_class: the learner being tuned
     :param base: the hyperparameters the search starts from; the consensus rounds start at its ``fit_blocks``
-    :return: keyword arguments for :class:`~sb3_deco.DecoTeam` (nested ``consensus_kwargs`` where sampled)
+    :return: keyword arguments for :class:`~sb3_deco.DecoTeam` (the ``consensus`` section where sampled)
     """
     params: dict[str, Any] = {
         "learning_rate": trial.suggest_float("learning_rate", 1e-5, 3e-3, log=True),
@@ -101,16 +102,16 @@ def sample_hyperparams(
         params["estimator_epochs"] = trial.suggest_int("estimator_epochs", 1, 16)
     if algo_class.consensus_on:
         # A round follows each of the estimator's fit blocks (ConsensusManager's fit_blocks): at least that many.
-        low = int(((base or {}).get("consensus_kwargs") or {}).get("fit_blocks", 1))
-        params["consensus_kwargs"] = {"rounds": trial.suggest_int("consensus_rounds", low, low + 59)}
+        low = int(((base or {}).get("consensus") or {}).get("fit_blocks", 1))
+        params["consensus"] = {"rounds": trial.suggest_int("consensus_rounds", low, low + 59)}
     return params
 
 
 def merge_hyperparams(base: dict[str, Any], sampled: dict[str, Any]) -> dict[str, Any]:
-    """:return: ``base`` with ``sampled`` on top; ``consensus_kwargs`` merged key by key, not replaced"""
+    """:return: ``base`` with ``sampled`` on top; the ``consensus`` section merged key by key, not replaced"""
     merged = {**base, **sampled}
-    if "consensus_kwargs" in sampled:
-        merged["consensus_kwargs"] = {**(base.get("consensus_kwargs") or {}), **sampled["consensus_kwargs"]}
+    if "consensus" in sampled:
+        merged["consensus"] = {**(base.get("consensus") or {}), **sampled["consensus"]}
     return merged
 
 
@@ -131,7 +132,8 @@ def tune(
     :param make_env: a zero-argument factory of the env: of a ParallelEnv, or of a batched env (each team of a
         trial gets its own)
     :param graph: the communication graph
-    :param base_params: the team's other keyword arguments (``n_envs``, ``n_steps`` ...); sampled values win
+    :param base_params: the team's other hyperparameters as a file gives them (``n_envs``, ``n_steps`` ..., the
+        sections ``team:`` and ``consensus:``); sampled values win
     :param settings: the budget (:class:`TuneSettings`)
     :param storage: an Optuna storage URL or a path (``.db``: SQLite, ``.log``: a journal file); a search with the
         same ``study_name`` there resumes; None keeps the search in memory
@@ -154,7 +156,10 @@ def tune(
 
     def objective(trial: Any) -> float:
         params = merge_hyperparams(base, sample_hyperparams(trial, algo_class, base))
-        teams = [DecoTeam(algo_class, team_env(make_env), graph, seed=seed, **params) for seed in range(settings.seeds)]
+        keywords = team_keywords(params)
+        teams = [
+            DecoTeam(algo_class, team_env(make_env), graph, seed=seed, **keywords) for seed in range(settings.seeds)
+        ]
         score = -math.inf
         try:
             for step, chunk in enumerate(chunks):
@@ -202,7 +207,7 @@ def best_hyperparams(study: Any, algo_class: type[DecoOnPolicyAlgorithm], base_p
     best = study.best_trial.params
     sampled: dict[str, Any] = {k: v for k, v in best.items() if k != "consensus_rounds"}
     if "consensus_rounds" in best:
-        sampled["consensus_kwargs"] = {"rounds": best["consensus_rounds"]}
+        sampled["consensus"] = {"rounds": best["consensus_rounds"]}
     return merge_hyperparams(dict(base_params), sampled)
 
 

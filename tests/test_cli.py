@@ -122,9 +122,9 @@ def test_bad_train_arguments_give_one_line_and_no_run_folder(tmp_path, capsys, a
 def test_the_valid_keys_offered_are_the_users_only(tmp_path, capsys):
     assert main(["train", "-f", str(tmp_path / "logs"), "-params", "n_step:64"]) == 2
     valid = set(ast.literal_eval(capsys.readouterr().err.split("valid keys: ")[1].strip()))
-    assert {"n_steps", "learning_rate", "estimator_kwargs", "consensus_kwargs", "n_envs", "env_kwargs"} <= valid
+    assert {"n_steps", "learning_rate", "estimator_kwargs", "consensus", "team", "n_envs", "env_kwargs"} <= valid
     internal = {"agent_index", "joint_action_spaces", "state_space", "estimator_neighbours", "env", "_init_setup_model"}
-    assert not valid & (internal | {"seed", "verbose", "tensorboard_log", "monitor_dir", "fixed_policies"})
+    assert not valid & (internal | {"seed", "verbose", "tensorboard_log", "monitor_dir", "fixed_policies", "config"})
 
 
 def test_a_valid_hyperparameter_of_each_kind_passes_the_checks():
@@ -199,7 +199,10 @@ def test_envs_are_found_by_their_entry_points_and_a_renamed_module_still_resolve
         (["clip_range:-1"], r"argument -params: clip_range must be a number > 0, got -1$"),
         (["batch_size:0"], r"argument -params: batch_size must be an integer >= 1, got 0$"),
         (["n_steps:0"], r"argument -params: n_steps must be an integer >= 1, got 0$"),
-        (["env_workers:-1"], r"argument -params: cannot build a QDeco team .*env_workers must be an integer >= 0"),
+        (
+            ["team:{env_workers: -1}"],
+            r"argument -params: cannot build a QDeco team .*env_workers must be an integer >= 0",
+        ),
     ],
 )
 def test_out_of_range_hyperparameters_are_refused_before_the_run_folder(tmp_path, capsys, params, message):
@@ -340,7 +343,7 @@ def test_sumo_copies_get_their_worker_processes_and_the_road_network_graph(tmp_p
     env_kwargs = ["--env-kwargs", "num_seconds:10", "sumo_warnings:False"]  # episodes of 2 steps
     assert main([*args, *env_kwargs, "--timesteps", "4", "-params", "n_steps:2", "batch_size:4", "--verbose", "0"]) == 0
     config = yaml.safe_load((tmp_path / "qdeco_sumo_grid4x4_1" / "config.yml").read_text())
-    assert config["hyperparams"]["env_workers"] == sumo.copies_kwargs(2)["env_workers"]
+    assert config["hyperparams"]["team"]["env_workers"] == sumo.copies_kwargs(2)["env_workers"]
     assert len(config["graph_edges"]) == 24  # the 4x4 grid's signal graph: 2 * 4 * 3 streets between signals
 
 
@@ -348,7 +351,7 @@ def test_too_few_sumo_workers_are_refused_before_the_run_folder(tmp_path, capsys
     sumo = pytest.importorskip("sb3_deco_envs.sumo", reason="needs sumo-rl and SUMO: pip install sb3_deco[sumo]")
     if not sumo.copies_kwargs(2)["env_workers"]:
         pytest.skip("TraCI steps every copy in one process")
-    args = ["train", "--env", "sb3_deco_envs.sumo:grid4x4", "--n-envs", "2", "-params", "env_workers:1"]
+    args = ["train", "--env", "sb3_deco_envs.sumo:grid4x4", "--n-envs", "2", "-params", "team:{env_workers: 1}"]
     assert main([*args, "-f", str(tmp_path / "logs")]) == 2
     err = capsys.readouterr().err
     assert re.search(r"argument -params: env_workers=1 is too few for 2 copies .*needs 2 worker processes", err), err
@@ -364,7 +367,7 @@ def test_tune_searches_writes_train_hyperparams_and_resumes_from_its_storage(tmp
     assert "best of 2 finished trials" in capsys.readouterr().out
     best = yaml.safe_load(out.read_text())["qdeco"]
     assert best["env_kwargs"] == {"N": 2, "max_cycles": 5} and best["n_steps"] == 8
-    assert {"learning_rate", "estimator_learning_rate", "consensus_kwargs"} <= set(best)
+    assert {"learning_rate", "estimator_learning_rate", "consensus"} <= set(best)
     assert main([*search, "--trials", "1"]) == 0  # the same storage: one more trial, three in the study
     assert "(3 in study 'qdeco_spread')" in capsys.readouterr().out
     best = yaml.safe_load(out.read_text())["qdeco"]  # the best of the three now

@@ -21,9 +21,7 @@ from sb3_deco.tuning import (
 from tests.conftest import TinyTeamEnv
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-BASE = dict(
-    n_envs=2, n_steps=8, batch_size=16, estimator_batch_size=16, consensus_kwargs={"rounds": 3, "fit_blocks": 1}
-)
+BASE = dict(n_envs=2, n_steps=8, batch_size=16, estimator_batch_size=16, consensus={"rounds": 3, "fit_blocks": 1})
 TINY = TuneSettings(n_trials=1, timesteps=32, seeds=2, n_evaluations=2, eval_episodes=2, n_startup_trials=1)
 
 
@@ -42,7 +40,7 @@ def test_a_search_runs_resumes_from_its_storage_and_writes_train_hyperparams(tmp
     assert len(again.trials) == 2
     assert again.trials[1].params != again.trials[0].params  # the resumed search drew a new point
     params = best_hyperparams(again, QDeco, BASE)
-    assert params["consensus_kwargs"] == {"rounds": again.best_trial.params["consensus_rounds"], "fit_blocks": 1}
+    assert params["consensus"] == {"rounds": again.best_trial.params["consensus_rounds"], "fit_blocks": 1}
     assert params["learning_rate"] == again.best_trial.params["learning_rate"]
     path = tmp_path / "best.yml"
     write_hyperparams(str(path), "qdeco", params, comment="tuned at a tiny budget")
@@ -56,8 +54,8 @@ def test_the_search_space_is_the_same_for_every_learner_plus_the_estimators():
     )  # fmt: skip
     independent, deco = sample_hyperparams(trial, QIndependent), sample_hyperparams(trial, QDeco)
     assert set(independent) == {"learning_rate", "critic_learning_rate", "n_epochs", "ent_coef", "gae_lambda"}
-    assert set(deco) == set(independent) | {"estimator_learning_rate", "estimator_epochs", "consensus_kwargs"}
-    assert merge_hyperparams(BASE, deco)["consensus_kwargs"] == {"rounds": 20, "fit_blocks": 1}
+    assert set(deco) == set(independent) | {"estimator_learning_rate", "estimator_epochs", "consensus"}
+    assert merge_hyperparams(BASE, deco)["consensus"] == {"rounds": 20, "fit_blocks": 1}
 
 
 @pytest.mark.parametrize("bad", [dict(n_trials=0), dict(timesteps=-1), dict(seeds=1.5), dict(n_evaluations=64)])
@@ -81,7 +79,7 @@ def test_each_team_gets_its_own_batched_env_or_the_factory():
 def test_the_consensus_rounds_are_never_fewer_than_the_fit_blocks():
     # Every fit block is followed by a mixing round: a sampled count below fit_blocks would refuse to build.
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
-    base = {"consensus_kwargs": {"rounds": 40, "fit_blocks": 32}}
-    rounds = [sample_hyperparams(study.ask(), QDeco, base)["consensus_kwargs"]["rounds"] for _ in range(50)]
+    base = {"consensus": {"rounds": 40, "fit_blocks": 32}}
+    rounds = [sample_hyperparams(study.ask(), QDeco, base)["consensus"]["rounds"] for _ in range(50)]
     assert min(rounds) >= 32 and max(rounds) <= 91 and len(set(rounds)) > 10
-    assert sample_hyperparams(study.ask(), QDeco)["consensus_kwargs"]["rounds"] >= 1
+    assert sample_hyperparams(study.ask(), QDeco)["consensus"]["rounds"] >= 1

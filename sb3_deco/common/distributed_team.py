@@ -56,12 +56,13 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.callbacks import TeamCallback
+from sb3_deco.common.consensus_config import ConsensusConfig
 from sb3_deco.common.distributed import DistributedConsensus
 from sb3_deco.common.env_resolution import EnvSpec
 from sb3_deco.common.normalization import normalize_config
 from sb3_deco.common.persistence import TEAM_FILE, save_agents, write_team_file
 from sb3_deco.common.team import DecoTeam
-from sb3_deco.common.team_config import DEFAULT_MEMORY_LIMIT
+from sb3_deco.common.team_config import TeamConfig, resolve_options
 
 #: The consensus options a split team accepts (Metropolis weights only: both ends compute them from degrees).
 DISTRIBUTED_CONSENSUS_KEYS = ("rounds", "fit_blocks", "edge_drop_prob", "allow_disconnected", "aggregation", "trim")
@@ -114,9 +115,10 @@ class DistributedDecoTeam(DecoTeam):
     :param env: as for ``DecoTeam`` (a factory, so that every rank builds the same copies)
     :param graph: the communication graph, the same on every rank
     :param n_envs: env copies, stepped on every rank
-    :param seed: required: agent ``i`` is built from ``seed + i`` on whichever rank holds it
-    :param consensus_kwargs: ``rounds``, ``fit_blocks``, ``edge_drop_prob``, ``allow_disconnected``,
-        ``aggregation``, ``trim`` (:class:`~sb3_deco.common.distributed.DistributedConsensus`)
+    :param seed: required (here or in ``config``): agent ``i`` is built from ``seed + i`` on whichever rank holds it
+    :param consensus: a :class:`~sb3_deco.common.consensus_config.ConsensusConfig` or a dict: ``rounds``,
+        ``fit_blocks``, ``edge_drop_prob``, ``allow_disconnected``, ``aggregation``, ``trim``
+        (:class:`~sb3_deco.common.distributed.DistributedConsensus`; Metropolis weights only)
     :param owners: agent index -> rank (default ``i % world_size``); every rank must hold at least one agent
     :param timeout: seconds without a heartbeat before a peer's rank counts as failed (a slow rank keeps beating)
     :param on_peer_failure: ``"raise"`` or ``"drop"``
@@ -124,8 +126,10 @@ class DistributedDecoTeam(DecoTeam):
     :param verbose: 1 prints the team summary on the lowest live rank
     :param tensorboard_log: TensorBoard folder; a run writes ``<tb_log_name>/<agent>`` for each agent and
         ``<tb_log_name>/team_rank<r>`` for each rank, unnumbered (every rank must find the same folder)
-    :param kwargs: the remaining options of ``DecoTeam`` (``device``, ``monitor_dir``, ``torch_threads``,
-        ``fixed_policies``, ``env_workers``, ``stack_agents``) and the algorithm's
+    :param device: torch device of this rank's agents
+    :param config: the team's other options, as for ``DecoTeam`` (``rng_streams`` is always ``"agent"``)
+    :param fixed_policies: as for ``DecoTeam``, run on every rank (deterministic ones only)
+    :param algo_kwargs: the algorithm's, and the old flat team keywords as for ``DecoTeam`` (deprecated)
     """
 
     logs_disagreement = False
@@ -136,26 +140,30 @@ class DistributedDecoTeam(DecoTeam):
         algo_class: type[DecoOnPolicyAlgorithm],
         env: EnvSpec,
         graph: nx.Graph,
-        n_envs: int = 1,
+        n_envs: int | None = None,
         seed: int | None = None,
-        consensus_kwargs: dict[str, Any] | None = None,
+        consensus: ConsensusConfig | dict[str, Any] | None = None,
         owners: list[int] | None = None,
         timeout: float = 30.0,
         on_peer_failure: str = "raise",
         group: dist.ProcessGroup | None = None,
-        verbose: int = 0,
+        verbose: int | None = None,
         tensorboard_log: str | None = None,
         device: th.device | str = "auto",
-        monitor_dir: str | None = None,
-        torch_threads: int | None = 1,
+        *,
+        config: TeamConfig | dict[str, Any] | None = None,
         fixed_policies: dict[str, Any] | None = None,
-        env_workers: int = 0,
         **algo_kwargs: Any,
     ):
+        flat = {"n_envs": n_envs, "seed": seed, "verbose": verbose, "tensorboard_log": tensorboard_log}
+        given = {name: value for name, value in flat.items() if value is not None}
+        team, mixing = resolve_options(type(self).__name__, config, consensus, given, algo_kwargs)
         if not dist.is_initialized():
             raise RuntimeError("torch.distributed is not initialised: call init_process_group first (or use torchrun)")
-        if seed is None:
+        if team.get("seed") is None:
             raise ValueError("a team split over processes needs a seed: every rank must build the same env and agents")
+        if team.setdefault("rng_streams", "agent") != "agent":
+            raise ValueError("a team split over processes draws from each agent's own streams: use rng_streams='agent'")
         if not (isinstance(algo_class, type) and issubclass(algo_class, DecoOnPolicyAlgorithm)):
             raise ValueError(f"algo_class must be a Deco algorithm class such as QDeco, got {algo_class!r}")
         if algo_class.shares_critic:
@@ -169,36 +177,29 @@ class DistributedDecoTeam(DecoTeam):
                 "normalize with reward=True scales every agent's rewards by a team-wide statistic of all agents' "
                 "rewards, which would have to cross the network; pass normalize={'reward': False} (observations only)"
             )
-        consensus_kwargs = dict(consensus_kwargs or {})
-        unknown = sorted(set(consensus_kwargs) - set(DISTRIBUTED_CONSENSUS_KEYS))
+        # Metropolis weights are the only ones both ends of an edge compute alike (from the degrees).
+        metropolis = isinstance(mixing.get("weights"), str) and mixing["weights"] == "metropolis"
+        allowed = {*DISTRIBUTED_CONSENSUS_KEYS, *(["weights"] if metropolis else [])}
+        unknown = sorted(k for k in mixing if k not in allowed)
         if unknown:
             raise ValueError(
-                f"consensus_kwargs {unknown} are not available across processes (Metropolis weights only); "
+                f"consensus options {unknown} are not available across processes (Metropolis weights only); "
                 f"the options are {list(DISTRIBUTED_CONSENSUS_KEYS)}"
             )
         self.group = group
         self.rank = dist.get_rank(group)
         self.world_size = dist.get_world_size(group)
         self._owners, self._timeout, self._on_peer_failure = owners, timeout, on_peer_failure
-        self._verbose = verbose
+        self._verbose = int(team.get("verbose", 0))
+        # Every agent's own streams; stack_agents stacks this rank's own agents.
         super().__init__(
             algo_class,
             env,
             graph,
-            n_envs=n_envs,
-            seed=seed,
-            consensus_kwargs=consensus_kwargs,
-            verbose=verbose,
-            tensorboard_log=tensorboard_log,
             device=device,
-            monitor_dir=monitor_dir,
-            torch_threads=torch_threads,
+            config=TeamConfig(**team),
+            consensus=ConsensusConfig(**mixing),
             fixed_policies=fixed_policies,
-            env_workers=env_workers,
-            rng_streams="agent",
-            estimator_kappa=algo_kwargs.pop("estimator_kappa", None),
-            stack_agents=algo_kwargs.pop("stack_agents", True),  # this rank's own agents
-            memory_limit=algo_kwargs.pop("memory_limit", DEFAULT_MEMORY_LIMIT),
             **algo_kwargs,
         )
         self._action_tag = self.consensus.free_tag  # the tags below it are consensus's
@@ -212,7 +213,7 @@ class DistributedDecoTeam(DecoTeam):
             timeout=self._timeout,
             on_peer_failure=self._on_peer_failure,
             group=self.group,
-            **self.config.consensus_kwargs,
+            **{k: v for k, v in self.consensus_config.manager_kwargs().items() if k in DISTRIBUTED_CONSENSUS_KEYS},
         )
         self.owners = consensus.owners
         empty = sorted(set(range(self.world_size)) - set(self.owners))

@@ -20,6 +20,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.consensus import ConsensusManager
+from sb3_deco.common.consensus_config import ConsensusConfig
 from sb3_deco.common.env_resolution import EnvSpec, check_graph
 from sb3_deco.common.evaluation import EpisodeStats, run_episodes
 from sb3_deco.common.persistence import (
@@ -47,6 +48,7 @@ from sb3_deco.common.team_config import (
     TeamConfig,
     check_rng_streams,
     config_property,
+    resolve_options,
 )
 from sb3_deco.common.team_loop import TeamLoop
 from sb3_deco.common.team_monitor import TeamMonitor
@@ -66,29 +68,28 @@ class DecoTeam(ClosableTeam):
         copies at once (``is_batched = True``, e.g. :class:`sb3_deco_envs.spread_vec.VectorSpread`; ``n_envs`` is its
         ``num_envs``, and evaluation uses its ``make_parallel_env()``)
     :param graph: the communication graph; nodes are the agent names or ``0..N-1`` in ``possible_agents`` order
-    :param n_envs: number of env copies stepped together
+    :param n_envs: number of env copies stepped together (None: the config's, 1 by default)
     :param seed: agent ``i``'s networks get ``seed + i``; env copy ``k`` is first reset with ``seed + k``
-    :param consensus_kwargs: options of :class:`~sb3_deco.common.consensus.ConsensusManager`
-    :param verbose: 1 prints one team summary per log interval
+    :param consensus: how the agents mix their parameters: a :class:`~sb3_deco.common.consensus_config.
+        ConsensusConfig` or a dict of its fields (None: its defaults)
+    :param verbose: 1 prints one team summary per log interval (None: the config's, 0 by default)
     :param tensorboard_log: folder for TensorBoard: one run folder holds one sub-folder per agent and ``team``
     :param device: torch device of the agents
-    :param monitor_dir: folder of the team monitor CSV (defaults to the TensorBoard run folder, if any)
-    :param torch_threads: torch's thread count while :meth:`learn` runs (None: torch's own)
+    :param config: the team's other options: a :class:`~sb3_deco.common.team_config.TeamConfig` or a dict of its
+        fields (``n_envs``, ``seed``, ``verbose``, ``tensorboard_log`` may be set here or flat, not both)
     :param fixed_policies: env agents that are *not* in the team, each with the policy it acts with (a function
         from a batch of its observations to a batch of actions, or anything with SB3's ``predict``, e.g. a trained
         SB3 model). The team (the remaining agents) trains on ``r̄``, the mean of *its* agents' rewards, and the
         graph's nodes are its agents; the others' observations and actions still enter the global state and the
         joint action. This makes competitive tasks usable (e.g. MPE adversaries with a fixed policy).
-    :param env_workers: step the ParallelEnv copies in this many worker processes (0: in this process)
-    :param rng_streams: ``"global"`` (SB3's way) or ``"agent"`` (each agent its own streams)
-    :param estimator_kappa: each estimator reads the actions within ``κ`` hops (None: the joint action)
-    :param stack_agents: run alike agents as one stacked update (False: always agent by agent)
-    :param memory_limit: GiB the learners may hold, checked before allocating (None: unchecked)
-    :param algo_kwargs: passed to every agent's ``algo_class`` (``policy`` included, default ``"MlpPolicy"``)
+    :param algo_kwargs: passed to every agent's ``algo_class`` (``policy`` included, default ``"MlpPolicy"``). The
+        old flat team keywords (``monitor_dir``, ``torch_threads``, ``env_workers``, ``rng_streams``,
+        ``estimator_kappa``, ``stack_agents``, ``memory_limit``; ``consensus_kwargs``) still work, with a
+        ``DeprecationWarning``: pass them in ``config`` (``consensus``)
+    :raises ValueError: where a flat keyword and ``config`` set the same option, naming both
 
-    The team options (all but ``algo_class``, ``env``, ``graph``, ``device``, ``fixed_policies`` and the
-    algorithm's) are kept in :attr:`config`, a :class:`~sb3_deco.common.team_config.TeamConfig`, whose
-    documentation says what each does in full.
+    The team options are kept in :attr:`config` and the consensus options in :attr:`consensus_config`;
+    :class:`~sb3_deco.common.team_config.TeamConfig` says what each does in full.
     """
 
     #: Whether :meth:`save` writes ``team.json`` and this process the team monitor (in a team split over
@@ -115,37 +116,21 @@ class DecoTeam(ClosableTeam):
         algo_class: type[DecoOnPolicyAlgorithm],
         env: EnvSpec,
         graph: nx.Graph,
-        n_envs: int = 1,
+        n_envs: int | None = None,
         seed: int | None = None,
-        consensus_kwargs: dict[str, Any] | None = None,
-        verbose: int = 0,
+        consensus: ConsensusConfig | dict[str, Any] | None = None,
+        verbose: int | None = None,
         tensorboard_log: str | None = None,
         device: th.device | str = "auto",
-        monitor_dir: str | None = None,
-        torch_threads: int | None = 1,
+        *,
+        config: TeamConfig | dict[str, Any] | None = None,
         fixed_policies: dict[str, Any] | None = None,
-        env_workers: int = 0,
-        rng_streams: str = "global",
-        estimator_kappa: int | None = None,
-        stack_agents: bool = True,
-        memory_limit: float | None = DEFAULT_MEMORY_LIMIT,
         **algo_kwargs: Any,
     ):
-        config = TeamConfig(
-            n_envs=n_envs,
-            seed=seed,
-            consensus_kwargs=consensus_kwargs or {},
-            verbose=verbose,
-            tensorboard_log=tensorboard_log,
-            monitor_dir=monitor_dir,
-            torch_threads=torch_threads,
-            env_workers=env_workers,
-            rng_streams=rng_streams,
-            estimator_kappa=estimator_kappa,
-            stack_agents=stack_agents,
-            memory_limit=memory_limit,
-        )
-        self._setup(algo_class, env, graph, config, fixed_policies)
+        flat = {"n_envs": n_envs, "seed": seed, "verbose": verbose, "tensorboard_log": tensorboard_log}
+        given = {name: value for name, value in flat.items() if value is not None}
+        team, mixing = resolve_options(type(self).__name__, config, consensus, given, algo_kwargs)
+        self._setup(algo_class, env, graph, TeamConfig(**team), ConsensusConfig(**mixing), fixed_policies)
         self.models = self._build_models(self._local_agents(), device, algo_kwargs)
 
     # ------------------------------------------------------------------ building (sb3_deco.common.team_builder)
@@ -155,6 +140,7 @@ class DecoTeam(ClosableTeam):
         env: EnvSpec,
         graph: nx.Graph,
         config: TeamConfig,
+        consensus: ConsensusConfig,
         fixed_policies: dict[str, Any] | None,
         expected_agents: list[str] | None = None,
     ) -> None:
@@ -163,6 +149,8 @@ class DecoTeam(ClosableTeam):
             raise ValueError(f"algo_class must be a Deco algorithm class such as QDeco, got {algo_class!r}")
         self.algo_class = algo_class
         self.config = config
+        #: The consensus options (:attr:`consensus` is the manager built from them).
+        self.consensus_config = consensus
         parts = build_joint_env(env, config.n_envs, config.env_workers)
         config.n_envs = parts.n_envs
         self.joint_env: JointEnv = parts.joint_env
@@ -183,7 +171,7 @@ class DecoTeam(ClosableTeam):
 
     def _make_consensus(self, graph: nx.Graph) -> ConsensusManager:
         """:return: the consensus over ``graph`` (a team split over processes makes a distributed one)"""
-        return ConsensusManager(graph, self.agents, seed=self.seed, **self.config.consensus_kwargs)
+        return ConsensusManager(graph, self.agents, seed=self.seed, **self.consensus_config.manager_kwargs())
 
     def _local_agents(self) -> list[str]:
         """:return: the learners this process holds (all of them; a split team holds its rank's)"""
@@ -432,13 +420,13 @@ class DecoTeam(ClosableTeam):
         device: th.device | str = "auto",
         verbose: int | None = None,
         tensorboard_log: str | None = None,
-        monitor_dir: str | None = None,
-        torch_threads: int | None = 1,
+        *,
+        config: TeamConfig | dict[str, Any] | None = None,
+        consensus: ConsensusConfig | dict[str, Any] | None = None,
         fixed_policies: dict[str, Any] | None = None,
         algo_class: type[DecoOnPolicyAlgorithm] | None = None,
         safe: bool = False,
-        env_workers: int = 0,
-        memory_limit: float | None = DEFAULT_MEMORY_LIMIT,
+        **kwargs: Any,
     ) -> DecoTeam:
         """
         Rebuild a saved team on ``env``, checking agents and spaces against it.
@@ -450,36 +438,35 @@ class DecoTeam(ClosableTeam):
         :param device: torch device
         :param verbose: verbosity of further training (None: the saved team's)
         :param tensorboard_log: TensorBoard folder of further training
-        :param monitor_dir: folder of the team monitor CSV
-        :param torch_threads: torch's thread count during further :meth:`learn` calls (None: torch's own)
+        :param config: options of further training (``monitor_dir``, ``torch_threads``, ``env_workers``,
+            ``memory_limit`` ...), as for the constructor; those that define the trained team (``seed``,
+            ``rng_streams``, ``estimator_kappa``, ``stack_agents``) come from ``team.json`` and are refused here
+        :param consensus: consensus options that replace the saved ones (e.g. ``{"rounds": 10}``)
         :param fixed_policies: the policies of the agents outside the team, as for the constructor (not saved)
         :param algo_class: the algorithm class, for a subclass defined outside ``sb3_deco`` (``team.json`` only
             names it, and only sb3_deco's own classes are imported from that name)
         :param safe: unpickle nothing from the agent zips (:mod:`~sb3_deco.common.persistence`); files holding
             pickled objects that cannot be rebuilt are refused with ``UnsafeModelFileError``
-        :param env_workers: worker processes for the env copies, as for the constructor
-        :param memory_limit: the memory bound of further :meth:`learn` calls, as for the constructor
+        :param kwargs: the old flat keywords ``monitor_dir``, ``torch_threads``, ``env_workers``, ``memory_limit``,
+            with a ``DeprecationWarning`` (pass them in ``config``)
         :return: the team
         :raises ValueError: on a corrupted or mismatched save
         """
+        flat = {"n_envs": n_envs, "verbose": verbose, "tensorboard_log": tensorboard_log}
+        options, mixing = resolve_options(
+            f"{cls.__name__}.load", config, consensus, {k: v for k, v in flat.items() if v is not None}, kwargs
+        )
+        if kwargs:
+            raise TypeError(f"{cls.__name__}.load() got unexpected keyword argument(s) {sorted(kwargs)}")
         saved = read_team_file(path, algo_class)
         meta = saved.meta
-        n = saved_n_envs(meta, env, n_envs)
+        options["n_envs"] = saved_n_envs(meta, env, options.get("n_envs"))
         check_fixed_agents(meta, fixed_policies)
-        config = TeamConfig.from_saved(
-            meta,
-            n_envs=n,
-            verbose=verbose,
-            tensorboard_log=tensorboard_log,
-            monitor_dir=monitor_dir,
-            torch_threads=torch_threads,
-            env_workers=env_workers,
-            memory_limit=memory_limit,
-            consensus_kwargs=saved.consensus_kwargs,
-            seed=saved.consensus_seed,
-        )
+        team_config = TeamConfig.from_saved(meta, options)
+        team_config.seed = saved.consensus_seed  # the manager's seed; the team's own is set below
         team = cls.__new__(cls)
-        team._setup(saved.algo_class, env, saved.graph, config, fixed_policies, expected_agents=saved.agents)
+        consensus_config = ConsensusConfig(**{**saved.consensus_kwargs, **mixing})
+        team._setup(saved.algo_class, env, saved.graph, team_config, consensus_config, fixed_policies, saved.agents)
         if meta.get("consensus_rng_state") is not None:
             team.consensus.set_rng_state(meta["consensus_rng_state"])
         team.seed = meta.get("seed")

@@ -1,17 +1,21 @@
-"""``TeamConfig``: the options of a team, in one place.
+"""``TeamConfig``: the options of a team, in one place, and how a team's keywords become its configs.
 
-A team's own options (everything that is not the algorithm's, the env or the graph) live here: the constructor of
-:class:`~sb3_deco.common.team.DecoTeam` fills one, :meth:`DecoTeam.load` rebuilds one from ``team.json``, the
-team split over processes and the command line pass one on. The options that are saved are written to
-``team.json`` under the same names (:meth:`TeamConfig.saved`).
+A team's own options (everything that is not the algorithm's, the env, the graph or the consensus's) live here:
+a user passes one to :class:`~sb3_deco.common.team.DecoTeam` (``config=``, or a dict), :meth:`DecoTeam.load`
+rebuilds one from ``team.json``, the team split over processes and the command line pass one on. The options that
+are saved are written to ``team.json`` under the same names (:meth:`TeamConfig.saved`). :func:`resolve_options`
+merges a config with the flat keywords that stay (:data:`FLAT_FIELDS`) and the old ones that still work with a
+``DeprecationWarning`` (:data:`DEPRECATED_KEYWORDS`).
 """
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
+import warnings
+from collections.abc import Mapping, MutableMapping
+from dataclasses import Field, dataclass, fields
 from typing import Any
 
+from sb3_deco.common.consensus_config import ConsensusConfig
 from sb3_deco.common.env_resolution import check_n_envs
 from sb3_deco.common.param_checks import check_team_numbers
 
@@ -21,6 +25,32 @@ RNG_STREAMS = ("global", "agent")
 DEFAULT_MEMORY_LIMIT = 8.0
 #: The options ``team.json`` records, by their names there.
 SAVED_FIELDS = ("n_envs", "seed", "verbose", "rng_streams", "estimator_kappa", "stack_agents")
+#: The saved options that define the trained team: :meth:`DecoTeam.load` takes them from ``team.json`` only.
+LOAD_FIXED_FIELDS = ("seed", "rng_streams", "estimator_kappa", "stack_agents")
+#: The team options that stay flat keywords of the team's constructor and ``load``, spelled as SB3's algorithms
+#: (``seed``, ``verbose``, ``tensorboard_log``) and ``make_vec_env`` (``n_envs``) spell them.
+FLAT_FIELDS = ("n_envs", "seed", "verbose", "tensorboard_log")
+#: The old flat keywords of the team's other options: they still work, with a ``DeprecationWarning``.
+DEPRECATED_KEYWORDS = (
+    "monitor_dir",
+    "torch_threads",
+    "env_workers",
+    "rng_streams",
+    "estimator_kappa",
+    "stack_agents",
+    "memory_limit",
+)
+#: The old keyword of the consensus options (a dict of :class:`ConsensusConfig`'s fields).
+OLD_CONSENSUS_KEYWORD = "consensus_kwargs"
+#: The sections of a hyperparameter file (``sb3-deco train --hyperparams``) that are team keywords: section ->
+#: keyword. A file's ``estimator:`` section is the algorithm's ``estimator`` keyword, passed on as it is.
+HYPERPARAM_SECTIONS = {"team": "config", "consensus": "consensus"}
+
+
+def team_keywords(params: dict[str, Any]) -> dict[str, Any]:
+    """:return: the keywords of a team's constructor for hyperparameters as a file gives them (``team:`` is
+    ``config=``)"""
+    return {HYPERPARAM_SECTIONS.get(key, key): value for key, value in params.items()}
 
 
 def check_rng_streams(rng_streams: str) -> str:
@@ -40,14 +70,13 @@ def check_kappa(kappa: Any) -> Any:
 @dataclass
 class TeamConfig:
     """
-    The options of a team: :class:`~sb3_deco.common.team.DecoTeam`'s keywords other than the algorithm, the env,
-    the graph, the device, the fixed policies and the algorithm's own.
+    The options of a team other than the algorithm's and the consensus's (:class:`ConsensusConfig`):
+    ``DecoTeam(QDeco, env, graph, config=TeamConfig(n_envs=8, torch_threads=None))``, or the same as a dict.
+    ``n_envs``, ``seed``, ``verbose`` and ``tensorboard_log`` may be given as flat keywords of the team instead.
 
     :param n_envs: number of env copies stepped together
     :param seed: agent ``i``'s networks get ``seed + i``; env copy ``k`` is first reset with ``seed + k``; the
         reward estimators of all agents share one initial value drawn from ``seed``
-    :param consensus_kwargs: options of :class:`~sb3_deco.common.consensus.ConsensusManager`
-        (``weights``, ``rounds``, ``edge_drop_prob``, ``allow_disconnected``, ...)
     :param verbose: 1 prints one team summary per log interval
     :param tensorboard_log: folder for TensorBoard: one run folder holds one sub-folder per agent and ``team``
     :param monitor_dir: folder of the team monitor CSV (defaults to the TensorBoard run folder, if any)
@@ -85,7 +114,6 @@ class TeamConfig:
 
     n_envs: int = 1
     seed: int | None = None
-    consensus_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
     verbose: int = 0
     tensorboard_log: str | None = None
     monitor_dir: str | None = None
@@ -98,7 +126,6 @@ class TeamConfig:
 
     def __post_init__(self) -> None:
         self.n_envs = check_n_envs(self.n_envs)
-        self.consensus_kwargs = dict(self.consensus_kwargs or {})
         self.rng_streams = check_rng_streams(self.rng_streams)
         self.estimator_kappa = check_kappa(self.estimator_kappa)
         self.stack_agents = bool(self.stack_agents)
@@ -109,20 +136,107 @@ class TeamConfig:
         return {name: getattr(self, name) for name in SAVED_FIELDS}
 
     @classmethod
-    def from_saved(cls, meta: dict[str, Any], verbose: int | None, **options: Any) -> TeamConfig:
+    def from_saved(cls, meta: dict[str, Any], options: dict[str, Any]) -> TeamConfig:
         """
         :param meta: the contents of a ``team.json``
-        :param verbose: the verbosity of further training (None: the saved one)
-        :param options: the other options, given to the load (they are not saved, or the load overrides them)
+        :param options: the options given to the load (the saved ``verbose`` and ``n_envs`` among them give way)
         :return: the saved team's configuration
+        :raises ValueError: if ``options`` sets one of :data:`LOAD_FIXED_FIELDS`
         """
-        return cls(
-            verbose=int(meta.get("verbose", 0)) if verbose is None else verbose,
-            rng_streams=meta.get("rng_streams", "global"),
-            estimator_kappa=meta.get("estimator_kappa"),  # a record: each agent's zip holds its neighbours
-            stack_agents=bool(meta.get("stack_agents", True)),
-            **options,
+        fixed = [name for name in LOAD_FIXED_FIELDS if name in options]
+        if fixed:
+            raise ValueError(
+                f"DecoTeam.load: {fixed} are recorded in team.json and define the trained team; "
+                "leave them out of config"
+            )
+        saved = {
+            "verbose": int(meta.get("verbose", 0)),
+            "rng_streams": meta.get("rng_streams", "global"),
+            "estimator_kappa": meta.get("estimator_kappa"),  # a record: each agent's zip holds its neighbours
+            "stack_agents": bool(meta.get("stack_agents", True)),
+        }
+        return cls(**{**saved, **options})
+
+
+def _is_default(value: Any, field: Field) -> bool:
+    """:return: whether ``value`` is ``field``'s default (of its type too: a matrix never equals a rule's name)"""
+    # Every field of the configs has a plain default (no default_factory).
+    return type(value) is type(field.default) and bool(value == field.default)
+
+
+def given_options(value: Any, cls: type, argument: str) -> dict[str, Any]:
+    """
+    :param value: a ``cls`` (a config dataclass), a dict of its fields, or None
+    :param cls: :class:`TeamConfig` or :class:`ConsensusConfig`
+    :param argument: the keyword ``value`` came as (for the messages)
+    :return: the options ``value`` sets, ``name -> value``: a dict's items, an instance's fields off their defaults
+    :raises ValueError: for a dict key that is no field
+    :raises TypeError: for another type of ``value``
+    """
+    if value is None:
+        return {}
+    if isinstance(value, cls):
+        return {f.name: getattr(value, f.name) for f in fields(cls) if not _is_default(getattr(value, f.name), f)}
+    if not isinstance(value, Mapping):
+        raise TypeError(
+            f"{argument} must be a {cls.__name__}, a dict of its options or None, got {type(value).__name__}"
         )
+    names = [f.name for f in fields(cls)]
+    unknown = sorted(str(key) for key in value if key not in names)
+    if unknown:
+        raise ValueError(f"{argument} has no option(s) {unknown}; {cls.__name__}'s options are {names}")
+    return dict(value)
+
+
+def resolve_options(
+    owner: str, config: Any, consensus: Any, flat: dict[str, Any], algo_kwargs: MutableMapping[str, Any]
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """
+    Merge a team's configs with its flat keywords; the old flat keywords warn once, naming the new spelling.
+
+    :param owner: the call, for the messages (``DecoTeam``, ``DecoTeam.load`` ...)
+    :param config: the ``config`` keyword (a :class:`TeamConfig`, a dict or None)
+    :param consensus: the ``consensus`` keyword (a :class:`ConsensusConfig`, a dict or None)
+    :param flat: the flat team keywords given (:data:`FLAT_FIELDS`, those not None)
+    :param algo_kwargs: the call's remaining keywords: the old flat ones (:data:`DEPRECATED_KEYWORDS` and
+        ``consensus_kwargs``) are taken out of it
+    :return: the team options and the consensus options given, each ``name -> value``
+    :raises ValueError: where a flat keyword and a config set the same option, naming both
+    """
+    team = given_options(config, TeamConfig, "config")
+    mixing = given_options(consensus, ConsensusConfig, "consensus")
+    old = {name: algo_kwargs.pop(name) for name in DEPRECATED_KEYWORDS if name in algo_kwargs}
+    has_old_consensus = OLD_CONSENSUS_KEYWORD in algo_kwargs
+    old_consensus = given_options(algo_kwargs.pop(OLD_CONSENSUS_KEYWORD, None), ConsensusConfig, OLD_CONSENSUS_KEYWORD)
+    if old or has_old_consensus:
+        _warn_flat(owner, old, old_consensus if has_old_consensus else None)
+    for name, value in {**flat, **old}.items():
+        if name in team:
+            raise ValueError(
+                f"{owner}: {name}={value!r} and config's {name}={team[name]!r} both set {name}; pass it once"
+            )
+        team[name] = value
+    if has_old_consensus:
+        if consensus is not None:
+            raise ValueError(f"{owner}: consensus_kwargs and consensus both set the consensus options; pass consensus")
+        mixing = old_consensus
+    return team, mixing
+
+
+def _warn_flat(owner: str, old: dict[str, Any], old_consensus: dict[str, Any] | None) -> None:
+    """One ``DeprecationWarning`` for all the old flat keywords of a call, with their new spelling."""
+    names = [*old, *([OLD_CONSENSUS_KEYWORD] if old_consensus is not None else [])]
+    new = []
+    if old:
+        new.append(f"config=TeamConfig({', '.join(f'{name}=...' for name in old)})")
+    if old_consensus is not None:
+        new.append(f"consensus=ConsensusConfig({', '.join(f'{name}=...' for name in old_consensus)})")
+    warnings.warn(
+        f"{owner}({', '.join(f'{name}=...' for name in names)}) is deprecated: pass {' and '.join(new)} "
+        "(from sb3_deco; a dict of the same keys works too)",
+        DeprecationWarning,
+        stacklevel=4,  # the user's call: it -> the team's constructor or load -> resolve_options -> here
+    )
 
 
 def config_property(name: str, doc: str) -> property:

@@ -1,6 +1,7 @@
-# Hyperparameters of `sb3-deco train --env spread`, per algorithm (RL Zoo's layout). Keys are DecoTeam's
-# (n_envs, consensus_kwargs, torch_threads, normalize ...) or the algorithm's constructor arguments; `env_kwargs`
-# are the env's. Every algorithm uses the tuned preset of examples/train_spread.py (NOTES.md, "Learning on Spread").
+# Hyperparameters of `sb3-deco train --env spread`, per algorithm (RL Zoo's layout). Keys are the algorithm's
+# constructor arguments and DecoTeam's n_envs; the sections `team:` (TeamConfig: torch_threads, env_workers ...)
+# and `consensus:` (ConsensusConfig: rounds, fit_blocks ...) hold the team's options; `env_kwargs` are the env's.
+# Every algorithm uses the tuned preset of examples/train_spread.py (NOTES.md, "Learning on Spread").
 default: &tuned
   n_envs: 8
   n_steps: 128
@@ -20,7 +21,7 @@ qdeco: &tuned_deco
   estimator_epochs: 8
   estimator_kwargs:
     architecture: pooled
-  consensus_kwargs:
+  consensus:
     rounds: 40
     fit_blocks: 32
 vdeco: *tuned_deco
