@@ -58,6 +58,7 @@ from sb3_deco import DecoTeam
 from sb3_deco.cli import load_hyperparams
 from sb3_deco.common.distributed_team import DistributedDecoTeam, NullPolicy
 from sb3_deco.common.evaluation import random_policy, run_episodes
+from sb3_deco.common.team_config import team_keywords
 from sb3_deco_envs import spread
 from sb3_deco_envs.spread_vec import VectorSpread
 
@@ -169,19 +170,19 @@ def train(args: argparse.Namespace) -> None:
     env: Any = VectorSpread(num_envs=n_envs, **env_kwargs)
     if args.env_backend == "mpe2":
         env = lambda: spread.parallel_env(**env_kwargs)  # noqa: E731
-    consensus_kwargs = {**params.pop("consensus_kwargs", {}), "aggregation": args.aggregation}
+    consensus = {**params.pop("consensus", {}), "aggregation": args.aggregation}
     team = DistributedDecoTeam(
         ALGOS[args.algo],
         env,
         nx.cycle_graph(n_agents),
         n_envs=n_envs,
         seed=args.seed,
-        consensus_kwargs=consensus_kwargs,
+        consensus=consensus,
         timeout=args.timeout,
         on_peer_failure=args.on_peer_failure,
         verbose=1,
         device=args.device,
-        **params,
+        **team_keywords(params),  # the preset's team: section is the config
     )
     print(f"rank {rank}/{world}: agents {list(team.models)}", flush=True)
     drill = DieAt(args.die_at) if args.die_rank == rank else None

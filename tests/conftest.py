@@ -1,14 +1,20 @@
-"""Small ParallelEnvs for fast tests of the team machinery."""
+"""Small ParallelEnvs and shared helpers for fast tests of the team machinery."""
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from typing import Any
 
+import networkx as nx
 import numpy as np
 import pytest
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
+
+from sb3_deco import DecoTeam, QDeco
+from sb3_deco_envs import spread
 
 
 class TinyTeamEnv(ParallelEnv, EzPickle):
@@ -106,3 +112,30 @@ def one_torch_thread():
     th.set_num_threads(1)
     yield
     th.set_num_threads(previous)
+
+
+#: Spread with three agents on private rewards, 25 steps an episode (the stacking tests' env).
+SPREAD_3 = functools.partial(spread.parallel_env, N=3, max_cycles=25, reward_mode="private")
+
+
+def make_team(
+    algo: type = QDeco,
+    env: Callable[..., ParallelEnv] = TinyTeamEnv,
+    graph: nx.Graph | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    **kwargs: Any,
+) -> DecoTeam:
+    """
+    A team for a test; a test module binds its own settings with ``functools.partial``.
+
+    :param algo: the algorithm
+    :param env: an env factory, called with ``env_kwargs`` (:class:`TinyTeamEnv`'s three agents by default)
+    :param graph: the communication graph (a path over the env's agents by default)
+    :param env_kwargs: the env's keywords
+    :param kwargs: :class:`~sb3_deco.DecoTeam`'s keywords (``config=``, ``consensus=``) and the algorithm's
+    :return: the team
+    """
+    factory = functools.partial(env, **(env_kwargs or {}))
+    if graph is None:
+        graph = nx.path_graph(len(factory().possible_agents))
+    return DecoTeam(algo, factory, graph, **kwargs)

@@ -65,7 +65,7 @@ def test_q_central_advantage_is_coma_counterfactual_on_the_joint_critic():
 
 @pytest.mark.parametrize("algo", [QDecentral, VDecentral])
 def test_decentral_variants_mix_critics_and_keep_mu_local(algo):
-    team = make(algo, objective="average", consensus_kwargs={"rounds": 60}).learn(64)
+    team = make(algo, objective="average", consensus={"rounds": 60}).learn(64)
     models = list(team.models.values())
     critics = [th.nn.utils.parameters_to_vector(m.policy.critic.parameters()).detach() for m in models]
     # The critics are trained locally in train(), then mixed before the next rollout: close, not equal.
@@ -101,7 +101,7 @@ def _team_q(team, states, joint):
 
 @pytest.mark.parametrize("algo", [QDecentral, QCentral])
 def test_joint_critics_holding_the_same_function_still_do_after_mixing(algo):
-    team = make(algo, consensus_kwargs={"rounds": 1}).learn(32)
+    team = make(algo, consensus={"rounds": 1}).learn(32)
     models = list(team.models.values())
     buf = models[0].rollout_buffer
     states, joint = buf.states.reshape(-1, buf.state_dim), buf.joint_actions.reshape(-1, buf.joint_action_dim)

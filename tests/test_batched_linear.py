@@ -118,7 +118,7 @@ def compare_paths(algo, options, iterations):
     consensus = {"rounds": 2, "edge_drop_prob": 0.3}
     log = {"act": [], "bootstrap": []}
     kwargs = {**online_linear_kwargs(env, actor, critic), **options}
-    team = DecoTeam(algo, make_env, graph, n_envs=1, seed=7, consensus_kwargs=consensus, **kwargs)
+    team = DecoTeam(algo, make_env, graph, n_envs=1, seed=7, consensus=consensus, **kwargs)
     team.learn(iterations, callback=_Recorder(log))
     replay = {kind: iter(draws) for kind, draws in log.items()}
 

@@ -2,6 +2,7 @@
 
 import builtins
 import contextlib
+import functools
 import hashlib
 import io
 import json
@@ -22,6 +23,7 @@ import torch as th
 from sb3_deco import DecoTeam, QDeco, TeamCallback, TeamCheckpointCallback, TeamEvalCallback, VDeco
 from sb3_deco.common.persistence import LATEST_FILE, save_checkpoint, team_folder, version_steps
 from sb3_deco.common.schedules import StepDecay
+from tests import conftest
 from tests.conftest import TinyTeamEnv
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -34,13 +36,12 @@ KWARGS = dict(
     estimator_batch_size=16,
     learning_rate=lambda progress: 1e-3 * progress,
     estimator_learning_rate=StepDecay(0.1, 0.5),
-    consensus_kwargs={"edge_drop_prob": 0.3},
+    consensus={"edge_drop_prob": 0.3},
     seed=0,
 )
 
 
-def make_team(algo=QDeco):
-    return DecoTeam(algo, lambda: TinyTeamEnv(n_agents=4), nx.cycle_graph(4), **KWARGS)
+make_team = functools.partial(conftest.make_team, graph=nx.cycle_graph(4), env_kwargs={"n_agents": 4}, **KWARGS)
 
 
 class Snapshot(TeamCallback):

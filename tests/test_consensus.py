@@ -120,7 +120,7 @@ def test_the_disconnected_graph_error_names_what_to_pass_where():
         QDeco,
         lambda: TinyTeamEnv(),
         nx.empty_graph(3),
-        consensus_kwargs={"allow_disconnected": True},
+        consensus={"allow_disconnected": True},
         n_steps=8,
         batch_size=8,
     )

@@ -25,6 +25,8 @@ pytestmark = pytest.mark.distributed
 GRAPH = nx.cycle_graph(4)
 #: A short run that still crosses episode ends (max_cycles 10 < 3 rollouts of 8 steps) and edge drops.
 TRAIN = {"n_steps": 8, "batch_size": 8, "n_epochs": 2, "estimator_epochs": 2}
+#: Each agent its own random streams, as a split team draws.
+AGENT_STREAMS = {"rng_streams": "agent"}
 STEPS = 3 * 8 * 2
 CASES = {
     # the paper's setting: Box actions and nearest-landmark rewards, two agents per rank
@@ -79,10 +81,10 @@ def worker(rank, world, port, out, job):
             GRAPH,
             n_envs=2,
             seed=3,
-            consensus_kwargs=consensus,
+            consensus=consensus,
             timeout=job.get("timeout", 20.0),
             on_peer_failure=job.get("mode", "raise"),
-            stack_agents=False,  # as the in-process reference: a stacked update rounds differently
+            config={"stack_agents": False},  # as the in-process reference: a stacked update rounds differently
             **TRAIN,
         )
 
@@ -113,7 +115,7 @@ def in_process(case: str) -> DecoTeam:
     # Agent by agent, as a rank with a single agent trains: the stacked update equals it only to rounding, and
     # a rounding difference can flip a Discrete draw.
     team = DecoTeam(
-        algo, env, GRAPH, n_envs=2, seed=3, consensus_kwargs=consensus, rng_streams="agent", stack_agents=False, **TRAIN
+        algo, env, GRAPH, n_envs=2, seed=3, consensus=consensus, config=AGENT_STREAMS | {"stack_agents": False}, **TRAIN
     )
     return team.learn(STEPS)
 
@@ -150,7 +152,7 @@ def test_agent_streams_do_not_depend_on_what_others_draw():
 
     runs = []
     for callback in (None, noisy):
-        team = DecoTeam(QDeco, MakeSpread(), GRAPH, n_envs=2, seed=3, rng_streams="agent", **TRAIN)
+        team = DecoTeam(QDeco, MakeSpread(), GRAPH, n_envs=2, seed=3, config=AGENT_STREAMS, **TRAIN)
         team.learn(16, callback=callback)
         runs.append(parameters(team.models["agent_2"]))
     for key in runs[0]:
@@ -158,7 +160,7 @@ def test_agent_streams_do_not_depend_on_what_others_draw():
 
 
 def test_agent_streams_are_saved_and_restored(tmp_path):
-    team = DecoTeam(QDeco, MakeSpread(), GRAPH, n_envs=2, seed=3, rng_streams="agent", **TRAIN)
+    team = DecoTeam(QDeco, MakeSpread(), GRAPH, n_envs=2, seed=3, config=AGENT_STREAMS, **TRAIN)
     team.learn(16)
     team.save(str(tmp_path / "team"))
     loaded = DecoTeam.load(str(tmp_path / "team"), env=MakeSpread())
@@ -172,7 +174,7 @@ def test_agent_streams_are_saved_and_restored(tmp_path):
     states = [m.random_state[0] for m in loaded.models.values()]
     assert not th.equal(states[0], states[1])
     with pytest.raises(ValueError, match="rng_streams must be one of"):
-        DecoTeam(QDeco, MakeSpread(), GRAPH, rng_streams="shared")
+        DecoTeam(QDeco, MakeSpread(), GRAPH, config={"rng_streams": "shared"})
 
 
 def test_a_dead_rank_stops_the_survivors_with_raise(tmp_path):

@@ -65,7 +65,7 @@ def _estimator_team(rounds: int, fit_blocks: int = 1, env: type = TinyTeamEnv, *
         estimator_epochs=8,
         estimator_batch_size=64,
         estimator_kwargs={"net_arch": [], **estimator_kwargs},
-        consensus_kwargs={"rounds": rounds, "fit_blocks": fit_blocks},
+        consensus={"rounds": rounds, "fit_blocks": fit_blocks},
     )
 
 

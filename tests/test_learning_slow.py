@@ -44,7 +44,7 @@ def _check_beats_random(algo) -> None:
         estimator_learning_rate=0.1,
         estimator_epochs=8,
         estimator_kwargs={"architecture": "pooled"},
-        consensus_kwargs={"rounds": 40, "fit_blocks": 32},
+        consensus={"rounds": 40, "fit_blocks": 32},
     )
     team.learn(400_000)
     trained = team.evaluate(100, seed=10_000, return_episode_rewards=True, deterministic=False)

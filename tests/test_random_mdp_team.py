@@ -24,7 +24,7 @@ def test_consensus_mu_tracks_the_exact_average_reward(algo):
         n_epochs=0,  # a fixed policy: μ must converge to its J(π)
         mu_learning_rate=0.1,
         estimator_kwargs={"net_arch": []},
-        consensus_kwargs={"rounds": 3},
+        consensus={"rounds": 3},
     )
     team.learn(200 * 50)  # 50 rollouts: the error is then about a third of the tolerance
     env = random_mdp.parallel_env(**env_kwargs)

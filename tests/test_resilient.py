@@ -70,7 +70,7 @@ def test_one_garbage_broadcaster(aggregation):
 def test_a_team_trains_saves_and_loads_with_wmsr(tmp_path):
     kwargs = dict(n_envs=2, n_steps=8, batch_size=16, estimator_batch_size=16)
     consensus = {"aggregation": "wmsr", "trim": 1, "rounds": 3}
-    team = DecoTeam(QDeco, lambda: TinyTeamEnv(n_agents=4), nx.complete_graph(4), consensus_kwargs=consensus, **kwargs)
+    team = DecoTeam(QDeco, lambda: TinyTeamEnv(n_agents=4), nx.complete_graph(4), consensus=consensus, **kwargs)
     team.learn(32)
     team.save(str(tmp_path / "t"))
     loaded = DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(n_agents=4))

@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 import copy
+import functools
 
 import networkx as nx
 import pytest
 import torch as th
 from torch.testing import assert_close
 
-from sb3_deco import DecoTeam, QDeco, VDeco, VIndependent
+from sb3_deco import VDeco, VIndependent
 from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
 from sb3_deco.common.stacked_estimation import fit_obstacle, fit_regression_stacked, truncated_fit_obstacle
-from sb3_deco_envs import spread
+from tests import conftest
+from tests.conftest import SPREAD_3
 
 #: As for the stacked actor-critic update: a batched product may round otherwise than ``F.linear``.
 TOLERANCE = dict(rtol=1e-5, atol=3e-6)
@@ -75,9 +77,7 @@ def test_the_stacked_fit_equals_each_agents_own_fit(net_arch, optimizer_kwargs, 
         assert gap > 1e3 * TOLERANCE["atol"]
 
 
-def make_team(algo: type = QDeco, **kwargs) -> DecoTeam:
-    env = lambda: spread.parallel_env(N=3, max_cycles=25, reward_mode="private")  # noqa: E731
-    return DecoTeam(algo, env, nx.cycle_graph(3), n_envs=2, n_steps=16, seed=0, **kwargs)
+make_team = functools.partial(conftest.make_team, env=SPREAD_3, graph=nx.cycle_graph(3), n_envs=2, n_steps=16, seed=0)
 
 
 class OwnEstimator(RewardEstimator):
@@ -96,7 +96,7 @@ def test_fits_that_do_not_qualify_say_why():
     model = other.models[other.agents[1]]
     model.reward_estimator = OwnEstimator(model.reward_estimator.input_dim)
     assert fit_obstacle(list(other.models.values())) == "the OwnEstimator estimator (stacked fits need MLPs)"
-    streams = make_team(rng_streams="agent")
+    streams = make_team(config={"rng_streams": "agent"})
     assert fit_obstacle(list(streams.models.values())) == "each agent draws from its own random streams"
     assert truncated_fit_obstacle(list(make_team(VDeco).models.values())) is None
     independent = list(make_team(VIndependent).models.values())

@@ -13,14 +13,16 @@ import sb3_deco.common.team_loop as loop_module
 from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, VDeco
 from sb3_deco.common.policies import DecoPolicy
 from sb3_deco.common.stacked_update import StackedActors, _linear, stacking_obstacle
-from sb3_deco_envs import spread
+from tests import conftest
+from tests.conftest import SPREAD_3
 
 SETTINGS = dict(n_envs=4, seed=3, n_steps=32, n_epochs=2, batch_size=48)  # 128 samples: minibatches 48, 48, 32
+AGENT_BY_AGENT = {"stack_agents": False}
 
 
 def make_team(algo: type, continuous: bool = False, **kwargs) -> DecoTeam:
-    env = lambda: spread.parallel_env(N=3, max_cycles=25, reward_mode="private", continuous_actions=continuous)  # noqa: E731
-    return DecoTeam(algo, env, nx.cycle_graph(3), **SETTINGS, **kwargs)
+    graph, env_kwargs = nx.cycle_graph(3), {"continuous_actions": continuous}
+    return conftest.make_team(algo, SPREAD_3, graph, env_kwargs, **SETTINGS, **kwargs)
 
 
 #: A batched product and ``F.linear`` on separately allocated tensors may take different BLAS kernels (size,
@@ -86,7 +88,7 @@ def counted(monkeypatch):
     ],
 )
 def test_stacked_agents_equal_agent_by_agent_to_rounding(algo, kwargs, stacked_acting, counted):
-    reference = make_team(algo, stack_agents=False, **kwargs)
+    reference = make_team(algo, config=AGENT_BY_AGENT, **kwargs)
     reference.learn(256)
     assert counted == {"train": 0, "act": 0, "fit": 0}
     team = make_team(algo, **kwargs)
@@ -118,7 +120,7 @@ def test_a_mutated_stacked_update_is_caught(monkeypatch):
     """The equality above is not vacuous: the same comparison fails once the stacked clip is skipped."""
     import sb3_deco.common.stacked_update as stacked
 
-    reference = make_team(QDeco, stack_agents=False, max_grad_norm=0.05)
+    reference = make_team(QDeco, config=AGENT_BY_AGENT, max_grad_norm=0.05)
     reference.learn(128)
     monkeypatch.setattr(stacked._StackedParameters, "clip_gradients", lambda self, max_norm: None)
     team = make_team(QDeco, max_grad_norm=0.05)
@@ -170,7 +172,7 @@ def test_a_stacked_team_saves_and_loads(tmp_path):
     team = make_team(QDeco)
     team.learn(128)
     team.save(tmp_path / "team")
-    loaded = DecoTeam.load(tmp_path / "team", lambda: spread.parallel_env(N=3, max_cycles=25, reward_mode="private"))
+    loaded = DecoTeam.load(tmp_path / "team", SPREAD_3)
     assert loaded.stack_agents
     for a, b in zip(state_of(team), state_of(loaded), strict=True):
         assert th.equal(a, b)  # saved and read back, no arithmetic: exact

@@ -248,18 +248,6 @@ def test_libsumo_refuses_a_second_running_simulation():
     assert sumo.copies_kwargs(4) == {"n_envs": 4, "env_workers": 4} and sumo.copies_kwargs(1)["env_workers"] == 0
 
 
-@pytest.fixture
-def one_torch_thread():
-    # DecoTeam's torch_threads covers learn() only; building and loading 16 agents' networks (orthogonal
-    # initialisation) ran 4x slower with torch's default threads on a busy 2-core machine.
-    import torch as th
-
-    before = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(before)
-
-
 def test_team_trains_saves_loads_and_predicts_on_grid4x4(tmp_path, one_torch_thread):
     factory = sumo.resco_factory("grid4x4", num_seconds=400, sumo_warnings=False)
     graph = sumo_graph.signal_graph(GRID_NET)

@@ -1,5 +1,6 @@
 """DecoTeam and the Deco learners on a tiny env: the algorithm's maths, SB3 integration and bad input."""
 
+import functools
 import json
 import os
 
@@ -23,16 +24,14 @@ from sb3_deco import (
 )
 from sb3_deco.common.losses import counterfactual_advantage
 from sb3_deco.common.vec_env import flat_state_part, state_part_dim
+from tests import conftest
 from tests.conftest import TinyTeamEnv
 
 ALGOS = [QDeco, VDeco, QCentral, VCentral, QDecentral, VDecentral, QIndependent, VIndependent]
 SMALL = dict(n_steps=8, batch_size=16, n_epochs=2, estimator_batch_size=16, estimator_epochs=2)
 
 
-def make_team(algo, n_envs=2, seed=0, env_kwargs=None, **kwargs):
-    env_kwargs = env_kwargs or {}
-    params = {**SMALL, **kwargs}
-    return DecoTeam(algo, lambda: TinyTeamEnv(**env_kwargs), nx.path_graph(3), n_envs=n_envs, seed=seed, **params)
+make_team = functools.partial(conftest.make_team, n_envs=2, seed=0, **SMALL)
 
 
 def all_parameters(team) -> th.Tensor:
@@ -204,7 +203,7 @@ def test_agents_start_different_but_estimators_start_identical():
 
 
 def test_consensus_runs_after_local_fits_and_logs(tmp_path):
-    team = make_team(VDeco, tensorboard_log=str(tmp_path), consensus_kwargs={"rounds": 50}, monitor_dir=None)
+    team = make_team(VDeco, tensorboard_log=str(tmp_path), consensus={"rounds": 50}, config={"monitor_dir": None})
     team.learn(64, progress_bar=True)
     # Mixing shrinks the disagreement that the local fits (on different private rewards) create.
     before, after = (
@@ -259,7 +258,7 @@ def test_bad_input_raises_value_errors():
     with pytest.raises(ValueError, match="disconnected"):
         DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.empty_graph(3), **SMALL)
     with pytest.raises(ValueError, match="doubly stochastic"):
-        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), consensus_kwargs={"weights": np.ones((3, 3))}, **SMALL)
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), consensus={"weights": np.ones((3, 3))}, **SMALL)
 
     class DictActions(TinyTeamEnv):
         def action_space(self, agent):
@@ -611,18 +610,18 @@ def test_the_reward_replay_grows_with_use_and_gives_the_same_run():
 
 def test_memory_above_the_limit_is_refused_before_it_is_allocated(tmp_path):
     with pytest.raises(MemoryError, match=r"memory_limit=1e-06 GiB: .*n_steps=8.*raise memory_limit"):
-        make_team(QDeco, memory_limit=1e-6)
-    team = make_team(QDeco, memory_limit=0.01, estimator_buffer_size=10**7)
+        make_team(QDeco, config={"memory_limit": 1e-6})
+    team = make_team(QDeco, config={"memory_limit": 0.01}, estimator_buffer_size=10**7)
     with pytest.raises(
         MemoryError, match=r"memory_limit=0.01 GiB: replay [0-9.]+ GiB \(estimator_buffer_size=10000000"
     ):
         team.learn(10**7)
     assert not hasattr(team.models["agent_0"], "_reward_replay"), "refused before any replay was allocated"
     team.save(str(tmp_path / "t"))
-    loaded = DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(), memory_limit=0.01)
+    loaded = DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(), config={"memory_limit": 0.01})
     with pytest.raises(MemoryError, match="estimator_buffer_size=10000000"):
         loaded.learn(10**7)
-    make_team(QDeco, memory_limit=None, estimator_buffer_size=10**7).learn(16)  # None checks nothing
+    make_team(QDeco, config={"memory_limit": None}, estimator_buffer_size=10**7).learn(16)  # None checks nothing
 
 
 @pytest.mark.parametrize(

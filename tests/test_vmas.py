@@ -18,13 +18,8 @@ SCENARIOS = ["balance", "navigation", "transport", "wheel", "simple_spread"]
 SMALL = dict(n_steps=16, batch_size=32, n_epochs=2, estimator_batch_size=32, seed=0)
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """VMAS steps with torch: on one thread, as the team's learn() runs (several crawl on a busy 2-core machine)."""
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
+# VMAS steps with torch: on one thread, as the team's learn() runs (several crawl on a busy 2-core machine).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.mark.parametrize(("scenario", "continuous", "algo"), [("balance", True, VDeco), ("navigation", False, QDeco)])

@@ -23,7 +23,6 @@ from typing import Any
 import networkx as nx
 import numpy as np
 import pytest
-import torch as th
 from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_deco import DecoTeam, QDeco, VDeco
@@ -41,14 +40,9 @@ CNN = dict(policy="CnnPolicy")
 PISTONBALL_20_LIMIT_GIB = 4.0
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Teams are built on one torch thread too (``learn`` runs on one): several threads on a busy 2-core machine
-    slowed the networks' orthogonal initialisation twentyfold."""
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
+# Teams are built on one torch thread too (learn runs on one): several threads on a busy 2-core machine slowed the
+# networks' orthogonal initialisation twentyfold.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def no_op(obs: np.ndarray) -> np.ndarray:
