@@ -183,8 +183,7 @@ def run_team(
         n_steps=N_STEPS,
         n_epochs=EPOCHS,
         batch_size=BATCH_PER_AGENT,
-        env_workers=workers,
-        stack_agents=stack_agents,
+        config={"env_workers": workers, "stack_agents": stack_agents},
     )
     # Collection is the rollout loop; the per-rollout estimator fits and consensus rounds at its end are learning.
     collect, fits = Timer(team.loop, "collect_rollout"), Timer(team.loop, "end_rollout")

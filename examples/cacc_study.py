@@ -90,7 +90,7 @@ PRESET: dict[str, Any] = dict(
 )  # fmt: skip
 #: Added for the learners with a reward estimator (Deco, Decentral): 32 fit steps, each then mixed, 8 mixing rounds.
 ESTIMATOR_PRESET: dict[str, Any] = dict(
-    estimator_learning_rate=0.1, estimator_epochs=8, consensus_kwargs={"rounds": 40, "fit_blocks": 32}
+    estimator_learning_rate=0.1, estimator_epochs=8, consensus={"rounds": 40, "fit_blocks": 32}
 )
 #: The repository's own evaluation output (cts198859/deeprl_network, result_plot.ipynb, "CACC execution result:
 #: summary", saved for cacc_slowdown): R_bar (mean per-step sum of the vehicles' rewards, evaluation mode) and
@@ -221,12 +221,10 @@ def one_run(job: dict) -> dict:
         )
     algo = getattr(sb3_deco, algo_name)
     params = dict(PRESET, **(ESTIMATOR_PRESET if algo.uses_reward_estimator else {}))
-    extra = {"estimator_kappa": job["kappa"]} if kappa else {}
-    extra.update(OPTIONS.get(job["variant"], {}))
+    config = {"monitor_dir": out, **({"estimator_kappa": job["kappa"]} if kappa else {})}
+    extra = OPTIONS.get(job["variant"], {})
     cpu, wall = time.process_time(), time.time()
-    team = sb3_deco.DecoTeam(
-        algo, env, graph, n_envs=job["n_envs"], seed=job["seed"], monitor_dir=out, **extra, **params
-    )
+    team = sb3_deco.DecoTeam(algo, env, graph, n_envs=job["n_envs"], seed=job["seed"], config=config, **extra, **params)
     team.learn(job["budget"])
     team.save(os.path.join(out, "team"))
     train_cpu = time.process_time() - cpu

@@ -226,7 +226,7 @@ def run(
     algo = BedQDecoOnTeamReward if mode == "critic_team" else BedQDeco
     policy_kwargs = {"critic_architecture": options["critic_architecture"]}
     team = DecoTeam(algo, lambda: CreditBed(**bed_kwargs), nx.cycle_graph(bed.n_agents), n_envs=n_envs,
-                    seed=seed, consensus_kwargs={"rounds": rounds}, estimator_kappa=options["estimator_kappa"],
+                    seed=seed, consensus={"rounds": rounds}, config={"estimator_kappa": options["estimator_kappa"]},
                     critic_epochs=options["critic_epochs"], policy_kwargs=policy_kwargs, **PRESET)  # fmt: skip
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []

@@ -48,7 +48,7 @@ def make_graph(kind: str, n: int, seed: int) -> nx.Graph:
 def build(n: int, graph: nx.Graph, kappa: int | None, seed: int) -> DecoTeam:
     edges = [(int(u), int(v)) for u, v in graph.edges()]
     make = lambda: FactoredNetworkedMDP(n_agents=n, edges=edges, seed=seed, max_steps=100)  # noqa: E731
-    return DecoTeam(QDeco, make, graph, n_envs=1, seed=seed, estimator_kappa=kappa, **TRAIN)
+    return DecoTeam(QDeco, make, graph, n_envs=1, seed=seed, config={"estimator_kappa": kappa}, **TRAIN)
 
 
 def time_team(team: DecoTeam, iterations: int, rounds: int) -> dict[str, float]:

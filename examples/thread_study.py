@@ -3,7 +3,7 @@
     python examples/thread_study.py                        # about 12 minutes on 2 cores
     python examples/thread_study.py --budget 1024 --repeats 1   # a smoke run
 
-``DecoTeam(torch_threads=1)`` (the default) runs ``learn`` on one torch thread; ``torch_threads=None`` leaves torch
+``TeamConfig(torch_threads=1)`` (the default) runs ``learn`` on one torch thread; ``torch_threads=None`` leaves torch
 its own count (one per core). The learners are ``make bench``'s Q-Deco rows (Spread N=4, T=30, 8 copies,
 ``n_steps`` 128, 10 epochs, minibatches of 256 per agent): Discrete actions on mpe2 copies, the paper's Box setting,
 and the batched ``VectorSpread``. Each run is a fresh process. *Alone*: one run on the machine. *Beside a second
@@ -49,7 +49,7 @@ def learn_once(learner: str, threads: int | None, budget: int, seed: int) -> dic
     if env is None:
         env = VectorSpread(num_envs=8, N=N_AGENTS, max_cycles=MAX_CYCLES)
     team = DecoTeam(QDeco, env, nx.cycle_graph(N_AGENTS), n_envs=8, seed=seed, n_steps=N_STEPS, n_epochs=EPOCHS,
-                    batch_size=BATCH_PER_AGENT, torch_threads=threads)  # fmt: skip
+                    batch_size=BATCH_PER_AGENT, config={"torch_threads": threads})  # fmt: skip
     loop = team.loop
     collect, ends, update = Timer(loop, "collect_rollout"), Timer(loop, "end_rollout"), Timer(loop, "train_agents")
     start = time.perf_counter()

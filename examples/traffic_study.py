@@ -220,9 +220,11 @@ def one_run(job: dict) -> dict:
             factory,
             graph,
             n_envs=copies["n_envs"],
-            env_workers=copies["env_workers"],
             seed=job["seed"],
-            estimator_kappa=job["kappa"] if options.get("kappa") else None,
+            config={
+                "env_workers": copies["env_workers"],
+                "estimator_kappa": job["kappa"] if options.get("kappa") else None,
+            },
             n_steps=job["n_steps"],
             normalize=job["normalize"],
         )

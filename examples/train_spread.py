@@ -242,10 +242,10 @@ def main(args: Args) -> dict:
         graph=nx.cycle_graph(args.n_agents),
         n_envs=args.n_envs,
         seed=args.seed,
-        consensus_kwargs=consensus_kwargs,
+        consensus=consensus_kwargs,
         verbose=1,
         tensorboard_log=args.tensorboard_log,
-        monitor_dir=monitor_dir,
+        config={"monitor_dir": monitor_dir},
         **hyper,
     )
     print(

@@ -47,6 +47,9 @@ from sb3_deco.common.team_config import HYPERPARAM_SECTIONS, team_keywords
 
 #: ``train``'s options that ``resume`` reuses, as ``config.yml`` records them (with ``train``'s defaults).
 RUN_OPTIONS = {"save_freq": 100_000, "eval_freq": 0, "eval_episodes": 20, "eval_seed": 10_000, "tensorboard": False}
+#: The sections of a hyperparameter file, merged key by key with ``-params``: the team's, and the algorithm's
+#: ``estimator`` keyword (passed on as it is).
+SECTIONS = (*HYPERPARAM_SECTIONS, "estimator")
 #: The team's own keys of a run's hyperparameters that a load takes again (the others are saved with the team).
 LOAD_KEYS = ("env_workers", "torch_threads", "memory_limit")
 
@@ -88,9 +91,13 @@ def prepare_team(args: argparse.Namespace) -> TeamSetup:
     params = nest_hyperparams(load_hyperparams(args.env, args.algo, args.hyperparams), file)
     overrides = nest_hyperparams(parse_kwargs(args.hyperparams_override, "-params/--hyperparams-override"), "-params")
     # An override of a section's key keeps the file's other keys of that section.
-    sections = {key: {**params.get(key, {}), **overrides[key]} for key in HYPERPARAM_SECTIONS if key in overrides}
+    sections = {
+        key: {**(params.get(key) or {}), **overrides[key]}
+        for key in SECTIONS
+        if isinstance(params.get(key) or {}, dict) and isinstance(overrides.get(key), dict)
+    }
     params.update({**overrides, **sections})
-    overridden = {*overrides, *(k for key in HYPERPARAM_SECTIONS for k in overrides.get(key, {}))}
+    overridden = {*overrides, *(k for key in SECTIONS for k in overrides.get(key) or {})}
 
     def source(key: str) -> str:
         if key == "n_envs" and args.n_envs is not None:
