@@ -116,7 +116,7 @@ class DistributedDecoTeam(DecoTeam):
     :param graph: the communication graph, the same on every rank
     :param n_envs: env copies, stepped on every rank
     :param seed: required (here or in ``config``): agent ``i`` is built from ``seed + i`` on whichever rank holds it
-    :param consensus: a :class:`~sb3_deco.common.consensus_config.ConsensusConfig` or a dict: ``rounds``,
+    :param consensus: a :class:`~sb3_deco.ConsensusConfig` or a dict: ``rounds``,
         ``fit_blocks``, ``edge_drop_prob``, ``allow_disconnected``, ``aggregation``, ``trim``
         (:class:`~sb3_deco.common.distributed.DistributedConsensus`; Metropolis weights only)
     :param owners: agent index -> rank (default ``i % world_size``); every rank must hold at least one agent

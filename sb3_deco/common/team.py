@@ -70,13 +70,13 @@ class DecoTeam(ClosableTeam):
     :param graph: the communication graph; nodes are the agent names or ``0..N-1`` in ``possible_agents`` order
     :param n_envs: number of env copies stepped together (None: the config's, 1 by default)
     :param seed: agent ``i``'s networks get ``seed + i``; env copy ``k`` is first reset with ``seed + k``
-    :param consensus: how the agents mix their parameters: a :class:`~sb3_deco.common.consensus_config.
-        ConsensusConfig` or a dict of its fields (None: its defaults)
+    :param consensus: how the agents mix their parameters: a :class:`~sb3_deco.ConsensusConfig` or a dict of its
+        fields (None: its defaults)
     :param verbose: 1 prints one team summary per log interval (None: the config's, 0 by default)
     :param tensorboard_log: folder for TensorBoard: one run folder holds one sub-folder per agent and ``team``
     :param device: torch device of the agents
-    :param config: the team's other options: a :class:`~sb3_deco.common.team_config.TeamConfig` or a dict of its
-        fields (``n_envs``, ``seed``, ``verbose``, ``tensorboard_log`` may be set here or flat, not both)
+    :param config: the team's other options: a :class:`~sb3_deco.TeamConfig` or a dict of its fields
+        (``n_envs``, ``seed``, ``verbose``, ``tensorboard_log`` may be set here or flat, not both)
     :param fixed_policies: env agents that are *not* in the team, each with the policy it acts with (a function
         from a batch of its observations to a batch of actions, or anything with SB3's ``predict``, e.g. a trained
         SB3 model). The team (the remaining agents) trains on ``r̄``, the mean of *its* agents' rewards, and the
@@ -89,7 +89,7 @@ class DecoTeam(ClosableTeam):
     :raises ValueError: where a flat keyword and ``config`` set the same option, naming both
 
     The team options are kept in :attr:`config` and the consensus options in :attr:`consensus_config`;
-    :class:`~sb3_deco.common.team_config.TeamConfig` says what each does in full.
+    :class:`~sb3_deco.TeamConfig` says what each does in full.
     """
 
     #: Whether :meth:`save` writes ``team.json`` and this process the team monitor (in a team split over
