@@ -244,7 +244,7 @@ def small_team():
         n_epochs=1,
         estimator_batch_size=8,
         seed=0,
-        rng_streams="agent",
+        config={"rng_streams": "agent"},
     )
     return team.learn(16), env
 

@@ -199,7 +199,9 @@ def test_a_team_trains_in_worker_processes_saves_loads_and_evaluates_on_the_held
     train = lambda: parallel_env(reward="coupled", **SHORT)  # noqa: E731
     graph = district_graph(5)
     for algo, workers in ((QDeco, 2), (VIndependent, 0)):
-        team = DecoTeam(algo, train, graph, n_envs=2, env_workers=workers, n_steps=32, batch_size=32, seed=0)
+        team = DecoTeam(
+            algo, train, graph, n_envs=2, config={"env_workers": workers}, n_steps=32, batch_size=32, seed=0
+        )
         team.learn(64)
         assert team.num_timesteps == 64
         team.save(str(tmp_path / algo.__name__))

@@ -159,7 +159,7 @@ def test_critic_only_epochs_change_only_the_critic_and_fit_it_closer():
     bit, since the actor's step comes first and gets no gradient after; the critic nearer the rollout's targets."""
     # Both act and update agent by agent on each agent's own random streams: the extra epochs' shuffles then
     # cannot reorder a later agent's minibatches.
-    plain, more = (_bed_team(k, stack_agents=False, rng_streams="agent").learn(32) for k in (0, 20))
+    plain, more = (_bed_team(k, config={"stack_agents": False, "rng_streams": "agent"}).learn(32) for k in (0, 20))
     for agent in plain.agents:
         a, b = plain.models[agent].policy, more.models[agent].policy
         for p, q in zip(a.actor_parameters(), b.actor_parameters(), strict=True):

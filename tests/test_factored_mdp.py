@@ -66,7 +66,7 @@ def test_tables_grow_linearly_and_a_hundred_agents_step():
 @pytest.mark.parametrize(("kappa", "want"), [(1, [1, 5]), (2, [1, 2, 4, 5])])
 def test_kappa_hop_estimators_read_own_and_pooled_neighbour_actions(kappa, want, tmp_path):
     make = lambda: FactoredNetworkedMDP(n_agents=6, n_actions=3, max_steps=8)  # noqa: E731
-    team = DecoTeam(QDeco, make, nx.cycle_graph(6), seed=0, estimator_kappa=kappa, **TRAIN)
+    team = DecoTeam(QDeco, make, nx.cycle_graph(6), seed=0, config={"estimator_kappa": kappa}, **TRAIN)
     model = team.models["agent_0"]
     assert model.estimator_neighbours == want
     assert model.reward_estimator.input_dim == 10 + 2 * 3  # one-hot state, own action, mean of the neighbours'
@@ -91,6 +91,8 @@ def test_kappa_hop_estimators_read_own_and_pooled_neighbour_actions(kappa, want,
 def test_kappa_is_checked():
     make = lambda: FactoredNetworkedMDP(n_agents=4)  # noqa: E731
     with pytest.raises(ValueError, match="estimator_kappa must be"):
-        DecoTeam(VDeco, make, nx.cycle_graph(4), estimator_kappa=-1, **TRAIN)
+        DecoTeam(VDeco, make, nx.cycle_graph(4), config={"estimator_kappa": -1}, **TRAIN)
     with pytest.raises(ValueError, match="needs the 'mlp' estimator"):
-        DecoTeam(QDeco, make, nx.cycle_graph(4), estimator_kappa=1, estimator_kwargs={"architecture": "pooled"})
+        DecoTeam(
+            QDeco, make, nx.cycle_graph(4), config={"estimator_kappa": 1}, estimator_kwargs={"architecture": "pooled"}
+        )

@@ -18,6 +18,7 @@ from tests.conftest import SPREAD_3
 
 SETTINGS = dict(n_envs=4, seed=3, n_steps=32, n_epochs=2, batch_size=48)  # 128 samples: minibatches 48, 48, 32
 AGENT_BY_AGENT = {"stack_agents": False}
+AGENT_STREAMS = {"rng_streams": "agent"}
 
 
 def make_team(algo: type, continuous: bool = False, **kwargs) -> DecoTeam:
@@ -78,20 +79,22 @@ def counted(monkeypatch):
         (QDecentral, {}, True),  # a critic on the joint action
         (VDeco, {}, True),  # V heads: one output
         (QDeco, {"clip_range": None, "normalize_advantage": False, "max_grad_norm": 0.05}, True),
-        (QDeco, {"rng_streams": "agent"}, False),  # own streams: the update is stacked, acting is not
+        (QDeco, {"config": AGENT_STREAMS}, False),  # own streams: the update is stacked, acting is not
         # Box actions: the squashed Gaussian (its entropy draws noise), the Beta and the clipped Gaussian.
         (QDeco, {"continuous": True}, True),  # the Q critic reads the executed own action
         (VDeco, {"continuous": True}, True),
-        (QDecentral, {"continuous": True, "rng_streams": "agent"}, False),
+        (QDecentral, {"continuous": True, "config": AGENT_STREAMS}, False),
         (VDeco, {"continuous": True, "policy_kwargs": {"action_distribution": "beta"}}, True),
         (QDeco, {"continuous": True, "policy_kwargs": {"action_distribution": "clipped"}}, True),
     ],
 )
 def test_stacked_agents_equal_agent_by_agent_to_rounding(algo, kwargs, stacked_acting, counted):
-    reference = make_team(algo, config=AGENT_BY_AGENT, **kwargs)
+    kwargs = dict(kwargs)
+    streams = kwargs.pop("config", {})
+    reference = make_team(algo, config=streams | AGENT_BY_AGENT, **kwargs)
     reference.learn(256)
     assert counted == {"train": 0, "act": 0, "fit": 0}
-    team = make_team(algo, **kwargs)
+    team = make_team(algo, config=streams, **kwargs)
     team.learn(256)
     # Two rollouts: the second update starts from the optimiser state the first one wrote back.
     assert counted["train"] == 2

@@ -24,7 +24,7 @@ def test_workers_give_the_same_run_as_in_process(algo):
     make = lambda: spread.parallel_env(N=3, max_cycles=10)  # noqa: E731 (a lambda crosses to the workers too)
     runs = {}
     for workers in (0, 3):
-        team = DecoTeam(algo, make, nx.cycle_graph(3), env_workers=workers, **SETTINGS)
+        team = DecoTeam(algo, make, nx.cycle_graph(3), config={"env_workers": workers}, **SETTINGS)
         team.learn(256)
         runs[workers] = (parameters(team), team.evaluate(4, seed=0), team.models["agent_0"].mu)
         if workers:
@@ -45,7 +45,7 @@ def test_a_saved_team_reloads_onto_workers_and_trains_on(tmp_path):
     team = DecoTeam(QDeco, make, nx.path_graph(3), **SETTINGS)
     team.learn(64)
     team.save(tmp_path / "team")
-    loaded = DecoTeam.load(tmp_path / "team", env=make, env_workers=2)
+    loaded = DecoTeam.load(tmp_path / "team", env=make, config={"env_workers": 2})
     assert isinstance(loaded.joint_env, SubprocJointVecEnv)
     loaded.learn(64, reset_num_timesteps=False)
     assert loaded.num_timesteps == 128
@@ -53,7 +53,9 @@ def test_a_saved_team_reloads_onto_workers_and_trains_on(tmp_path):
 
 
 def test_an_error_in_a_worker_names_it_and_the_copies():
-    team = DecoTeam(QDeco, lambda: TinyTeamEnv(bad_reward=True), nx.path_graph(3), env_workers=2, **SETTINGS)
+    team = DecoTeam(
+        QDeco, lambda: TinyTeamEnv(bad_reward=True), nx.path_graph(3), config={"env_workers": 2}, **SETTINGS
+    )
     with pytest.raises(ValueError, match=r"in env worker 0 \(copies 0\.\.1\): non-finite reward"):
         team.learn(64)
     team.close()
@@ -61,4 +63,4 @@ def test_an_error_in_a_worker_names_it_and_the_copies():
 
 def test_env_workers_are_checked():
     with pytest.raises(ValueError, match="env_workers must be between 1 and n_envs=4"):
-        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), env_workers=5, **SETTINGS)
+        DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.path_graph(3), config={"env_workers": 5}, **SETTINGS)

@@ -255,4 +255,4 @@ def test_a_team_too_large_for_the_memory_limit_is_refused_before_it_is_built():
     case = next(c for c in ZOO if c.name == "pistonball_v6_20")
     _require(case)
     with pytest.raises(MemoryError, match=r"memory_limit=4 GiB: networks [0-9.]+ GiB .*features_dim"):
-        build_team(case, policy_kwargs={"features_extractor_class": NatureCNN}, memory_limit=4)
+        build_team(case, policy_kwargs={"features_extractor_class": NatureCNN}, config={"memory_limit": 4})
