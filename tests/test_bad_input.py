@@ -231,9 +231,9 @@ def test_predict_refuses_anything_but_a_dict_with_a_clear_message(tiny_team, obs
         ({"estimator_buffer_size": -1}, r"estimator_buffer_size must be an integer >= 0"),
         ({"estimator_max_grad_norm": -1.0}, r"estimator_max_grad_norm must be a number > 0"),
         ({"n_baseline_samples": 0}, r"n_baseline_samples must be an integer >= 1"),
-        ({"env_workers": -1}, r"env_workers must be an integer >= 0"),
-        ({"torch_threads": 0}, r"torch_threads must be an integer >= 1"),
-        ({"memory_limit": 0}, r"memory_limit must be a number > 0"),
+        ({"config": {"env_workers": -1}}, r"env_workers must be an integer >= 0"),
+        ({"config": {"torch_threads": 0}}, r"torch_threads must be an integer >= 1"),
+        ({"config": {"memory_limit": 0}}, r"memory_limit must be a number > 0"),
     ],
 )
 def test_out_of_range_numbers_are_refused_by_name(kwargs, message):
