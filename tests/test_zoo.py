@@ -23,7 +23,6 @@ from typing import Any
 import networkx as nx
 import numpy as np
 import pytest
-import torch as th
 from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_deco import DecoTeam, QDeco, VDeco
@@ -41,14 +40,9 @@ CNN = dict(policy="CnnPolicy")
 PISTONBALL_20_LIMIT_GIB = 4.0
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Teams are built on one torch thread too (``learn`` runs on one): several threads on a busy 2-core machine
-    slowed the networks' orthogonal initialisation twentyfold."""
-    previous = th.get_num_threads()
-    th.set_num_threads(1)
-    yield
-    th.set_num_threads(previous)
+# Teams are built on one torch thread too (learn runs on one): several threads on a busy 2-core machine slowed the
+# networks' orthogonal initialisation twentyfold.
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def no_op(obs: np.ndarray) -> np.ndarray:
@@ -261,4 +255,4 @@ def test_a_team_too_large_for_the_memory_limit_is_refused_before_it_is_built():
     case = next(c for c in ZOO if c.name == "pistonball_v6_20")
     _require(case)
     with pytest.raises(MemoryError, match=r"memory_limit=4 GiB: networks [0-9.]+ GiB .*features_dim"):
-        build_team(case, policy_kwargs={"features_extractor_class": NatureCNN}, memory_limit=4)
+        build_team(case, policy_kwargs={"features_extractor_class": NatureCNN}, config={"memory_limit": 4})
