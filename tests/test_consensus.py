@@ -117,7 +117,7 @@ def test_the_disconnected_graph_error_names_what_to_pass_where():
         DecoTeam(QDeco, lambda: TinyTeamEnv(), nx.empty_graph(3), n_steps=8, batch_size=8)
     message = str(error.value)
     assert "\n" not in message
-    assert "consensus_kwargs={'allow_disconnected': True}" in message and "DecoTeam" in message, message
+    assert "consensus={'allow_disconnected': True}" in message and "DecoTeam" in message, message
     assert "ConsensusManager(..., allow_disconnected=True)" in message, message
     # Each piece of advice works where it says.
     team = DecoTeam(

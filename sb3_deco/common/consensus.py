@@ -254,7 +254,7 @@ class ConsensusManager:
         if n > 1 and not allow_disconnected and not nx.is_connected(self.graph):
             raise ValueError(
                 "communication graph is disconnected, so consensus cannot reach the network average; to accept it, "
-                "pass consensus_kwargs={'allow_disconnected': True} to DecoTeam or DistributedDecoTeam "
+                "pass consensus={'allow_disconnected': True} to DecoTeam or DistributedDecoTeam "
                 "(ConsensusManager(..., allow_disconnected=True) when you build the manager yourself)"
             )
         if int(rounds) < 0:
