@@ -5,7 +5,7 @@ each a battery agent, the complete communication graph, 14-day training windows 
 the held-out period, the last 28 days (671 steps), never seen in training::
 
     python examples/energy_study.py --jobs 2                          # everything (docs/studies/data/energy_study)
-    python examples/energy_study.py --budget 512 --seeds 0 --variants qdeco ippo --out /tmp/energy   # a smoke run
+    python examples/energy_study.py --budget 512 --seeds 0 --variants qdeco ippo --eval-days 2 --out /tmp/e  # smoke
     python examples/energy_study.py --report-only                     # the tables of the runs saved so far
 
 Learners (:data:`VARIANTS`): Q-Deco, V-Deco, IPPO (``VIndependent(critic_input="obs")``, each critic on the agent's
@@ -25,7 +25,7 @@ A Deco (and Decentral) run also keeps its estimators' R² against the team rewar
 CityLearn's ``BasicBatteryRBC`` and a hand rule (:mod:`sb3_deco_envs.citylearn_control`).
 
 Each run writes its record (settings, seed, code version, evaluation, learning curve, R² curve, CPU time) to
-``OUT/runs/``; a run whose record exists is read back, so an interrupted study resumes. ``OUT/energy_study.json``
+``OUT/records/``; a run whose record exists is read back, so an interrupted study resumes. ``OUT/energy_study.json``
 holds every record, the references and the settings (``examples/make_tables.py`` renders the docs' tables from it);
 ``OUT/energy_study.png`` the learning curves and the district costs. The trained teams go to ``--teams``.
 """
@@ -69,15 +69,20 @@ KPIS = ("cost_total", "carbon_emissions_total", "ramping_average", "daily_one_mi
 SUMS = ("district_cost", "district_bill", "district_charge")
 N_BUILDINGS, N_BINS = 5, 10
 #: What a record must have been run with to be read back instead of trained again.
-RUN_SETTINGS = ("budget", "n_envs", "eval_split")
+RUN_SETTINGS = ("budget", "n_envs", "eval_split", "episode_days", "eval_days")
 
 
-def evaluate(policy: Any, reward: str) -> dict[str, float]:
+def days(job: dict) -> dict[str, int]:
+    """:return: the env's window keywords of a job (the env's defaults in the study)"""
+    return {"episode_days": job["episode_days"], "eval_days": job["eval_days"]}
+
+
+def evaluate(policy: Any, reward: str, window: dict[str, int]) -> dict[str, float]:
     """:return: district cost, its parts, both team returns and the KPIs of ``policy`` on the held-out period"""
     from sb3_deco.common.evaluation import run_episodes
     from sb3_deco_envs.citylearn import parallel_env
 
-    stats = run_episodes(parallel_env(reward=reward, split="eval"), policy, n_episodes=1, seed=0)
+    stats = run_episodes(parallel_env(reward=reward, split="eval", **window), policy, n_episodes=1, seed=0)
     out = {key: float(stats.info_sums[key][0]) for key in SUMS}
     out.update({key: float(stats.info_final[key][0]) for key in KPIS})
     out["team_return_coupled"] = -out["district_cost"] / N_BUILDINGS
@@ -115,7 +120,7 @@ def r2_recorder() -> Any:
 
 
 def record_path(job: dict) -> str:
-    return os.path.join(job["out"], "runs", f"{job['reward']}_{job['variant']}_seed{job['seed']}.json")
+    return os.path.join(job["out"], "records", f"{job['reward']}_{job['variant']}_seed{job['seed']}.json")
 
 
 def job_settings(job: dict) -> dict:
@@ -140,17 +145,17 @@ def one_run(job: dict) -> dict:
     label, algo_name, options = VARIANTS[job["variant"]]
     algo = getattr(sb3_deco, algo_name)
     teams = os.path.join(job["teams"], f"{job['reward']}_{job['variant']}_seed{job['seed']}")
-    reward = job["reward"]
+    reward, window = job["reward"], days(job)
     cpu, wall = time.process_time(), time.time()
     team = sb3_deco.DecoTeam(
-        algo, lambda: parallel_env(reward=reward), district_graph(N_BUILDINGS), n_envs=job["n_envs"],
+        algo, lambda: parallel_env(reward=reward, **window), district_graph(N_BUILDINGS), n_envs=job["n_envs"],
         seed=job["seed"], monitor_dir=teams, **options,
     )  # fmt: skip
     recorder = r2_recorder()
     team.learn(job["budget"], callback=[recorder])
     team.save(os.path.join(teams, "team"))
     train_cpu = time.process_time() - cpu
-    evaluation = evaluate(lambda obs: team.predict(obs, deterministic=True)[0], reward)
+    evaluation = evaluate(lambda obs: team.predict(obs, deterministic=True)[0], reward, window)
     r2 = recorder.points if algo.uses_reward_estimator else None
     last = [v for _, v in (r2 or [])[-5:] if v is not None]
     record = {
@@ -167,18 +172,18 @@ def one_run(job: dict) -> dict:
     return record
 
 
-def references() -> dict[str, dict]:
+def references(window: dict[str, int]) -> dict[str, dict]:
     """The fixed controllers on the held-out period (the district cost does not depend on the reward)."""
     from sb3_deco_envs.citylearn import parallel_env
     from sb3_deco_envs.citylearn_control import CityLearnRBC, SolarPeakRule, no_control
 
-    env = parallel_env(split="eval")
+    env = parallel_env(split="eval", **window)
     rbc = CityLearnRBC(env)
     rule = SolarPeakRule(env)
     out = {
-        "no control": {**evaluate(no_control, "coupled"), "controller": "battery action 0"},
-        "CityLearn RBC": {**evaluate(rbc, "coupled"), "controller": rbc.controller_name},
-        "solar-and-peak rule": {**evaluate(rule, "coupled"), "controller": f"SolarPeakRule{rule.peak_hours}"},
+        "no control": {**evaluate(no_control, "coupled", window), "controller": "battery action 0"},
+        "CityLearn RBC": {**evaluate(rbc, "coupled", window), "controller": rbc.controller_name},
+        "solar-and-peak rule": {**evaluate(rule, "coupled", window), "controller": f"SolarPeakRule{rule.peak_hours}"},
     }
     return out
 
@@ -245,7 +250,8 @@ def plot(records: list[dict], refs: dict[str, dict], budget: int, path: str) -> 
                 ax.plot(x[seen], mean[seen], marker="o", ms=3, color=colours(i), label=label)
         ax.set(title=f"{reward} reward: training episodes (14 days)", xlabel="joint env steps",
                ylabel="team return (mean over seeds)")  # fmt: skip
-        ax.legend(fontsize=7)
+        if ax.lines:
+            ax.legend(fontsize=7)
         ax = axes[1, col]
         labels, values, errors = [], [], []
         for key, (label, *_rest) in VARIANTS.items():
@@ -262,7 +268,7 @@ def plot(records: list[dict], refs: dict[str, dict], budget: int, path: str) -> 
         colour = ["tab:blue"] * (len(labels) - len(refs)) + ["tab:gray"] * len(refs)
         ax.barh(labels, values, xerr=errors, color=colour)
         ax.set_xlim(min(values) * 0.9, max(values) * 1.05)
-        ax.set(title=f"{reward} reward: district cost on the held-out 28 days (95 % interval)",
+        ax.set(title=f"{reward} reward: held-out district cost (95 % interval)",
                xlabel="district cost (lower is better)")  # fmt: skip
         ax.tick_params(axis="y", labelsize=7)
     fig.tight_layout()
@@ -275,7 +281,7 @@ def print_tables(summary: dict[str, Any]) -> None:
         part = summary[reward]
         if not part["variants"]:
             continue
-        print(f"\n{reward} reward: district cost on the held-out 28 days, mean ± SE [95 % interval] over seeds")
+        print(f"\n{reward} reward: district cost on the held-out period, mean ± SE [95 % interval] over seeds")
         print(f"{'learner':<36}{'district cost':>34}{'cost KPI':>10}{'peak KPI':>10}{'R² final':>10}{'CPU s':>8}")
         for row in part["variants"]:
             r2 = row["estimator_r2_final"]
@@ -295,11 +301,13 @@ def print_tables(summary: dict[str, Any]) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--budget", type=int, default=10_240, help="joint env steps per run")
+    parser.add_argument("--budget", type=int, default=8192, help="joint env steps per run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--rewards", nargs="+", choices=REWARDS, default=list(REWARDS))
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     parser.add_argument("--n-envs", type=int, default=2, help="env copies (a rollout of 128 steps each)")
+    parser.add_argument("--episode-days", type=int, default=14, help="days per training window (the env's default)")
+    parser.add_argument("--eval-days", type=int, default=28, help="days of the held-out period (the env's default)")
     parser.add_argument("--jobs", type=int, default=1, help="runs at once, one process and one torch thread each")
     parser.add_argument("--out", default=os.path.join("docs", "studies", "data", "energy_study"))
     parser.add_argument("--teams", default=os.path.join("results", "energy_study"), help="where the teams are saved")
@@ -308,7 +316,8 @@ def main() -> None:
     if args.budget < 1 or args.n_envs < 1 or args.jobs < 1:
         parser.error("--budget, --n-envs and --jobs must be >= 1")
     os.makedirs(args.out, exist_ok=True)
-    common = {"budget": args.budget, "n_envs": args.n_envs, "eval_split": "eval", "out": args.out,
+    common = {"budget": args.budget, "n_envs": args.n_envs, "eval_split": "eval", "episode_days": args.episode_days,
+              "eval_days": args.eval_days, "out": args.out,
               "teams": args.teams, "code": code_version()}  # fmt: skip
     # The question's runs first (Deco and IPPO), seed by seed, so that a study stopped early has complete pairs.
     tiers = [[v for v in args.variants if v in CORE], [v for v in args.variants if v not in CORE]]
@@ -323,7 +332,7 @@ def main() -> None:
     else:
         records = [one_run(j) for j in jobs]
     cpu = time.process_time()
-    refs = references()
+    refs = references(days(common))
     refs_cpu = time.process_time() - cpu
     summary = summarise(records, refs)
     result = {

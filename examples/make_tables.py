@@ -15,12 +15,13 @@ import argparse
 import difflib
 import gzip
 import json
+import math
 import os
 import re
 import sys
 from collections.abc import Callable
 
-from study_stats import difference_cells, fmt, fmt_mean_se, mean_se
+from study_stats import difference_cells, fmt, fmt_mean_se, mean_se, t_interval
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join("docs", "studies", "data")
@@ -308,6 +309,81 @@ def tune_spread() -> str:
     return markdown(header, rows)
 
 
+# --- district energy on CityLearn (examples/energy_study.py) -------------------------------------------------------
+
+ENERGY_LABELS = {
+    "qdeco": "Q-Deco",
+    "vdeco": "V-Deco",
+    "ippo": 'IPPO (`VIndependent`, `critic_input="obs"`)',
+    "qindependent": "Q-Independent",
+    "qdecentral": "Q-Decentral",
+    "vcentral": "V-Central",
+}
+ENERGY_KPIS = ("cost_total", "carbon_emissions_total", "ramping_average", "daily_one_minus_load_factor_average",
+               "daily_peak_average", "all_time_peak_average")  # fmt: skip
+ENERGY_REFERENCES = {
+    "no control": "no control (batteries idle)",
+    "CityLearn RBC": "CityLearn's `BasicBatteryRBC`",
+    "solar-and-peak rule": "solar-and-peak rule (`SolarPeakRule`)",
+}
+#: Deco against IPPO (the question), then against its counterparts; saving = cost of B − cost of A.
+ENERGY_COMPARISONS = [("qdeco", "ippo"), ("vdeco", "ippo"), ("qdeco", "qindependent"), ("qdeco", "qdecentral"),
+                      ("vdeco", "vcentral")]  # fmt: skip
+
+
+def _ratio(values: list[float]) -> str:
+    """A KPI (a ratio to no control, near 1): three decimals, which tell the learners apart."""
+    mean, se = mean_se(values)
+    return f"{mean:.3f}" if math.isnan(se) else f"{mean:.3f} ± {se:.3f}"
+
+
+def _energy_runs(reward: str) -> dict[tuple[str, int], dict]:
+    data = load_record(os.path.join("energy_study", "energy_study"))
+    return {(r["variant"], r["seed"]): r for r in data["runs"] if r["reward"] == reward}
+
+
+def energy_results(reward: str) -> str:
+    """Each learner's district cost (95 % interval) and KPIs on the held-out period, and the fixed references."""
+    runs = _energy_runs(reward)
+    rows = []
+    for variant, label in ENERGY_LABELS.items():
+        seeds = sorted(s for v, s in runs if v == variant)
+        if not seeds:
+            continue
+        cost = [runs[variant, s]["evaluation"]["district_cost"] for s in seeds]
+        low, high = t_interval(cost)
+        kpis = [_ratio([runs[variant, s]["evaluation"][k] for s in seeds]) for k in ENERGY_KPIS]
+        r2 = [runs[variant, s]["estimator_r2_final"] for s in seeds]
+        cpu = sum(runs[variant, s]["cpu_seconds"] for s in seeds) / len(seeds)
+        r2_cell = "" if any(x is None for x in r2) else fmt_mean_se(r2)
+        rows.append([label, str(len(seeds)), fmt_mean_se(cost), f"[{fmt(low)}, {fmt(high)}]", *kpis, r2_cell,
+                     f"{cpu:.0f} s"])  # fmt: skip
+    references = load_record(os.path.join("energy_study", "energy_study"))["references"]
+    for key, label in ENERGY_REFERENCES.items():
+        ref = references[key]
+        rows.append([label, "", fmt(ref["district_cost"]), "", *[_ratio([ref[k]]) for k in ENERGY_KPIS], "", ""])
+    header = ["learner or reference", "seeds", "district cost", "95 % interval", "cost", "emissions", "ramping",
+              "1 − load factor", "daily peak", "all-time peak", "estimator R²", "CPU per run"]  # fmt: skip
+    return markdown(header, rows)
+
+
+def energy_paired() -> str:
+    """Deco against IPPO and its counterparts in district cost saved, paired per seed (one held-out period)."""
+    rows = []
+    for reward in ("coupled", "private"):
+        runs = _energy_runs(reward)
+        for a, b in ENERGY_COMPARISONS:
+            seeds = sorted(s for v, s in runs if v == a and (b, s) in runs)
+            if not seeds:
+                continue
+            cost = {v: [runs[v, s]["evaluation"]["district_cost"] for s in seeds] for v in (a, b)}
+            saved = [y - x for x, y in zip(cost[a], cost[b], strict=True)]
+            cells = difference_cells(saved, [-c for c in cost[a]], [-c for c in cost[b]])
+            rows.append([reward, f"{ENERGY_LABELS[a]} − {ENERGY_LABELS[b]}", str(len(seeds)), *cells])
+    header = ["reward", "A − B", "seeds", "cost saved by A, per seed", "mean ± SE", "95 % interval", "P(A cheaper)"]
+    return markdown(header, rows)
+
+
 #: Every generated table: name -> (page, what renders it).
 TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "cacc-catchup": ("docs/studies/control.md", lambda: cacc_results("catchup")),
@@ -319,6 +395,9 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "traffic-kept": ("docs/studies/control.md", traffic_kept),
     "traffic-queue": ("docs/studies/control.md", traffic_queue),
     "tune-spread": ("docs/studies/spread.md", tune_spread),
+    "energy-coupled": ("docs/guide/energy.md", lambda: energy_results("coupled")),
+    "energy-private": ("docs/guide/energy.md", lambda: energy_results("private")),
+    "energy-paired": ("docs/guide/energy.md", energy_paired),
 }
 
 

@@ -6,7 +6,7 @@
         [--seed 0] [--n-envs 8] [-f logs/] [--env-kwargs continuous_actions:True reward_mode:nearest]
     sb3-deco resume logs/qdeco_spread_1 [--timesteps 1000000]
     sb3-deco tune --algo qdeco --env spread --trials 20 --timesteps 50000 --seeds 2 --storage qdeco.db --out qdeco.yml
-    sb3-deco evaluate logs/qdeco_spread_1 --episodes 100 [--seed 0]
+    sb3-deco evaluate logs/qdeco_spread_1 --episodes 100 [--seed 0] [--env-kwargs split:eval]
     sb3-deco render logs/qdeco_spread_1 --out episode.gif
     sb3-deco plot logs/qdeco_spread_1 logs/qdeco_spread_2 --out curves.png
 
@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--seed", type=int, default=10_000, help="episode k is reset with seed + k")
     evaluate.add_argument("--stochastic", action="store_true", help="sample actions instead of the modes")
     evaluate.add_argument("--json", help="also write the numbers to this file")
+    evaluate.add_argument(
+        "--env-kwargs", nargs="*", metavar="KEY:VALUE", help="env keywords over the run's own, e.g. split:eval"
+    )
     evaluate.set_defaults(func=cmd_evaluate)
 
     render = sub.add_parser("render", help="an episode rendered into a GIF")

@@ -12,13 +12,20 @@ from typing import Any
 
 import numpy as np
 
-from sb3_deco.cli_checks import CLIError, check_animation_path, check_figure_path, env_short_name
-from sb3_deco.cli_setup import ENVS, MONITOR_FILE, find_run, load_run_team
+from sb3_deco.cli_checks import CLIError, check_animation_path, check_figure_path, env_short_name, parse_kwargs
+from sb3_deco.cli_setup import ENVS, MONITOR_FILE, find_run, load_run_team, one_line
 from sb3_deco.common.evaluation import random_policy, run_episodes
 
 
 def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
-    team, make_env, _ = load_run_team(args.path)
+    overrides = parse_kwargs(args.env_kwargs, "--env-kwargs")
+    try:
+        team, make_env, _ = load_run_team(args.path, env_kwargs=overrides)
+    except (TypeError, ValueError) as exc:
+        if not overrides:
+            raise
+        # e.g. CityLearn trained on split=train, evaluated on the held-out split=eval
+        raise CLIError(f"argument --env-kwargs: the run's env refused {overrides} ({one_line(exc)})") from exc
     stats = team.evaluate_episodes(args.episodes, deterministic=not args.stochastic, seed=args.seed)
     env = make_env()
     baseline = run_episodes(env, random_policy(env, seed=args.seed), args.episodes, args.seed, team_agents=team.agents)
@@ -27,6 +34,7 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
         "episodes": args.episodes,
         "seed": args.seed,
         "deterministic": not args.stochastic,
+        "env_kwargs": overrides,
         "team_return": _mean_std(stats.returns),
         "random_return": _mean_std(baseline.returns),
         "paired_gain_vs_random": {"mean": float(diff.mean()), "se": float(diff.std(ddof=1) / np.sqrt(len(diff)))},

@@ -246,10 +246,14 @@ def run_env(config: dict[str, Any], render_mode: str | None = None) -> Callable[
     return make_env
 
 
-def load_run_team(path: str, render_mode: str | None = None) -> tuple[DecoTeam, Callable[[], ParallelEnv], dict]:
+def load_run_team(
+    path: str, render_mode: str | None = None, env_kwargs: dict[str, Any] | None = None
+) -> tuple[DecoTeam, Callable[[], ParallelEnv], dict]:
     """:return: the team in ``path`` (a run folder: its final team; or a team/checkpoint folder), its env factory
-    and the run's config"""
+    (with ``env_kwargs`` over the run's own env keywords) and the run's config"""
     run_dir, config = find_run(path)
+    if env_kwargs:
+        config = {**config, "env_kwargs": {**(config.get("env_kwargs") or {}), **env_kwargs}}
     make_env = run_env(config, render_mode)
     folder = latest_team(run_dir) if os.path.abspath(path) == run_dir else path
     team = DecoTeam.load(team_folder(folder), env=make_env, n_envs=1)

@@ -222,3 +222,27 @@ def test_the_command_line_trains_and_evaluates_a_team_on_it(tmp_path, capsys):
     result = json.loads(out.read_text())
     assert {f"{key} (last step)" for key in KPIS} <= set(result)
     assert result["district_cost (per episode)"]["mean"] > 0
+
+
+def test_the_command_line_evaluates_a_team_trained_on_the_training_windows_on_the_held_out_period(tmp_path, capsys):
+    kwargs = ["--env-kwargs", "episode_days:2", "eval_days:2", "reward:coupled"]
+    tiny = ["--timesteps", "64", "--n-envs", "1", "-params", "n_steps:32", "batch_size:32", "--verbose", "0"]
+    args = ["train", "--algo", "vindependent", "--env", "citylearn", "--graph", "complete", "-f", str(tmp_path)]
+    assert main([*args, *kwargs, *tiny]) == 0
+    run = tmp_path / "vindependent_citylearn_1"
+    out = tmp_path / "held_out.json"
+    assert main(["evaluate", str(run), "--episodes", "1", "--env-kwargs", "split:eval", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["env_kwargs"] == {"split": "eval"}
+    # The same team through the Python API on the held-out period (the run's keywords and split=eval).
+    held_out = DecoTeam.load(str(run / "team"), env=lambda: parallel_env(reward="coupled", split="eval", **SHORT))
+    stats = held_out.evaluate_episodes(n_episodes=1, seed=10_000)
+    assert result["district_cost (per episode)"]["mean"] == pytest.approx(stats.info_sums["district_cost"][0])
+    # ... which is not what the run's own split (a training window) gives.
+    assert main(["evaluate", str(run), "--episodes", "1", "--json", str(out)]) == 0
+    trained_split = json.loads(out.read_text())["district_cost (per episode)"]["mean"]
+    assert trained_split != pytest.approx(stats.info_sums["district_cost"][0])
+    capsys.readouterr()
+    assert main(["evaluate", str(run), "--episodes", "1", "--env-kwargs", "split:nonesuch"]) == 2
+    error = capsys.readouterr().err
+    assert "argument --env-kwargs" in error and "split" in error and len(error.strip().splitlines()) == 1

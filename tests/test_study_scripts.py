@@ -188,3 +188,39 @@ def test_tune_spread_gives_every_learner_the_same_trials_and_resumes(tmp_path):
     deco, ippo = (set(result["learners"][k]["trials"][0]["params"]) for k in ("qdeco", "vindependent"))
     assert ippo < deco and deco - ippo == {"estimator_learning_rate", "estimator_epochs", "consensus_rounds"}
     assert os.path.getsize(os.path.join(out, "tune_spread.png")) > 10_000
+
+
+def test_energy_study_trains_evaluates_on_the_held_out_period_and_resumes(tmp_path):
+    out, teams = str(tmp_path / "study"), str(tmp_path / "teams")
+    tiny = ["--budget", "256", "--seeds", "0", "--rewards", "coupled", "--episode-days", "2", "--eval-days", "2"]
+    common = [*tiny, "--out", out, "--teams", teams]
+    printed = run_script("energy_study.py", *common, "--variants", "qdeco", "ippo")
+    assert "Q-Deco" in printed and "IPPO" in printed and "CityLearn RBC" in printed and "Q-Deco vs IPPO" in printed
+    result = json.loads(open(os.path.join(out, "energy_study.json")).read())
+    runs = {r["variant"]: r for r in result["runs"]}
+    # Deco keeps its estimators' R² of every rollout (here one, 2 copies x 128 steps); IPPO has no estimator.
+    assert [step for step, _ in runs["qdeco"]["estimator_r2"]] == [256] and runs["ippo"]["estimator_r2"] is None
+    for kept in runs.values():
+        evaluation = kept["evaluation"]
+        assert evaluation["steps"] == 47  # the two held-out days
+        assert evaluation["team_return_coupled"] == pytest.approx(-evaluation["district_cost"] / 5)
+        settings = {"budget": 256, "n_envs": 2, "eval_split": "eval", "episode_days": 2, "eval_days": 2}
+        assert kept["settings"] == settings and kept["code"]["sb3_deco"]
+    references = result["references"]
+    assert references["no control"]["cost_total"] == pytest.approx(1.0)
+    assert references["CityLearn RBC"]["controller"] == "citylearn.agents.rbc.BasicBatteryRBC"
+    (pair,) = [c for c in result["summary"]["coupled"]["comparisons"] if c["b"] == "ippo"]
+    ippo, qdeco = runs["ippo"]["evaluation"]["district_cost"], runs["qdeco"]["evaluation"]["district_cost"]
+    assert pair["saving_per_seed"] == [pytest.approx(ippo - qdeco)]
+    assert os.path.getsize(os.path.join(out, "energy_study.png")) > 10_000
+    # A run whose record exists is read back, not trained again.
+    record = os.path.join(out, "records", "coupled_qdeco_seed0.json")
+    before = os.path.getmtime(record)
+    run_script("energy_study.py", *common, "--variants", "qdeco", "ippo", "--report-only")
+    assert os.path.getmtime(record) == before
+    assert json.loads(open(os.path.join(out, "energy_study.json")).read())["runs"] == result["runs"]
+    # ... unless it was run with other settings (checked in this process: a script run costs seconds)
+    energy = load_example("energy_study")
+    job = {**settings, "budget": 512, "out": out, "reward": "coupled", "variant": "qdeco", "seed": 0}
+    with pytest.raises(ValueError, match="pass another --out"):
+        energy.one_run(job)
