@@ -211,12 +211,17 @@ def test_a_team_trains_in_worker_processes_saves_loads_and_evaluates_on_the_held
         assert all(np.isfinite(stats.info_final[key][0]) and stats.info_final[key][0] > 0 for key in KPIS)
 
 
-def test_the_command_line_trains_and_evaluates_a_team_on_it(tmp_path, capsys):
-    kwargs = ["--env-kwargs", "episode_days:2", "eval_days:2", "reward:private"]
+def train_on_the_command_line(folder: Path, algo: str, reward: str) -> Path:
+    """:return: the run folder of a tiny team trained by ``sb3-deco train`` on short CityLearn windows"""
+    kwargs = ["--env-kwargs", "episode_days:2", "eval_days:2", f"reward:{reward}"]
     tiny = ["--timesteps", "64", "--n-envs", "1", "-params", "n_steps:32", "batch_size:32", "--verbose", "0"]
-    args = ["train", "--algo", "qdeco", "--env", "citylearn", "--graph", "complete", "-f", str(tmp_path)]
+    args = ["train", "--algo", algo, "--env", "citylearn", "--graph", "complete", "-f", str(folder)]
     assert main([*args, *kwargs, *tiny]) == 0
-    run = tmp_path / "qdeco_citylearn_1"
+    return folder / f"{algo}_citylearn_1"
+
+
+def test_the_command_line_trains_and_evaluates_a_team_on_it(tmp_path, capsys):
+    run = train_on_the_command_line(tmp_path, "qdeco", "private")
     out = tmp_path / "eval.json"
     assert main(["evaluate", str(run), "--episodes", "2", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
@@ -225,11 +230,7 @@ def test_the_command_line_trains_and_evaluates_a_team_on_it(tmp_path, capsys):
 
 
 def test_the_command_line_evaluates_a_team_trained_on_the_training_windows_on_the_held_out_period(tmp_path, capsys):
-    kwargs = ["--env-kwargs", "episode_days:2", "eval_days:2", "reward:coupled"]
-    tiny = ["--timesteps", "64", "--n-envs", "1", "-params", "n_steps:32", "batch_size:32", "--verbose", "0"]
-    args = ["train", "--algo", "vindependent", "--env", "citylearn", "--graph", "complete", "-f", str(tmp_path)]
-    assert main([*args, *kwargs, *tiny]) == 0
-    run = tmp_path / "vindependent_citylearn_1"
+    run = train_on_the_command_line(tmp_path, "vindependent", "coupled")
     out = tmp_path / "held_out.json"
     assert main(["evaluate", str(run), "--episodes", "1", "--env-kwargs", "split:eval", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
