@@ -247,3 +247,40 @@ def test_the_command_line_evaluates_a_team_trained_on_the_training_windows_on_th
     assert main(["evaluate", str(run), "--episodes", "1", "--env-kwargs", "split:nonesuch"]) == 2
     error = capsys.readouterr().err
     assert "argument --env-kwargs" in error and "split" in error and len(error.strip().splitlines()) == 1
+
+
+def test_the_reference_controllers_act_as_citylearn_and_their_rules_say_and_serve_as_fixed_policies():
+    from citylearn.agents.rbc import BasicBatteryRBC
+
+    from sb3_deco_envs.citylearn_control import CityLearnRBC, SolarPeakRule
+
+    env = parallel_env(split="eval", **SHORT)
+    rbc, rule = CityLearnRBC(env), SolarPeakRule(env)
+    theirs = BasicBatteryRBC(env.citylearn_env)
+    obs, _ = env.reset(seed=0)
+    surplus_seen = peak_seen = 0
+    while env.agents:
+        # CityLearn's own controller on its raw observations gives the actions ours reads off the scaled ones.
+        expected = theirs.predict(env.citylearn_env.observations)
+        assert [float(rbc(obs)[a][0]) for a in AGENTS] == pytest.approx([a[0] for a in expected])
+        actions = rule(obs)
+        for i, agent in enumerate(AGENTS):
+            building = env.citylearn_env.buildings[i]
+            t = env.citylearn_env.time_step
+            surplus = building.solar_generation[t] * -1 - building.non_shiftable_load[t]
+            hour = env.citylearn_env.observations[i][env.observation_names[i].index("hour")]
+            share = min(abs(surplus) / building.electrical_storage.capacity, 1.0)
+            want = share if surplus > 0 else (-share if 17 <= hour <= 22 else 0.0)
+            assert float(actions[agent][0]) == pytest.approx(want, abs=1e-5)
+            assert rule.agent_policy(agent)(obs[agent][None])[0, 0] == actions[agent][0]
+            surplus_seen += surplus > 0
+            peak_seen += surplus <= 0 and 17 <= hour <= 22
+        obs, *_ = env.step(actions)
+    assert surplus_seen > 0 and peak_seen > 0
+    # A building driven by the rule, outside a team of the other four.
+    others = [a for a in AGENTS if a != "building_0"]
+    train = lambda: parallel_env(**SHORT)  # noqa: E731
+    fixed = {"building_0": rule.agent_policy("building_0")}
+    team = DecoTeam(QDeco, train, nx.complete_graph(others), fixed_policies=fixed, n_steps=32, batch_size=32, seed=0)
+    team.learn(32)
+    assert team.agents == others and team.num_timesteps == 32
