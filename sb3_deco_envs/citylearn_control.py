@@ -7,8 +7,8 @@ passes a batch of that building's observations.
 
 - :func:`no_control`: every battery idle (action 0), the baseline CityLearn's KPIs divide by.
 - :class:`CityLearnRBC`: the hour-of-use action map of one of CityLearn's own rule-based controllers,
-  ``citylearn.agents.rbc.BasicBatteryRBC`` by default (CityLearn 3.0.2: charge 11 % of the capacity an hour from
-  06:00 to 14:00, discharge 6.7 % every other hour).
+  ``citylearn.agents.rbc.BasicBatteryRBC`` by default (CityLearn 3.0.2: charge 11 % of the capacity an hour in
+  CityLearn's hours 6 to 14, discharge 6.7 % in the others; an hour ends at the time it names).
 - :class:`SolarPeakRule`: a hand rule, written here: charge with the building's own solar surplus, and in the
   evening peak discharge what covers its own net load; otherwise idle.
 """
