@@ -213,14 +213,76 @@ def test_a_team_trains_in_worker_processes_saves_loads_and_evaluates_on_the_held
         assert all(np.isfinite(stats.info_final[key][0]) and stats.info_final[key][0] > 0 for key in KPIS)
 
 
-def test_the_command_line_trains_and_evaluates_a_team_on_it(tmp_path, capsys):
-    kwargs = ["--env-kwargs", "episode_days:2", "eval_days:2", "reward:private"]
+def train_on_the_command_line(folder: Path, algo: str, reward: str) -> Path:
+    """:return: the run folder of a tiny team trained by ``sb3-deco train`` on short CityLearn windows"""
+    kwargs = ["--env-kwargs", "episode_days:2", "eval_days:2", f"reward:{reward}"]
     tiny = ["--timesteps", "64", "--n-envs", "1", "-params", "n_steps:32", "batch_size:32", "--verbose", "0"]
-    args = ["train", "--algo", "qdeco", "--env", "citylearn", "--graph", "complete", "-f", str(tmp_path)]
+    args = ["train", "--algo", algo, "--env", "citylearn", "--graph", "complete", "-f", str(folder)]
     assert main([*args, *kwargs, *tiny]) == 0
-    run = tmp_path / "qdeco_citylearn_1"
+    return folder / f"{algo}_citylearn_1"
+
+
+def test_the_command_line_trains_and_evaluates_a_team_on_it(tmp_path, capsys):
+    run = train_on_the_command_line(tmp_path, "qdeco", "private")
     out = tmp_path / "eval.json"
     assert main(["evaluate", str(run), "--episodes", "2", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert {f"{key} (last step)" for key in KPIS} <= set(result)
     assert result["district_cost (per episode)"]["mean"] > 0
+
+
+def test_the_command_line_evaluates_a_team_trained_on_the_training_windows_on_the_held_out_period(tmp_path, capsys):
+    run = train_on_the_command_line(tmp_path, "vindependent", "coupled")
+    out = tmp_path / "held_out.json"
+    assert main(["evaluate", str(run), "--episodes", "1", "--env-kwargs", "split:eval", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["env_kwargs"] == {"split": "eval"}
+    # The same team through the Python API on the held-out period (the run's keywords and split=eval).
+    held_out = DecoTeam.load(str(run / "team"), env=lambda: parallel_env(reward="coupled", split="eval", **SHORT))
+    stats = held_out.evaluate_episodes(n_episodes=1, seed=10_000)
+    assert result["district_cost (per episode)"]["mean"] == pytest.approx(stats.info_sums["district_cost"][0])
+    # ... which is not what the run's own split (a training window) gives.
+    assert main(["evaluate", str(run), "--episodes", "1", "--json", str(out)]) == 0
+    trained_split = json.loads(out.read_text())["district_cost (per episode)"]["mean"]
+    assert trained_split != pytest.approx(stats.info_sums["district_cost"][0])
+    capsys.readouterr()
+    assert main(["evaluate", str(run), "--episodes", "1", "--env-kwargs", "split:nonesuch"]) == 2
+    error = capsys.readouterr().err
+    assert "argument --env-kwargs" in error and "split" in error and len(error.strip().splitlines()) == 1
+
+
+def test_the_reference_controllers_act_as_citylearn_and_their_rules_say_and_serve_as_fixed_policies():
+    from citylearn.agents.rbc import BasicBatteryRBC
+
+    from sb3_deco_envs.citylearn_control import CityLearnRBC, SolarPeakRule
+
+    env = parallel_env(split="eval", **SHORT)
+    rbc, rule = CityLearnRBC(env), SolarPeakRule(env)
+    theirs = BasicBatteryRBC(env.citylearn_env)
+    obs, _ = env.reset(seed=0)
+    surplus_seen = peak_seen = 0
+    while env.agents:
+        # CityLearn's own controller on its raw observations gives the actions ours reads off the scaled ones.
+        expected = theirs.predict(env.citylearn_env.observations)
+        assert [float(rbc(obs)[a][0]) for a in AGENTS] == pytest.approx([a[0] for a in expected])
+        actions = rule(obs)
+        for i, agent in enumerate(AGENTS):
+            building = env.citylearn_env.buildings[i]
+            t = env.citylearn_env.time_step
+            surplus = building.solar_generation[t] * -1 - building.non_shiftable_load[t]
+            hour = env.citylearn_env.observations[i][env.observation_names[i].index("hour")]
+            share = min(abs(surplus) / building.electrical_storage.capacity, 1.0)
+            want = share if surplus > 0 else (-share if 17 <= hour <= 22 else 0.0)
+            assert float(actions[agent][0]) == pytest.approx(want, abs=1e-5)
+            assert rule.agent_policy(agent)(obs[agent][None])[0, 0] == actions[agent][0]
+            surplus_seen += surplus > 0
+            peak_seen += surplus <= 0 and 17 <= hour <= 22
+        obs, *_ = env.step(actions)
+    assert surplus_seen > 0 and peak_seen > 0
+    # A building driven by the rule, outside a team of the other four.
+    others = [a for a in AGENTS if a != "building_0"]
+    train = lambda: parallel_env(**SHORT)  # noqa: E731
+    fixed = {"building_0": rule.agent_policy("building_0")}
+    team = DecoTeam(QDeco, train, nx.complete_graph(others), fixed_policies=fixed, n_steps=32, batch_size=32, seed=0)
+    team.learn(32)
+    assert team.agents == others and team.num_timesteps == 32
