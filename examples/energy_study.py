@@ -149,7 +149,7 @@ def one_run(job: dict) -> dict:
     cpu, wall = time.process_time(), time.time()
     team = sb3_deco.DecoTeam(
         algo, lambda: parallel_env(reward=reward, **window), district_graph(N_BUILDINGS), n_envs=job["n_envs"],
-        seed=job["seed"], monitor_dir=teams, **options,
+        seed=job["seed"], config={"monitor_dir": teams}, **options,
     )  # fmt: skip
     recorder = r2_recorder()
     team.learn(job["budget"], callback=[recorder])
