@@ -138,9 +138,8 @@ def test_a_diverging_estimator_stops_with_a_named_error(algo, rate, clip):
         estimator_max_grad_norm=clip,
         **SMALL,
     )
-    with pytest.raises(
-        TrainingDivergedError, match=r"agent_\d's reward estimator diverged.*estimator_learning_rate.*torch.optim.Adam"
-    ):
+    diverged = r"agent_\d's reward estimator diverged.*optimizer_class=torch.optim.Adam"
+    with pytest.raises(TrainingDivergedError, match=diverged):
         team.learn(64)
 
 

@@ -87,7 +87,7 @@ def test_nlms_takes_the_normalised_lms_step():
 def test_nlms_is_refused_for_an_mlp_estimator():
     with pytest.raises(ValueError, match="needs a linear estimator"):
         DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator_step="nlms")
-    with pytest.raises(ValueError, match="estimator_step must be one of"):
+    with pytest.raises(ValueError, match="EstimatorConfig.step must be one of"):
         DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator_step="adam")
     linear = RewardEstimator(3, net_arch=[])
     assert float(linear.sample_gradient_sq_norm(th.tensor([[1.0, 2.0, 0.0]]))) == 6.0  # ‖x‖² + the bias

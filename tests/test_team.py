@@ -614,13 +614,13 @@ def test_memory_above_the_limit_is_refused_before_it_is_allocated(tmp_path):
         make_team(QDeco, memory_limit=1e-6)
     team = make_team(QDeco, memory_limit=0.01, estimator_buffer_size=10**7)
     with pytest.raises(
-        MemoryError, match=r"memory_limit=0.01 GiB: replay [0-9.]+ GiB \(estimator_buffer_size=10000000"
+        MemoryError, match=r"memory_limit=0.01 GiB: replay [0-9.]+ GiB \(EstimatorConfig.buffer_size=10000000"
     ):
         team.learn(10**7)
     assert not hasattr(team.models["agent_0"], "_reward_replay"), "refused before any replay was allocated"
     team.save(str(tmp_path / "t"))
     loaded = DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(), memory_limit=0.01)
-    with pytest.raises(MemoryError, match="estimator_buffer_size=10000000"):
+    with pytest.raises(MemoryError, match="EstimatorConfig.buffer_size=10000000"):
         loaded.learn(10**7)
     make_team(QDeco, memory_limit=None, estimator_buffer_size=10**7).learn(16)  # None checks nothing
 

@@ -18,9 +18,9 @@ from gymnasium import spaces
 from stable_baselines3.common.utils import FloatSchedule
 
 from sb3_deco.common.buffers import DecoRolloutBuffer
+from sb3_deco.common.estimator_config import restore_estimator_config
 from sb3_deco.common.load_checks import class_path
 from sb3_deco.common.normalization import AgentNormalizer
-from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS
 from sb3_deco.common.utils import flat_dim
 
 #: The learner these functions take: a :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`, whose methods
@@ -29,18 +29,17 @@ Learner = Any
 
 MU_SOURCES = ("reward", "estimate")
 OBJECTIVES = ("discounted", "average")
-#: The mixed critics' shared initial value is drawn from ``estimator_seed + CRITIC_SEED_OFFSET``.
+#: The mixed critics' shared initial value is drawn from the estimator config's ``seed + CRITIC_SEED_OFFSET``.
 CRITIC_SEED_OFFSET = 7919
 CRITIC_INPUTS = ("state", "obs")
 Q_ADVANTAGES = ("auto", "critic", "return")
 
 
 # ------------------------------------------------------------------ the constructor's checks
-def check_settings(model: Learner, objective: str, critic_input: str, estimator_step: str) -> None:
+def check_settings(model: Learner, objective: str, critic_input: str) -> None:
     """
     :param objective: the ``objective`` argument
     :param critic_input: the ``critic_input`` argument
-    :param estimator_step: the ``estimator_step`` argument
     :raises ValueError: for a value outside its choices, or ``critic_input="obs"`` where the critic must read ``s``
     """
     if objective not in OBJECTIVES:
@@ -52,8 +51,6 @@ def check_settings(model: Learner, objective: str, critic_input: str, estimator_
             f"critic_input='obs' cannot work for {type(model).__name__}: its critic is on the joint action, "
             "mixed by consensus or shared, so every agent's critic input must mean the same: the global state"
         )
-    if estimator_step not in ESTIMATOR_STEPS:
-        raise ValueError(f"estimator_step must be one of {ESTIMATOR_STEPS}, got {estimator_step!r}")
 
 
 def check_reward_settings(model: Learner, mu_source: str, actor_warmup_steps: int, q_advantage: str) -> None:
@@ -114,6 +111,8 @@ def setup_model(model: Learner) -> None:
     SB3's ``_setup_model``: the schedules, the seeds, the rollout buffer, the policy and its optimiser, the reward
     estimators and the normaliser.
     """
+    # After a load, the config is the saved one (or, in an older file, made of the flat options saved).
+    model.estimator_config = restore_estimator_config(model.__dict__)
     model._setup_lr_schedule()
     model.critic_lr_schedule = FloatSchedule(
         model.learning_rate if model.critic_learning_rate is None else model.critic_learning_rate
@@ -147,7 +146,7 @@ def setup_model(model: Learner) -> None:
         policy_kwargs["critic_action_dim"] = model.joint_action_dim
     if "critic" in model.consensus_on and "critic_seed" in policy_params:
         # Critics that consensus averages start equal (one shared seed), as the estimators do.
-        policy_kwargs.setdefault("critic_seed", model.estimator_seed + CRITIC_SEED_OFFSET)
+        policy_kwargs.setdefault("critic_seed", model.estimator_config.seed + CRITIC_SEED_OFFSET)
     model.policy = model.policy_class(  # type: ignore[assignment]
         model.observation_space,
         model.action_space,

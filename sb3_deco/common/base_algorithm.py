@@ -25,6 +25,7 @@ whose functions take the learner, bound here as methods under their former names
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import pathlib
 from collections.abc import Sequence
@@ -47,11 +48,12 @@ from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.critics import CompatibleQCritic
 from sb3_deco.common.divergence import DIVERGENCE_ADVICE as DIVERGENCE_ADVICE
 from sb3_deco.common.divergence import TrainingDivergedError as TrainingDivergedError
+from sb3_deco.common.estimation import Estimator
+from sb3_deco.common.estimator_config import EstimatorConfig, resolve_estimator_config
 from sb3_deco.common.load_checks import check_model_file
 from sb3_deco.common.normalization import AgentNormalizer, normalize_config
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 from sb3_deco.common.reward_estimators import RewardEstimator
-from sb3_deco.common.schedules import StepDecay
 from sb3_deco.common.utils import flat_dim
 
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
@@ -83,27 +85,10 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param objective: ``"discounted"`` (γ and episode boundaries) or ``"average"`` (relative values with
         ``r − μ``, the paper's setting)
     :param critic_input: ``"state"`` (the global state ``s``, default) or ``"obs"`` (the agent's own observation)
-    :param estimator_learning_rate: SGD step size of the local reward-estimator fit (constant or ``StepDecay``);
-        the fit minimises the squared error, so the step on ``λ`` is ``2 · rate · (r − R) ∇R``
-    :param estimator_epochs: size of that fit per rollout, in passes over one rollout's worth of samples
-    :param estimator_batch_size: its minibatch size
-    :param estimator_buffer_size: how many recent ``(s, a, r^i)`` samples the fit draws from. The reward
-        function does not change with the policy, so older samples remain valid regression targets and
-        keep the estimator from over-fitting each rollout. ``0`` fits on the current rollout only. The replay's
-        memory grows with the samples written, up to this many rows of ``state_dim + joint action`` floats
-    :param estimator_max_grad_norm: gradient-norm clip of each estimator step (``None``: plain SGD, as the paper's
-        listing). The default 10 is never reached on Spread (largest norm seen: 3.9), so it changes nothing there,
-        but rewards or observations tens of times larger than ~1 slow the fit instead of making it diverge
-    :param estimator_step: ``"sgd"`` (the paper's LMS step on the squared error) or ``"nlms"`` (normalised LMS: each
-        sample's step is divided by ``ε + ‖φ‖²``, so a rate near 1 fits fast without the overshoot that plain LMS
-        has while ``α_t ‖φ‖² > 2``; linear estimators only)
-    :param estimator_kwargs: ``net_arch`` (hidden sizes, ``[]`` for linear), ``activation_fn``,
-        ``optimizer_class`` (default SGD) and ``optimizer_kwargs`` of the reward estimators, and
-        ``architecture``: ``"mlp"`` (default), ``"pooled"`` (:class:`AgentPooledEstimator`, for teams of
-        interchangeable agents whose global state concatenates their observations; ``R(s, a; λ)`` only) or
-        ``"features"`` (:class:`~sb3_deco.common.linear_features.FeatureTableRegressor`, linear on the tables
-        ``joint_features`` ``(S, A^N, K)`` for ``λ`` and ``own_features`` ``(N, S, A, L)`` for ``ζ``)
-    :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ`` (constant or ``StepDecay``)
+    :param estimator: the reward estimators' settings (:class:`~sb3_deco.common.estimator_config.EstimatorConfig`,
+        or a dict of its fields): their networks, fits, replay, ``μ``'s rate and the seed of the shared ``λ``. The
+        former flat keywords (``estimator_learning_rate=``, ``estimator_kwargs=``, ``mu_learning_rate=``, ...) are
+        still taken, with a ``DeprecationWarning``
     :param mu_source: what ``μ`` tracks: ``"reward"`` (the agent's own ``r^i``, Alg. 1 line 7 as written; ``r̄``
         for the Central baselines) or ``"estimate"`` (``r̂ = R(s, a; λ^i)`` on the same samples, before the local
         fit: the estimate the critic's TD error pairs ``μ`` with; Deco and Decentral only)
@@ -118,13 +103,6 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param q_advantage: Q variants: the first term of Eq. 5's advantage, ``"critic"`` (``Q(s, a^i)``, Eq. 5 as
         written), ``"return"`` (its TD(λ) target) or ``"auto"`` (the library's choice: ``"return"`` for every
         action type and critic, from the studies in docs/decisions.md; see :class:`~sb3_deco.QDeco`)
-    :param estimator_seed: seed of the shared initial ``λ`` (the same for every agent, so averaging is meaningful)
-    :param estimator_neighbours: the agents (indices in ``possible_agents``) whose actions the team-reward estimator
-        reads besides this agent's own: ``R(s, a^i, mean_{j} a^j; λ)``, the own action's block and the mean of
-        theirs. Its size no longer grows with ``N``, and its layout is the same for every agent, so consensus still
-        averages like with like. ``DecoTeam(estimator_kappa=κ)`` passes the ``κ``-hop neighbourhood (Qu et al.'s
-        truncation, the paper's stated future work). None (default) reads the whole joint action, as the
-        paper does. Needs equal action spaces; not with the ``"pooled"`` or ``"features"`` estimators
     :param state_space: the global state's space (taken from the team's view when None)
     :param joint_action_spaces: every agent's action space, in agent order (from the view when None)
     :param agent_index: this agent's index in ``possible_agents`` (from the view when None)
@@ -135,6 +113,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param seed: seed of this agent's networks (the team gives ``seed + i``)
     :param device: torch device
     :param _init_setup_model: build the networks at construction
+    :param deprecated_estimator_options: the former flat keywords of ``estimator`` (see there)
     """
 
     policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy, "CnnPolicy": DecoCnnPolicy}  # type: ignore[assignment]
@@ -162,14 +141,10 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     clip_range_schedule: Schedule | None
     policy_class_path: str
     algorithm_class_path: str
-    reward_estimator: RewardEstimator
-    estimator_optimizer: th.optim.Optimizer
-    _estimator_action_dim: int
-    _own_columns: np.ndarray | None
-    _neighbour_columns: np.ndarray
-    _reward_replay: dict[str, Any]
-    _replay_reserve: int
-    _fit_data: tuple[th.Tensor, th.Tensor]
+    #: The team-reward estimator ``R(s, a; λ)``: network, optimiser, replay, fit data (None without one).
+    estimator: Estimator | None
+    #: The class of the learner's estimators (a subclass changes what an estimator is, for every Deco learner).
+    estimator_class: ClassVar[type[Estimator]] = Estimator
 
     def __init__(
         self,
@@ -189,22 +164,13 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         max_grad_norm: float = 0.5,
         objective: str = "discounted",
         critic_input: str = "state",
-        estimator_learning_rate: float | StepDecay = 0.05,
-        estimator_epochs: int = 4,
-        estimator_batch_size: int = 256,
-        estimator_buffer_size: int = 100_000,
-        estimator_max_grad_norm: float | None = 10.0,
-        estimator_step: str = "sgd",
-        estimator_kwargs: dict[str, Any] | None = None,
-        mu_learning_rate: float | StepDecay = 0.1,
+        estimator: EstimatorConfig | dict[str, Any] | None = None,
         normalize: bool | dict[str, Any] | None = False,
         mu_source: str = "reward",
         actor_warmup_steps: int = 0,
         n_baseline_samples: int = 16,
         critic_epochs: int = 0,
         q_advantage: str = "auto",
-        estimator_seed: int = 0,
-        estimator_neighbours: Sequence[int] | None = None,
         state_space: spaces.Space | None = None,
         joint_action_spaces: Sequence[spaces.Space] | None = None,
         agent_index: int | None = None,
@@ -215,6 +181,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         seed: int | None = None,
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
+        **deprecated_estimator_options: Any,
     ):
         # Out-of-range numbers fail here, by name, not in the middle of a rollout.
         param_checks.check_learner_numbers(locals())
@@ -238,7 +205,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             device=device,
             _init_setup_model=False,
         )
-        agent_setup.check_settings(self, objective, critic_input, estimator_step)
+        config = resolve_estimator_config(estimator, deprecated_estimator_options, type(self).__name__)
+        agent_setup.check_settings(self, objective, critic_input)
         self.critic_learning_rate = critic_learning_rate
         self.batch_size = batch_size
         self.n_epochs = n_epochs
@@ -246,15 +214,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.normalize_advantage = normalize_advantage
         self.objective = objective
         self.critic_input = critic_input
-        self.estimator_learning_rate = estimator_learning_rate
-        self.estimator_epochs = estimator_epochs
-        self.estimator_batch_size = estimator_batch_size
-        self.estimator_buffer_size = estimator_buffer_size
-        self.estimator_max_grad_norm = estimator_max_grad_norm
-        self.estimator_step = estimator_step
-        self.estimator_kwargs = dict(estimator_kwargs or {})
-        self.estimator_neighbours = None if estimator_neighbours is None else [int(j) for j in estimator_neighbours]
-        self.mu_learning_rate = mu_learning_rate
+        #: The reward estimators' settings; a learner built alone draws ``λ`` from seed 0.
+        self.estimator_config = config if config.seed is not None else dataclasses.replace(config, seed=0)
         self.normalize = normalize_config(normalize)
         agent_setup.check_reward_settings(self, mu_source, actor_warmup_steps, q_advantage)
         self.mu_source, self.actor_warmup_steps = mu_source, int(actor_warmup_steps)
@@ -263,7 +224,6 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.n_baseline_samples = n_baseline_samples
         self.critic_epochs = critic_epochs
         self.q_advantage = q_advantage
-        self.estimator_seed = estimator_seed
         #: The agent's average-reward estimate ``μ^i`` (mixed by consensus in the Deco variants).
         self.mu = 0.0
         #: False for agents whose critic is agent 0's (shared critic): only its owner trains it.
@@ -336,16 +296,32 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     _critic_output_dim = agent_setup.critic_output_dim
     _setup_model = agent_setup.setup_model
 
-    # The reward estimators and the columns of the joint action they read (estimation).
-    _make_estimator = estimation.make_estimator
-    _pooled_estimator = estimation.pooled_estimator
-    _feature_estimator = estimation.feature_estimator
+    # The reward estimator (estimation.Estimator); its network and optimiser under the names the saved zips use.
     _setup_estimators = estimation.setup_estimators
-    _setup_estimator_actions = estimation.setup_estimator_actions
-    _estimator_actions = estimation.estimator_actions
+
+    @property
+    def reward_estimator(self) -> RewardEstimator:
+        """The network of :attr:`estimator`, ``R(s, a; λ^i)``."""
+        assert self.estimator is not None, f"{type(self).__name__} has no reward estimator"
+        return self.estimator.network
+
+    @property
+    def estimator_optimizer(self) -> th.optim.Optimizer:
+        """The optimiser of :attr:`estimator`."""
+        assert self.estimator is not None, f"{type(self).__name__} has no reward estimator"
+        return self.estimator.optimizer
+
+    def save(self, path: str | pathlib.Path | io.BufferedIOBase, *args: Any, **kwargs: Any) -> None:
+        """SB3's ``save``, with the estimator config written as a dict of its fields (plain data where they are)."""
+        config = self.estimator_config
+        self.__dict__["estimator_config"] = config.to_dict()
+        try:
+            super().save(path, *args, **kwargs)
+        finally:
+            self.estimator_config = config
 
     def _excluded_save_params(self) -> list[str]:
-        # The estimator's training data and derived columns (estimation.UNSAVED_ATTRIBUTES), and the random
+        # The estimator objects, rebuilt from the config (estimation.UNSAVED_ATTRIBUTES), and the random
         # streams, which the team's checkpoints write apart.
         return [*super()._excluded_save_params(), *estimation.UNSAVED_ATTRIBUTES, "_rng_streams"]
 
@@ -444,8 +420,6 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         """The step count ``t`` of :class:`~sb3_deco.common.schedules.StepDecay` rates: steps per env copy so far."""
         return self.num_timesteps // max(self.n_envs, 1)
 
-    _set_rate = estimation.set_rate
-    _replay_samples = estimation.replay_samples
     reserve_replay = estimation.reserve_replay
     _consensus_parts = estimation.consensus_parts
     consensus_vector = estimation.consensus_vector

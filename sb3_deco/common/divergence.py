@@ -22,9 +22,9 @@ class TrainingDivergedError(FloatingPointError):
 #: What to change when a model diverges, by model.
 DIVERGENCE_ADVICE = {
     "reward estimator": (
-        "its SGD step is too large for this reward and input scale: lower estimator_learning_rate, or fit it with "
-        "Adam (estimator_kwargs={'optimizer_class': torch.optim.Adam}, with a rate around 1e-3), or scale the "
-        "rewards and observations (normalize=True), or lower estimator_max_grad_norm"
+        "its SGD step is too large for this reward and input scale: lower the estimator's learning_rate, or fit it "
+        "with Adam (estimator=EstimatorConfig(optimizer_class=torch.optim.Adam, learning_rate=1e-3)), or scale the "
+        "rewards and observations (normalize=True), or lower the estimator's max_grad_norm"
     ),
     "policy": (
         "lower learning_rate or critic_learning_rate, keep max_grad_norm finite, or scale the rewards and "

@@ -1,23 +1,25 @@
-"""The reward-estimator side of a Deco learner: building ``R(s, a; λ)``, its local fit and the consensus vector.
+"""A Deco learner's reward estimator as an object: :class:`Estimator`, and the learner's hooks that drive it.
 
-Everything that concerns the team-reward estimator and the average reward ``μ``:
+An :class:`Estimator` owns one reward model and everything its local fit and consensus need: the network (built by
+the architecture its :class:`~sb3_deco.common.estimator_config.EstimatorConfig` names, from a seed shared by the
+team), its optimiser, the reward replay, the rollout's fit data and the columns of the joint action it reads. The
+team-reward ``R(s, a; λ)`` of every Deco learner is one (``model.estimator``); V-Deco's truncated ``R(s, a^i; ζ)``
+is a second instance of the same class (``model.truncated``). The stacked fit of alike agents
+(:mod:`~sb3_deco.common.stacked_estimation`) takes a list of them.
 
-- building the estimator and its optimiser (the shared initial ``λ``, the ``"pooled"`` and ``"features"``
-  architectures) and the columns of the joint action it reads (``estimator_neighbours``);
-- lines 7–8 of Alg. 1 and 2 of the paper, the local fits ``λ̃^i, μ̃^i``, with the reward replay they draw from;
-- the vector each agent sends its neighbours for consensus (line 14), and loading the mixed vector back.
+To change what an estimator is, subclass :class:`Estimator` (a learner builds ``estimator_class``) or add an entry
+to :data:`ARCHITECTURES`; to change what consensus mixes of it, override :meth:`Estimator.consensus_vector` and
+:meth:`Estimator.load_consensus_vector`.
 
-Each function takes the learner first (``model``, not described again below) and is bound in
-:class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm` as the method of the same name, with a leading
-underscore for the private ones (``replay_samples`` is ``_replay_samples``); the functions call each other through
-those methods, so that a subclass's override still applies. The state stays on the learner, under the attribute
-names that saving, checkpoints and the memory estimate read (``_reward_replay``, ``_estimator_action_dim``, ...).
-
-It is apart from the actor-critic update (:mod:`~sb3_deco.common.agent_update`) because the two meet only
-through ``r̂ = R(s, a; λ^i)``, and a reader of either needs none of the other.
+The functions after the class are the learner's hooks (bound in
+:class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm` under the same names, the private ones with a leading
+underscore): they read the rollout buffer and the average reward ``μ``, which are the learner's, and hand the
+estimator its data (lines 7–8 of Alg. 1 and 2, and line 14's consensus vector).
 """
 
-from collections.abc import Sequence
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -25,166 +27,284 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
+from sb3_deco.common.estimator_config import EstimatorConfig
 from sb3_deco.common.linear_features import FeatureTableRegressor
 from sb3_deco.common.losses import track_average
 from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
-from sb3_deco.common.schedules import StepDecay, rate_at
+from sb3_deco.common.schedules import rate_at
 from sb3_deco.common.utils import flat_dim
 
 #: The learner these functions take: a :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`, whose methods
 #: they are. Annotated loosely, because base_algorithm imports this module (a typed import would be a cycle).
 Learner = Any
 
-#: Architectures of ``estimator_kwargs["architecture"]``.
-ESTIMATOR_ARCHITECTURES = ("mlp", "pooled", "features")
-#: What this module keeps on the learner that its saved zip leaves out: the reward replay is training data, not
-#: model state (and would weigh megabytes per agent); the estimator's action columns are rebuilt from
-#: ``estimator_neighbours`` on load.
-UNSAVED_ATTRIBUTES = (
-    "_reward_replay",
-    "_replay_reserve",
-    "_fit_data",
-    "_own_columns",
-    "_neighbour_columns",
-    "_estimator_action_dim",
-)
+#: What this module keeps on the learner that its saved zip leaves out: the estimators are rebuilt from the saved
+#: config, their networks and optimisers are saved as state dicts, and the reward replay is training data.
+UNSAVED_ATTRIBUTES = ("estimator",)
 
 
-# ------------------------------------------------------------------ building the estimators
-def make_estimator(
-    model: Learner, input_dim: int, seed: int, joint: bool = False
-) -> tuple[RewardEstimator, th.optim.Optimizer]:
+def estimator_columns(
+    config: EstimatorConfig, action_spaces: Sequence[spaces.Space], agent_index: int
+) -> tuple[np.ndarray | None, np.ndarray, int]:
     """
-    Build a reward estimator and its optimiser from ``estimator_kwargs``.
+    The columns of the joint action that a team-reward estimator reads (``config.neighbours``): all of them by
+    default, else the own action's block and the mean of the neighbours' blocks.
 
-    :param input_dim: the estimator's input size
-    :param seed: seed of its initial parameters (shared by all agents, so that averaging them is meaningful)
-    :param joint: whether it is the team-reward estimator ``R(s, a; λ)`` (else an own-action one, ``R(s, a^i; ζ)``)
-    :return: the estimator, on the learner's device, and its optimiser
+    :param config: the estimator's settings
+    :param action_spaces: every agent's action space, in agent order
+    :param agent_index: this agent's index
+    :return: the own action's columns (None: the whole joint action), the neighbours' ``(k, block)`` columns, and
+        the size of what the estimator reads of the joint action
+    :raises ValueError: for neighbours on unequal action spaces, or indices that are not other agents'
     """
-    kwargs = model.estimator_kwargs
-    arch, activation = kwargs.get("net_arch", (64, 64)), kwargs.get("activation_fn", nn.ReLU)
-    architecture = kwargs.get("architecture", "mlp")
-    if architecture not in ESTIMATOR_ARCHITECTURES:
-        raise ValueError(f"estimator architecture must be 'mlp', 'pooled' or 'features', got {architecture!r}")
-    # A private RNG scope: every agent's λ starts from the same values (one shared seed),
-    # without disturbing the global stream that seeds the rest of this agent.
-    with th.random.fork_rng(devices=[]):
-        th.manual_seed(seed)
-        if architecture == "pooled" and joint:
-            estimator: RewardEstimator = model._pooled_estimator(arch, activation)
-        elif architecture == "features":
-            estimator = model._feature_estimator(joint)
-        else:
-            estimator = RewardEstimator(input_dim, arch, activation)
-    if estimator.input_dim != input_dim:
-        raise ValueError(f"the {architecture!r} reward estimator reads {estimator.input_dim} inputs, not {input_dim}")
-    if model.estimator_step == "nlms":
-        estimator.sample_gradient_sq_norm(th.zeros(1, input_dim))  # refuses a model without a closed form
-    estimator = estimator.to(model.device)
-    optimizer_class = kwargs.get("optimizer_class", th.optim.SGD)
-    optimizer = optimizer_class(
-        estimator.parameters(), lr=rate_at(model.estimator_learning_rate, 1), **kwargs.get("optimizer_kwargs", {})
-    )
-    return estimator, optimizer
+    sizes = [flat_dim(sp) for sp in action_spaces]
+    if config.neighbours is None:
+        return None, np.zeros((0, 0), dtype=np.int64), sum(sizes)
+    if len(set(sizes)) != 1:
+        raise ValueError(f"estimator neighbours need equal action spaces, got action sizes {sizes}")
+    bad = [j for j in config.neighbours if not 0 <= j < len(sizes) or j == agent_index]
+    if bad:
+        raise ValueError(f"estimator neighbours must be other agents' indices in 0..{len(sizes) - 1}, got {bad}")
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    block = np.arange(sizes[0])
+    neighbours = np.stack([offsets[j] + block for j in config.neighbours] or [block[:0]])
+    return offsets[agent_index] + block, neighbours, 2 * sizes[0]
 
 
-def pooled_estimator(model: Learner, net_arch: Sequence[int], activation: type[nn.Module]) -> AgentPooledEstimator:
-    """
-    :param net_arch: hidden sizes
-    :param activation: activation class
-    :return: an :class:`~sb3_deco.common.reward_estimators.AgentPooledEstimator` over the team
-    """
-    assert model.joint_action_spaces is not None
-    n = len(model.joint_action_spaces)
-    action_blocks = {flat_dim(sp) for sp in model.joint_action_spaces}
-    if len(action_blocks) != 1 or model.state_dim % n != 0:
+# ------------------------------------------------------------------ the networks an estimator can be
+def _mlp(config: EstimatorConfig, input_dim: int, estimator: Estimator) -> RewardEstimator:
+    return RewardEstimator(input_dim, config.net_arch, config.activation_fn)
+
+
+def _pooled(config: EstimatorConfig, input_dim: int, estimator: Estimator) -> RewardEstimator:
+    if not estimator.joint:  # R(s, a^i; ζ) reads one agent's action: nothing to pool
+        return _mlp(config, input_dim, estimator)
+    n = len(estimator.action_spaces)
+    action_blocks = {flat_dim(sp) for sp in estimator.action_spaces}
+    if len(action_blocks) != 1 or estimator.state_dim % n != 0:
         raise ValueError(
             "the 'pooled' estimator needs interchangeable agents: equal action spaces and a global state made "
-            f"of {n} equal blocks (got state size {model.state_dim} and action sizes {sorted(action_blocks)})"
+            f"of {n} equal blocks (got state size {estimator.state_dim} and action sizes {sorted(action_blocks)})"
         )
-    return AgentPooledEstimator(n, model.state_dim // n, action_blocks.pop(), net_arch, activation)
+    return AgentPooledEstimator(n, estimator.state_dim // n, action_blocks.pop(), config.net_arch, config.activation_fn)
 
 
-def feature_estimator(model: Learner, joint: bool) -> FeatureTableRegressor:
-    """
-    A regressor linear on feature tables (paper Sec. 5.1): ``φ(s, a)`` for ``R(s, a; λ)``, ``f^i(s, a^i)`` for
-    ``R(s, a^i; ζ)``.
-
-    :param joint: read ``joint_features`` (else this agent's row of ``own_features``)
-    :return: the regressor
-    """
-    key = "joint_features" if joint else "own_features"
-    table = model.estimator_kwargs.get(key)
-    if table is None or not isinstance(model.action_space, spaces.Discrete):
+def _features(config: EstimatorConfig, input_dim: int, estimator: Estimator) -> RewardEstimator:
+    # Linear on feature tables (paper Sec. 5.1): φ(s, a) for R(s, a; λ), f^i(s, a^i) for R(s, a^i; ζ).
+    key = "joint_features" if estimator.joint else "own_features"
+    table = config.architecture_kwargs.get(key)
+    own_space = estimator.action_spaces[estimator.agent_index]
+    if table is None or not isinstance(own_space, spaces.Discrete):
         raise ValueError(
-            f"the 'features' estimator needs Discrete actions and estimator_kwargs[{key!r}]: "
+            f"the 'features' estimator needs Discrete actions and architecture_kwargs[{key!r}]: "
             "(S, A^N, K) joint features, or (N, S, A, L) own-action features"
         )
     table = np.asarray(table)
-    if not joint:
-        table = table[model.agent_index]
-    return FeatureTableRegressor(table, int(model.action_space.n))
+    if not estimator.joint:
+        table = table[estimator.agent_index]
+    return FeatureTableRegressor(table, int(own_space.n))
 
 
+#: ``EstimatorConfig.architecture`` -> the function that builds the network (from the config, the input size and
+#: the estimator, whose spaces it may read), called under the estimator's seed.
+ARCHITECTURES: dict[str, Callable[[EstimatorConfig, int, Estimator], RewardEstimator]] = {
+    "mlp": _mlp,
+    "pooled": _pooled,
+    "features": _features,
+}
+
+
+class Estimator:
+    """
+    One reward estimator of one agent: ``R(s, a; λ)`` on the state and the joint action (``joint=True``), or
+    ``R(s, a^i; ζ)`` on the state and the agent's own action.
+
+    :param config: its settings
+    :param state_dim: the global state's size
+    :param action_spaces: every agent's action space, in agent order
+    :param agent_index: the agent's index
+    :param seed: seed of the initial parameters (shared by all agents for ``λ``, so that averaging is meaningful)
+    :param device: torch device
+    :param joint: the team-reward estimator on the joint action (else one on the own action)
+    """
+
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        state_dim: int,
+        action_spaces: Sequence[spaces.Space],
+        agent_index: int,
+        seed: int,
+        device: th.device,
+        joint: bool = True,
+    ):
+        self.config, self.joint, self.device = config, joint, device
+        self.state_dim, self.action_spaces, self.agent_index = state_dim, list(action_spaces), agent_index
+        if joint:
+            self.own_columns, self.neighbour_columns, action_dim = estimator_columns(config, action_spaces, agent_index)
+        else:
+            self.own_columns, self.neighbour_columns = None, np.zeros((0, 0), dtype=np.int64)
+            action_dim = flat_dim(self.action_spaces[agent_index])
+        self.input_dim = state_dim + action_dim
+        # A private RNG scope: every agent's λ starts from the same values (one shared seed), without disturbing
+        # the global stream that seeds the rest of the agent.
+        with th.random.fork_rng(devices=[]):
+            th.manual_seed(seed)
+            network = ARCHITECTURES[config.architecture](config, self.input_dim, self)
+        if network.input_dim != self.input_dim:
+            raise ValueError(
+                f"the {config.architecture!r} reward estimator reads {network.input_dim} inputs, not {self.input_dim}"
+            )
+        if config.step == "nlms":
+            network.sample_gradient_sq_norm(th.zeros(1, self.input_dim))  # refuses a model without a closed form
+        #: The reward model.
+        self.network = network.to(device)
+        #: Its optimiser.
+        optimizer_class: Any = config.optimizer_class  # every torch optimiser takes lr, which Optimizer does not
+        self.optimizer: th.optim.Optimizer = optimizer_class(
+            self.network.parameters(), lr=rate_at(config.learning_rate, 1), **config.optimizer_kwargs
+        )
+        #: The reward replay (``{"inputs", "targets", "pos", "size"}``; None until written, and without one).
+        self.replay: dict[str, Any] | None = None
+        #: The rows the replay grows to at once (:meth:`reserve_replay`).
+        self.replay_reserve = 0
+        #: The inputs and targets of this rollout's fit.
+        self.fit_data: tuple[th.Tensor, th.Tensor] | None = None
+
+    # ------------------------------------------------------------------ inputs and estimates
+    def actions(self, joint_actions: np.ndarray) -> np.ndarray:
+        """
+        :param joint_actions: ``(n, joint_action_dim)`` joint actions
+        :return: what the estimator reads of them (all of them by default)
+        """
+        if self.own_columns is None:
+            return joint_actions
+        own = joint_actions[:, self.own_columns]
+        if not self.config.neighbours:
+            return np.concatenate([own, np.zeros_like(own)], axis=1)
+        return np.concatenate([own, joint_actions[:, self.neighbour_columns].mean(axis=1)], axis=1)
+
+    def inputs(self, states: np.ndarray, joint_actions: np.ndarray) -> th.Tensor:
+        """
+        :param states: ``(n, state_dim)`` global states as the networks read them
+        :param joint_actions: ``(n, joint_action_dim)`` joint actions
+        :return: ``(n, input_dim)`` the estimator's inputs ``[s, a]``
+        """
+        return th.as_tensor(np.concatenate([states, self.actions(joint_actions)], axis=1), device=self.device)
+
+    def predict(self, x: th.Tensor) -> np.ndarray:
+        """
+        :param x: ``(n, input_dim)`` inputs
+        :return: ``(n,)`` the estimates, without gradients
+        """
+        with th.no_grad():
+            return self.network(x).cpu().numpy()
+
+    # ------------------------------------------------------------------ the local fit
+    def set_rate(self, step: int) -> None:
+        """:param step: the step count that a ``StepDecay`` learning rate reads"""
+        for group in self.optimizer.param_groups:
+            group["lr"] = rate_at(self.config.learning_rate, step)
+
+    @property
+    def fit_settings(self) -> tuple[int, float | None, bool]:
+        """The minibatch size, gradient clip and whether steps are normalised LMS, as the fit functions take them."""
+        return self.config.batch_size, self.config.max_grad_norm, self.config.step == "nlms"
+
+    def fit(self, inputs: th.Tensor, targets: th.Tensor, n_samples: int) -> float:
+        """
+        Minibatch regression of the network on ``(inputs, targets)`` from its current (consensus) parameters.
+
+        :param inputs: ``(n, input_dim)``
+        :param targets: ``(n,)``
+        :param n_samples: how many samples to draw in all
+        :return: the mean squared error over the samples drawn
+        """
+        batch_size, max_grad_norm, normalized = self.fit_settings
+        return fit_regression(
+            self.network, self.optimizer, inputs, targets, n_samples, batch_size, max_grad_norm, normalized=normalized
+        )
+
+    def remember(self, inputs: th.Tensor, targets: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """
+        Write samples into the reward replay, a ring of ``buffer_size`` samples (the oldest are overwritten; the fit
+        samples uniformly, so order does not matter), and return its filled part.
+
+        The ring's storage grows with use (doubling, up to ``buffer_size`` rows) instead of being allocated whole at
+        the first rollout: a short run holds only what it wrote, and the filled part, hence every fit, is the same.
+
+        :param inputs: ``(n, input_dim)`` the rollout's estimator inputs
+        :param targets: ``(n,)`` their reward targets
+        :return: the replay's filled inputs and targets (the rollout's own when the replay is off)
+        """
+        capacity = self.config.buffer_size
+        if capacity <= 0:
+            return inputs, targets
+        replay = self.replay
+        if replay is None:
+            replay = {"inputs": inputs[:0].clone(), "targets": targets[:0].clone(), "pos": 0, "size": 0}
+            self.replay = replay
+        n = min(len(inputs), capacity)
+        needed = min(capacity, replay["size"] + n)
+        if len(replay["inputs"]) < needed:
+            # Sized for the rest of the budget where the team said it (reserve_replay), else doubled.
+            reserved = self.replay_reserve
+            rows = min(capacity, max(needed, reserved if reserved >= needed else 2 * len(replay["inputs"])))
+            for key in ("inputs", "targets"):
+                old = replay[key]
+                grown = th.zeros((rows, *old.shape[1:]), dtype=old.dtype, device=old.device)
+                grown[: len(old)] = old
+                replay[key] = grown
+        rows = (replay["pos"] + th.arange(n, device=inputs.device)) % capacity
+        replay["inputs"][rows] = inputs[-n:]
+        replay["targets"][rows] = targets[-n:]
+        replay["pos"] = (replay["pos"] + n) % capacity
+        replay["size"] = min(replay["size"] + n, capacity)
+        return replay["inputs"][: replay["size"]], replay["targets"][: replay["size"]]
+
+    def replay_rows(self, samples: int = 0) -> int:
+        """:return: the rows of the replay once ``samples`` more are written (0 without a replay)"""
+        size = 0 if self.replay is None else int(self.replay["size"])
+        return min(self.config.buffer_size, size + int(samples)) if self.config.buffer_size > 0 else 0
+
+    def reserve_replay(self, samples: int) -> None:
+        """
+        :param samples: how many more samples this learn() will write into the replay: its storage grows once to
+            hold them (up to ``buffer_size``), instead of doubling as it fills
+        """
+        size = 0 if self.replay is None else int(self.replay["size"])
+        self.replay_reserve = min(self.config.buffer_size, size + int(samples))
+
+    # ------------------------------------------------------------------ consensus (line 14)
+    def consensus_vector(self) -> th.Tensor:
+        """:return: this estimator's part of the agent's consensus vector: its parameters (``λ``)"""
+        return self.network.parameters_vector()
+
+    def load_consensus_vector(self, vector: th.Tensor) -> None:
+        """:param vector: the mixed part, in :meth:`consensus_vector` layout"""
+        self.network.load_parameters_vector(vector)
+
+
+# ------------------------------------------------------------------ the learner's hooks
 def setup_estimators(model: Learner) -> None:
-    """
-    Build the team-reward estimator ``R(s, a; λ)`` and its optimiser, for learners that use one.
-    """
+    """Build the team-reward estimator ``R(s, a; λ)`` (``model.estimator``), for learners that use one."""
+    model.estimator = None
     if model.uses_reward_estimator:
-        model._setup_estimator_actions()
-        model.reward_estimator, model.estimator_optimizer = model._make_estimator(
-            model.state_dim + model._estimator_action_dim, model.estimator_seed, joint=True
+        assert model.joint_action_spaces is not None
+        model.estimator = model.estimator_class(
+            model.estimator_config,
+            model.state_dim,
+            model.joint_action_spaces,
+            model.agent_index,
+            model.estimator_config.seed,
+            model.device,
         )
 
 
-def setup_estimator_actions(model: Learner) -> None:
-    """
-    Set the columns of the joint action that the estimator reads (``estimator_neighbours``): all of them by
-    default, else the own action's block and the mean of the neighbours' blocks.
-    """
-    assert model.joint_action_spaces is not None
-    sizes = [flat_dim(sp) for sp in model.joint_action_spaces]
-    model._estimator_action_dim = model.joint_action_dim
-    model._own_columns = None
-    if model.estimator_neighbours is None:
-        return
-    if model.estimator_kwargs.get("architecture", "mlp") != "mlp":
-        raise ValueError("estimator_neighbours needs the 'mlp' estimator (the others read the whole joint action)")
-    if len(set(sizes)) != 1:
-        raise ValueError(f"estimator_neighbours needs equal action spaces, got action sizes {sizes}")
-    bad = [j for j in model.estimator_neighbours if not 0 <= j < len(sizes) or j == model.agent_index]
-    if bad:
-        raise ValueError(f"estimator_neighbours must be other agents' indices in 0..{len(sizes) - 1}, got {bad}")
-    offsets = np.concatenate([[0], np.cumsum(sizes)])
-    block = np.arange(sizes[0])
-    model._own_columns = offsets[model.agent_index] + block
-    model._neighbour_columns = np.stack([offsets[j] + block for j in model.estimator_neighbours] or [block[:0]])
-    model._estimator_action_dim = 2 * sizes[0]
-
-
-# ------------------------------------------------------------------ the estimator's inputs and estimates
-def estimator_actions(model: Learner, joint_actions: np.ndarray) -> np.ndarray:
-    """
-    :param joint_actions: ``(n, joint_action_dim)`` joint actions
-    :return: what the estimator reads of them (all of them by default)
-    """
-    if model._own_columns is None:
-        return joint_actions
-    own = joint_actions[:, model._own_columns]
-    if not model.estimator_neighbours:
-        return np.concatenate([own, np.zeros_like(own)], axis=1)
-    return np.concatenate([own, joint_actions[:, model._neighbour_columns].mean(axis=1)], axis=1)
-
-
 def estimator_inputs(model: Learner) -> th.Tensor:
-    """
-    :return: ``(n_steps * n_envs, input_dim)`` the estimator's inputs ``[s, a]`` on the rollout
-    """
+    """:return: ``(n_steps * n_envs, input_dim)`` the estimator's inputs ``[s, a]`` on the rollout"""
     buf = model.rollout_buffer
-    return model._tensor(
-        np.concatenate([buf.flat("states"), model._estimator_actions(buf.flat("joint_actions"))], axis=1)
-    )
+    return model.estimator.inputs(buf.flat("states"), buf.flat("joint_actions"))
 
 
 def predict_team_reward(model: Learner, states: np.ndarray, joint_actions: np.ndarray) -> np.ndarray:
@@ -205,12 +325,10 @@ def estimate_team_reward(model: Learner, states: np.ndarray, joint_actions: np.n
     :param joint_actions: ``(n, joint_action_dim)`` joint actions
     :return: ``R(s, a; λ^i)`` in training reward units
     """
-    with th.no_grad():
-        x = np.concatenate([states, model._estimator_actions(joint_actions)], axis=1).astype(np.float32)
-        return model.reward_estimator(model._tensor(x)).cpu().numpy()
+    x = np.concatenate([states, model.estimator.actions(joint_actions)], axis=1).astype(np.float32)
+    return model.estimator.predict(th.as_tensor(x, device=model.device))
 
 
-# ------------------------------------------------------------------ the local fits (lines 7–8)
 def local_update(model: Learner, block: int = 0, n_blocks: int = 1) -> None:
     """
     Lines 7–8 of Alg. 1 and 2, batched over the rollout: ``μ̃ = μ + α_μ (mean r^i − μ)`` and SGD steps
@@ -225,20 +343,8 @@ def local_update(model: Learner, block: int = 0, n_blocks: int = 1) -> None:
     :param n_blocks: number of blocks (the consensus rounds per rollout)
     """
     fit = model._local_fit_data(block, n_blocks)
-    if fit is None:
-        return
-    inputs, targets, share = fit
-    loss = fit_regression(
-        model.reward_estimator,
-        model.estimator_optimizer,
-        inputs,
-        targets,
-        share,
-        model.estimator_batch_size,
-        model.estimator_max_grad_norm,
-        normalized=model.estimator_step == "nlms",
-    )
-    model._record_local_fit(loss)
+    if fit is not None:
+        model._record_local_fit(model.estimator.fit(*fit))
 
 
 def local_fit_data(model: Learner, block: int, n_blocks: int) -> tuple[th.Tensor, th.Tensor, int] | None:
@@ -250,99 +356,42 @@ def local_fit_data(model: Learner, block: int, n_blocks: int) -> tuple[th.Tensor
     :param n_blocks: number of blocks
     :return: the fit's inputs, targets and number of samples to draw; None for a learner without an estimator
     """
-    buf = model.rollout_buffer
+    buf, estimator = model.rollout_buffer, model.estimator
     rewards = buf.flat("private_rewards")
     if block == 0:
         # Only the Central baselines see the team reward; everyone else tracks its own.
         source = buf.flat("team_rewards") if model.reward_source == "team" else rewards
         if model.mu_source == "estimate":
-            with th.no_grad():
-                source = model.reward_estimator(model._estimator_inputs()).cpu().numpy()
-        model.mu = float(track_average(model.mu, float(source.mean()), rate_at(model.mu_learning_rate, model._step)))
-        if model.uses_reward_estimator:
-            model._fit_data = model._replay_samples(model._estimator_inputs(), model._tensor(rewards))
-            model._set_rate(model.estimator_optimizer, model.estimator_learning_rate)
-    if not model.uses_reward_estimator:
+            source = estimator.predict(model._estimator_inputs())
+        rate = rate_at(model.estimator_config.mu_learning_rate, model._step)
+        model.mu = float(track_average(model.mu, float(source.mean()), rate))
+        if estimator is not None:
+            estimator.fit_data = estimator.remember(model._estimator_inputs(), model._tensor(rewards))
+            estimator.set_rate(model._step)
+    if estimator is None:
         return None
-    inputs, targets = model._fit_data
-    return inputs, targets, max(1, round(model.estimator_epochs * len(rewards) / n_blocks))
+    inputs, targets = estimator.fit_data
+    return inputs, targets, max(1, round(estimator.config.epochs * len(rewards) / n_blocks))
 
 
 def record_local_fit(model: Learner, loss: float) -> None:
-    """
-    :param loss: the mean squared error of the local fit, logged; the estimator is then checked to be finite
-    """
+    """:param loss: the mean squared error of the local fit, logged; the estimator is then checked to be finite"""
     model.logger.record("deco/estimator_loss", loss)
     model.check_finite(model.reward_estimator, "reward estimator", "R(s, a; λ) after its local fit")
 
 
-def set_rate(model: Learner, optimizer: th.optim.Optimizer, rate: float | StepDecay) -> None:
-    """
-    :param optimizer: the optimiser whose learning rate is set
-    :param rate: a constant or a ``StepDecay``
-    """
-    for group in optimizer.param_groups:
-        group["lr"] = rate_at(rate, model._step)
-
-
-def replay_samples(model: Learner, inputs: th.Tensor, targets: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-    """
-    Write the rollout into the reward replay, a ring of ``estimator_buffer_size`` samples (the oldest are
-    overwritten; the fit samples uniformly, so order does not matter), and return its filled part.
-
-    The ring's storage grows with use (doubling, up to ``estimator_buffer_size`` rows) instead of being
-    allocated whole at the first rollout: a short run holds only what it wrote, and the filled part, hence
-    every fit, is the same as with the whole ring allocated up front.
-
-    :param inputs: ``(n, input_dim)`` the rollout's estimator inputs
-    :param targets: ``(n,)`` their reward targets
-    :return: the replay's filled inputs and targets (the rollout's own when the replay is off)
-    """
-    capacity = model.estimator_buffer_size
-    if capacity <= 0:
-        return inputs, targets
-    replay = getattr(model, "_reward_replay", None)
-    if replay is None:
-        replay = {"inputs": inputs[:0].clone(), "targets": targets[:0].clone(), "pos": 0, "size": 0}
-        model._reward_replay = replay
-    n = min(len(inputs), capacity)
-    needed = min(capacity, replay["size"] + n)
-    if len(replay["inputs"]) < needed:
-        # Sized for the rest of the budget where the team said it (reserve_replay), else doubled.
-        reserved = getattr(model, "_replay_reserve", 0)
-        rows = min(capacity, max(needed, reserved if reserved >= needed else 2 * len(replay["inputs"])))
-        for key in ("inputs", "targets"):
-            old = replay[key]
-            grown = th.zeros((rows, *old.shape[1:]), dtype=old.dtype, device=old.device)
-            grown[: len(old)] = old
-            replay[key] = grown
-    rows = (replay["pos"] + th.arange(n, device=inputs.device)) % capacity
-    replay["inputs"][rows] = inputs[-n:]
-    replay["targets"][rows] = targets[-n:]
-    replay["pos"] = (replay["pos"] + n) % capacity
-    replay["size"] = min(replay["size"] + n, capacity)
-    return replay["inputs"][: replay["size"]], replay["targets"][: replay["size"]]
-
-
 def reserve_replay(model: Learner, samples: int) -> None:
-    """
-    :param samples: how many more samples this learn() will write into the reward replay: its storage grows
-        once to hold them (up to ``estimator_buffer_size``), instead of doubling as it fills
-    """
-    replay = getattr(model, "_reward_replay", None)
-    size = 0 if replay is None else int(replay["size"])
-    model._replay_reserve = min(model.estimator_buffer_size, size + int(samples))
+    """:param samples: how many more samples this learn() will write into the reward replay"""
+    if model.estimator is not None:
+        model.estimator.reserve_replay(samples)
 
 
-# ------------------------------------------------------------------ consensus (line 14)
 def consensus_parts(model: Learner) -> list[th.Tensor]:
-    """
-    :return: the parts of its consensus vector, in ``consensus_on`` order (``λ``, ``[μ]``, the critic's weights)
-    """
+    """:return: the parts of its consensus vector, in ``consensus_on`` order (``λ``, ``[μ]``, the critic's weights)"""
     parts = []
     for part in model.consensus_on:
         if part == "estimator":
-            parts.append(model.reward_estimator.parameters_vector())
+            parts.append(model.estimator.consensus_vector())
         elif part == "mu":
             parts.append(th.tensor([model.mu], device=model.device))
         else:
@@ -351,24 +400,20 @@ def consensus_parts(model: Learner) -> list[th.Tensor]:
 
 
 def consensus_vector(model: Learner) -> th.Tensor | None:
-    """
-    :return: what this agent sends its neighbours (``consensus_on``, e.g. ``[λ, μ]``); None for nothing
-    """
+    """:return: what this agent sends its neighbours (``consensus_on``, e.g. ``[λ, μ]``); None for nothing"""
     if not model.uses_consensus():
         return None
     return th.cat(model._consensus_parts())
 
 
 def load_consensus_vector(model: Learner, vector: th.Tensor) -> None:
-    """
-    :param vector: the mixed vector, in :func:`consensus_vector` layout
-    """
+    """:param vector: the mixed vector, in :func:`consensus_vector` layout"""
     offset = 0
     for part, current in zip(model.consensus_on, model._consensus_parts(), strict=True):
         chunk = vector[offset : offset + current.numel()]
         offset += current.numel()
         if part == "estimator":
-            model.reward_estimator.load_parameters_vector(chunk)
+            model.estimator.load_consensus_vector(chunk)
         elif part == "mu":
             model.mu = float(chunk[0])
         else:

@@ -30,6 +30,7 @@ from stable_baselines3.common.preprocessing import get_flattened_obs_dim
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
+from sb3_deco.common.estimation import estimator_columns
 from sb3_deco.common.policies import DecoPolicy
 from sb3_deco.common.utils import flat_dim
 
@@ -156,7 +157,7 @@ class MemoryEstimate:
     networks: int = 0
     #: the rollout buffer as it is resident, with the copies its training keeps
     rollout: int = 0
-    #: the reward replay (``estimator_buffer_size`` rows at most)
+    #: the reward replay (``EstimatorConfig.buffer_size`` rows at most)
     replay: int = 0
     #: what its update holds while it runs and then frees: one minibatch's activations and their gradients, or the
     #: pass without gradients over the whole rollout at its end, whichever is larger
@@ -231,11 +232,12 @@ def replay_bytes(rows: int, input_dim: int) -> int:
 
 def replay_rows(model: Any, samples: int = 0) -> int:
     """:return: the rows of a learner's reward replay once ``samples`` more are written (0 without a replay)"""
-    if not model.uses_reward_estimator or model.estimator_buffer_size <= 0:
+    buffer_size = model.estimator_config.buffer_size
+    if not model.uses_reward_estimator or buffer_size <= 0:
         return 0
-    replay = getattr(model, "_reward_replay", None)
-    size = 0 if replay is None else int(replay["size"])
-    return min(model.estimator_buffer_size, size + int(samples))
+    estimator = getattr(model, "estimator", None)
+    size = 0 if estimator is None or estimator.replay is None else int(estimator.replay["size"])
+    return min(buffer_size, size + int(samples))
 
 
 def learner_memory(model: Any, rows: int = 0) -> MemoryEstimate:
@@ -246,9 +248,8 @@ def learner_memory(model: Any, rows: int = 0) -> MemoryEstimate:
     :param rows: rows of the reward replay to count
     :return: networks (with gradients and optimiser moments), rollout buffer, replay and the update's working memory
     """
-    if getattr(model, "_estimator_action_dim", None) is None:
-        model._setup_estimator_actions()
-    estimator_input = model.state_dim + model._estimator_action_dim
+    config = model.estimator_config
+    estimator_input = model.state_dim + estimator_columns(config, model.joint_action_spaces, model.agent_index)[2]
     footprint = policy_footprint(
         model.policy_class,
         model.observation_space,
@@ -262,7 +263,7 @@ def learner_memory(model: Any, rows: int = 0) -> MemoryEstimate:
         modules = [policy, getattr(model, "reward_estimator", None), getattr(model, "truncated_estimator", None)]
         params = sum(p.numel() for m in modules if m is not None for p in m.parameters())
     else:
-        arch = list(model.estimator_kwargs.get("net_arch", (64, 64)))
+        arch = list(config.net_arch)
         params = footprint.parameters
         if model.uses_reward_estimator:
             params += mlp_parameter_count([estimator_input, *arch, 1])
@@ -317,8 +318,8 @@ def check_team_memory(models: Sequence[Any], samples: int, limit_gib: float | No
     first = models[0]
     params = max(e.networks for e in estimates) // BYTES_PER_PARAMETER
     replay = (
-        f"estimator_buffer_size={first.estimator_buffer_size} samples of {first.state_dim} state floats plus the "
-        "joint action"
+        f"EstimatorConfig.buffer_size={first.estimator_config.buffer_size} samples of {first.state_dim} state floats "
+        "plus the joint action"
     )
     if state_of is not None:
         replay += (

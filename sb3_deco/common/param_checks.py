@@ -92,7 +92,7 @@ def check_learner_numbers(params: dict[str, Any]) -> None:
     :param params: a Deco learner's constructor arguments by name (those absent are not checked)
     :raises ValueError: naming the first argument out of its range
     """
-    for name in ("learning_rate", "critic_learning_rate", "estimator_learning_rate", "mu_learning_rate"):
+    for name in ("learning_rate", "critic_learning_rate"):
         if name in params:
             check_rate(name, params[name], optional=name == "critic_learning_rate")
     if params.get("clip_range") is not None:
@@ -106,16 +106,12 @@ def check_learner_numbers(params: dict[str, Any]) -> None:
     for name, (low, high, low_open) in ranges.items():
         if name in params:
             check_number(name, params[name], low, high, low_open)
-    for name in ("max_grad_norm", "estimator_max_grad_norm"):  # inf: never clip; the estimator's None: plain SGD
-        if name in params and not (name == "estimator_max_grad_norm" and params[name] is None):
-            check_number(name, params[name], 0.0, low_open=True, allow_inf=True)
+    if "max_grad_norm" in params:  # inf: never clip
+        check_number("max_grad_norm", params["max_grad_norm"], 0.0, low_open=True, allow_inf=True)
     lows = {
         "n_steps": 1,
         "batch_size": 1,
         "n_epochs": 0,  # 0: no update, a fixed policy (the tests of rollouts and of μ use it)
-        "estimator_epochs": 0,
-        "estimator_batch_size": 1,
-        "estimator_buffer_size": 0,
         "n_baseline_samples": 1,
         "critic_epochs": 0,
     }

@@ -181,7 +181,7 @@ def save_agents(models: dict[str, DecoOnPolicyAlgorithm], path: str, include_rep
     os.makedirs(path, exist_ok=True)
     for agent, model in models.items():
         model.save(os.path.join(path, f"{agent}.zip"))
-        replay = getattr(model, "_reward_replay", None)
+        replay = None if model.estimator is None else model.estimator.replay
         if include_replay and replay is not None:
             _save_tensors(replay, os.path.join(path, agent + REPLAY_SUFFIX))
         if model.random_state is not None:
@@ -485,8 +485,8 @@ def load_agent(
     ]:
         raise ValueError(f"{agent}'s saved global state or joint action spaces do not match the env")
     replay_file = os.path.join(path, agent + REPLAY_SUFFIX)
-    if os.path.exists(replay_file):
-        model._reward_replay = th.load(replay_file, map_location=model.device, weights_only=True)
+    if os.path.exists(replay_file) and model.estimator is not None:
+        model.estimator.replay = th.load(replay_file, map_location=model.device, weights_only=True)
     if rng_streams == "agent":
         rng_file = os.path.join(path, agent + RNG_SUFFIX)
         if not os.path.exists(rng_file):

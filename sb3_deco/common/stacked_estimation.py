@@ -21,7 +21,8 @@ import torch as th
 from torch import nn
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.reward_estimators import NLMS_EPSILON, AgentPooledEstimator, RewardEstimator, fit_regression
+from sb3_deco.common.estimation import Estimator
+from sb3_deco.common.reward_estimators import NLMS_EPSILON, AgentPooledEstimator, RewardEstimator
 from sb3_deco.common.stacked_update import (
     ELEMENTWISE_OPTIMIZERS,
     _is_mlp,
@@ -30,8 +31,8 @@ from sb3_deco.common.stacked_update import (
     _StackedParameters,
 )
 
-#: Settings of the fit that must be equal across the agents.
-FIT_SETTINGS = ("estimator_batch_size", "estimator_max_grad_norm", "estimator_step", "device")
+#: Settings of the fit that must be equal across the estimators.
+FIT_SETTINGS = ("batch_size", "max_grad_norm", "step")
 
 
 def fit_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
@@ -47,7 +48,7 @@ def fit_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
     for model in models:
         if type(model).local_update is not DecoOnPolicyAlgorithm.local_update:
             return f"{type(model).__name__} has its own local_update()"
-    return _estimator_obstacle(models, "reward_estimator", "estimator_optimizer")
+    return _learner_obstacle(models) or stack_obstacle(_estimators(models))
 
 
 def truncated_fit_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
@@ -58,11 +59,12 @@ def truncated_fit_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
     if len(models) < 2:
         return "a single learner"
     for model in models:
-        if not getattr(model, "uses_truncated_estimator", False):
+        if getattr(model, "truncated", None) is None:
             return "learners without a truncated reward estimator"
         if not _rollout_end_in_steps(model):
             return f"{type(model).__name__} has its own finish_rollout()"
-    return _estimator_obstacle(models, "truncated_estimator", "truncated_optimizer")
+    vdecos: list[Any] = models  # V-Deco's, whose ζ the base class does not declare
+    return _learner_obstacle(models) or stack_obstacle([m.truncated for m in vdecos])
 
 
 def _rollout_end_in_steps(model: DecoOnPolicyAlgorithm) -> bool:
@@ -72,25 +74,40 @@ def _rollout_end_in_steps(model: DecoOnPolicyAlgorithm) -> bool:
     return owner is not None and type(model).finish_rollout is vars(owner).get("finish_rollout")
 
 
-def _estimator_obstacle(models: list[DecoOnPolicyAlgorithm], estimator_name: str, optimizer_name: str) -> str | None:
-    first = models[0]
-    reference_estimator = getattr(first, estimator_name)
-    shapes = [p.shape for p in reference_estimator.parameters()]
-    reference = getattr(first, optimizer_name)
-    for model in models:
-        if model.random_state is not None:
-            return "each agent draws from its own random streams"
-        estimator, optimizer = getattr(model, estimator_name), getattr(model, optimizer_name)
-        networks = _networks(estimator)
+def _estimators(models: list[DecoOnPolicyAlgorithm]) -> list[Estimator]:
+    """:return: the learners' team-reward estimators (every learner has one)"""
+    estimators = [m.estimator for m in models]
+    assert all(e is not None for e in estimators)
+    return estimators  # type: ignore[return-value]
+
+
+def _learner_obstacle(models: list[DecoOnPolicyAlgorithm]) -> str | None:
+    if any(model.random_state is not None for model in models):
+        return "each agent draws from its own random streams"
+    return None
+
+
+def stack_obstacle(estimators: list[Estimator]) -> str | None:
+    """
+    :param estimators: alike agents' :class:`~sb3_deco.common.estimation.Estimator` objects
+    :return: why their fits cannot run as one stacked fit (None if they may, given alike data at fit time)
+    """
+    first = estimators[0]
+    shapes = [p.shape for p in first.network.parameters()]
+    for estimator in estimators:
+        network, optimizer = estimator.network, estimator.optimizer
+        networks = _networks(network)
         if networks is None or not all(_is_mlp(part) for part in networks):
-            return f"the {type(estimator).__name__} estimator (stacked fits need MLPs)"
-        if [p.shape for p in estimator.parameters()] != shapes or _layout(estimator) != _layout(reference_estimator):
+            return f"the {type(network).__name__} estimator (stacked fits need MLPs)"
+        if [p.shape for p in network.parameters()] != shapes or _layout(network) != _layout(first.network):
             return "estimators of different shapes"
-        if type(optimizer) is not type(reference) or not isinstance(optimizer, ELEMENTWISE_OPTIMIZERS):
+        if type(optimizer) is not type(first.optimizer) or not isinstance(optimizer, ELEMENTWISE_OPTIMIZERS):
             return f"the estimator optimiser {type(optimizer).__name__} (stacked fits need an elementwise one)"
         for name in FIT_SETTINGS:
-            if getattr(model, name) != getattr(first, name):
-                return f"different {name}"
+            if getattr(estimator.config, name) != getattr(first.config, name):
+                return f"different estimator {name}"
+        if estimator.device != first.device:
+            return "different device"
     return None
 
 
@@ -162,7 +179,7 @@ def local_updates(models: list[DecoOnPolicyAlgorithm], block: int, n_blocks: int
         fit = model._local_fit_data(block, n_blocks)
         assert fit is not None  # every learner here has an estimator (fit_obstacle)
         data.append(fit)
-    losses = _fit_all(models, [m.reward_estimator for m in models], [m.estimator_optimizer for m in models], data)
+    losses = fit_stacked(_estimators(models), data)
     for model, loss in zip(models, losses, strict=True):
         model._record_local_fit(loss)
 
@@ -188,28 +205,27 @@ def finish_rollouts(models: list[DecoOnPolicyAlgorithm], stack: bool = True) -> 
         fit = model.truncated_fit_data(r_hat)
         assert fit is not None  # every learner here fits ζ (truncated_fit_obstacle)
         data.append(fit)
-    losses = _fit_all(models, [m.truncated_estimator for m in vdecos], [m.truncated_optimizer for m in vdecos], data)
+    losses = fit_stacked([m.truncated for m in vdecos], data)
     for model, loss, r_hat in zip(vdecos, losses, r_hats, strict=True):
         model.record_truncated_fit(loss)
         model.finish_rollout_with(r_hat)
 
 
-def _fit_all(
-    models: list[DecoOnPolicyAlgorithm],
-    estimators: list[RewardEstimator],
-    optimizers: list[th.optim.Optimizer],
-    data: list[tuple[th.Tensor, th.Tensor, int]],
-) -> list[float]:
-    """:return: the losses of every agent's fit of its estimator on its data, stacked where the data allow"""
-    first = models[0]
-    settings = (first.estimator_batch_size, first.estimator_max_grad_norm, first.estimator_step == "nlms")
+def fit_stacked(estimators: list[Estimator], data: list[tuple[th.Tensor, th.Tensor, int]]) -> list[float]:
+    """
+    Every estimator's :meth:`~sb3_deco.common.estimation.Estimator.fit` on its own data, as one stacked fit where
+    the data allow (:func:`stack_obstacle` must hold already), else one after the other.
+
+    :param estimators: alike agents' estimators, in agent order
+    :param data: each one's inputs, targets and number of samples to draw
+    :return: each one's mean squared error over its samples drawn
+    """
+    optimizers = [e.optimizer for e in estimators]
     if _data_obstacle(optimizers, data) is None:
         inputs, targets = [x for x, _, _ in data], [y for _, y, _ in data]
-        return fit_regression_stacked(estimators, optimizers, inputs, targets, data[0][2], *settings)
-    return [
-        fit_regression(e, o, x, y, n_samples, *settings)
-        for e, o, (x, y, n_samples) in zip(estimators, optimizers, data, strict=True)
-    ]
+        networks = [e.network for e in estimators]
+        return fit_regression_stacked(networks, optimizers, inputs, targets, data[0][2], *estimators[0].fit_settings)
+    return [e.fit(*fit) for e, fit in zip(estimators, data, strict=True)]
 
 
 def fit_regression_stacked(

@@ -6,6 +6,7 @@ through these functions, so that a team is assembled one way whichever of them m
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -19,6 +20,7 @@ from sb3_deco.common.agent_vec_env import AgentVecEnv
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.batched_env import BatchedJointEnv, is_batched_env
 from sb3_deco.common.env_resolution import EnvSpec, env_factory
+from sb3_deco.common.estimator_config import FLAT_KEYWORDS, resolve_estimator_config
 from sb3_deco.common.memory import GIB, check_team_memory, release_memory
 from sb3_deco.common.subproc_vec_env import SubprocJointVecEnv
 from sb3_deco.common.team_config import TeamConfig
@@ -137,26 +139,29 @@ def build_models(
     :param local: the learners to build here
     :param config: the team's options (``seed``, ``estimator_kappa``, ``rng_streams``, ``memory_limit``)
     :param device: torch device
-    :param algo_kwargs: the algorithm's keywords (``policy`` and ``estimator_seed`` included)
+    :param algo_kwargs: the algorithm's keywords (``policy`` and ``estimator`` included, or its former flat keywords)
     :return: agent -> learner
     """
     seed, estimator_kappa = config.seed, config.estimator_kappa
     algo_kwargs = dict(algo_kwargs)
     policy = algo_kwargs.pop("policy", "MlpPolicy")
-    estimator_seed = algo_kwargs.pop("estimator_seed", int(np.random.default_rng(seed).integers(2**31 - 1)))
+    flat = {k: algo_kwargs.pop(k) for k in list(algo_kwargs) if k in FLAT_KEYWORDS or k == "estimator_kwargs"}
+    estimator = resolve_estimator_config(algo_kwargs.pop("estimator", None), flat, "DecoTeam")
+    if estimator.seed is None:
+        estimator = dataclasses.replace(estimator, seed=int(np.random.default_rng(seed).integers(2**31 - 1)))
     per_agent = {}
     for agent in local:
         i = team.index(agent)
-        kwargs = dict(algo_kwargs)
+        kwargs: dict[str, Any] = dict(algo_kwargs, estimator=estimator)
         if estimator_kappa is not None:
             hops = nx.single_source_shortest_path_length(graph, i, cutoff=int(estimator_kappa))
-            kwargs["estimator_neighbours"] = sorted(env_index[team[j]] for j in hops if j != i)
+            neighbours = sorted(env_index[team[j]] for j in hops if j != i)
+            kwargs["estimator"] = dataclasses.replace(estimator, neighbours=neighbours)
         per_agent[agent] = kwargs
     plans = [
         algo_class(
             policy,
             AgentVecEnv(joint_env, env_index[agent]),
-            estimator_seed=estimator_seed,
             device=device,
             _init_setup_model=False,
             **{**kwargs, "verbose": 0},
@@ -172,7 +177,6 @@ def build_models(
             policy,
             AgentVecEnv(joint_env, env_index[agent]),
             seed=None if seed is None else seed + i,
-            estimator_seed=estimator_seed,
             device=device,
             **kwargs,
         )

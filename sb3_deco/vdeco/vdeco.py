@@ -9,9 +9,10 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.estimation import Estimator
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
-from sb3_deco.common.reward_estimators import fit_regression
-from sb3_deco.common.utils import flat_dim, flatten_batch
+from sb3_deco.common.reward_estimators import RewardEstimator
+from sb3_deco.common.utils import flatten_batch
 
 
 class VDeco(DecoOnPolicyAlgorithm):
@@ -36,13 +37,39 @@ class VDeco(DecoOnPolicyAlgorithm):
     #: Whether the actor's reward is the truncated ``R(s, a^i; ζ)`` (V-Deco) or another signal (baselines).
     uses_truncated_estimator: ClassVar[bool] = True
 
+    #: The truncated ``R(s, a^i; ζ)``: a second estimator of the learner's class, on the own action.
+    truncated: Estimator | None
+
     def _setup_estimators(self) -> None:
         super()._setup_estimators()
-        if not self.uses_truncated_estimator:
-            return
-        self.truncated_estimator, self.truncated_optimizer = self._make_estimator(
-            self.state_dim + flat_dim(self.action_space), self.estimator_seed + 1 + self.agent_index
-        )
+        self.truncated = None
+        if self.uses_truncated_estimator:
+            assert self.joint_action_spaces is not None
+            config = self.estimator_config
+            self.truncated = self.estimator_class(
+                config,
+                self.state_dim,
+                self.joint_action_spaces,
+                self.agent_index,
+                config.seed + 1 + self.agent_index,  # type: ignore[operator]  # set (agent_setup)
+                self.device,
+                joint=False,
+            )
+
+    @property
+    def truncated_estimator(self) -> RewardEstimator:
+        """The network of :attr:`truncated`, ``R(s, a^i; ζ^i)``."""
+        assert self.truncated is not None, f"{type(self).__name__} has no truncated reward estimator"
+        return self.truncated.network
+
+    @property
+    def truncated_optimizer(self) -> th.optim.Optimizer:
+        """The optimiser of :attr:`truncated`."""
+        assert self.truncated is not None, f"{type(self).__name__} has no truncated reward estimator"
+        return self.truncated.optimizer
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "truncated"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, tensors = super()._get_torch_save_params()
@@ -58,18 +85,8 @@ class VDeco(DecoOnPolicyAlgorithm):
         r_hat = self._training_rewards()
         fit = self.truncated_fit_data(r_hat)
         if fit is not None:
-            inputs, targets, n_samples = fit
-            loss = fit_regression(
-                self.truncated_estimator,
-                self.truncated_optimizer,
-                inputs,
-                targets,
-                n_samples,
-                self.estimator_batch_size,
-                self.estimator_max_grad_norm,
-                normalized=self.estimator_step == "nlms",
-            )
-            self.record_truncated_fit(loss)
+            assert self.truncated is not None
+            self.record_truncated_fit(self.truncated.fit(*fit))
         self.finish_rollout_with(r_hat)
 
     def truncated_fit_data(self, r_hat: np.ndarray) -> tuple[th.Tensor, th.Tensor, int] | None:
@@ -86,11 +103,11 @@ class VDeco(DecoOnPolicyAlgorithm):
         :return: the fit's inputs, targets and number of samples to draw; None where the actor's reward is
             another signal (the baselines)
         """
-        if not self.uses_truncated_estimator:
+        if self.truncated is None:
             return None
-        self._set_rate(self.truncated_optimizer, self.estimator_learning_rate)
+        self.truncated.set_rate(self._step)
         targets = self._tensor(r_hat.reshape(-1).astype(np.float32))
-        return self._truncated_inputs(), targets, self.estimator_epochs * len(targets)
+        return self._truncated_inputs(), targets, self.truncated.config.epochs * len(targets)
 
     def _truncated_inputs(self) -> th.Tensor:
         """:return: ``(n_steps * n_envs, state_dim + own action size)`` the inputs ``[s, a^i]`` of ``R(s, a^i; ζ)``"""
@@ -142,5 +159,5 @@ class VDeco(DecoOnPolicyAlgorithm):
         :param r_hat: ``(n_steps, n_envs)`` the critic's reward
         :return: the actor's reward, same shape
         """
-        with th.no_grad():
-            return self.truncated_estimator(self._truncated_inputs()).cpu().numpy()
+        assert self.truncated is not None
+        return self.truncated.predict(self._truncated_inputs())
