@@ -9,6 +9,7 @@ from sb3_deco.common.base_algorithm import TrainingDivergedError
 from sb3_deco.common.callbacks import TeamCallback, TeamCheckpointCallback, TeamEvalCallback
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.distributed_team import DistributedDecoTeam, NullPolicy
+from sb3_deco.common.estimator_config import EstimatorConfig
 from sb3_deco.common.team import DecoTeam
 from sb3_deco.qdeco import QDeco, QDecoJointCritic
 from sb3_deco.vdeco import VDeco
@@ -18,6 +19,7 @@ __all__ = [
     "ConsensusManager",
     "DecoTeam",
     "DistributedDecoTeam",
+    "EstimatorConfig",
     "NullPolicy",
     "QCentral",
     "QDeco",

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_deco import DecoTeam, QDeco, QIndependent, VDeco
+from sb3_deco import DecoTeam, EstimatorConfig, QDeco, QIndependent, VDeco
 from sb3_deco.common.linear_features import FeatureTableRegressor
 from sb3_deco.common.reward_estimators import RewardEstimator, fit_regression
 from sb3_deco.common.schedules import StepDecay
@@ -28,9 +28,11 @@ def test_the_realisable_instance_puts_the_team_reward_in_the_span_of_phi():
     assert paper.reward_weights is None and not paper.realisable
 
 
-def run(algo, **options):
+def run(algo, learning_rate=None, **linear_options):
     env = random_mdp.parallel_env(**KW)
-    kwargs = {**online_linear_kwargs(env, StepDecay(2.0, 0.5), StepDecay(1.0, 0.6)), **options}
+    kwargs = online_linear_kwargs(env, StepDecay(2.0, 0.5), StepDecay(1.0, 0.6), **linear_options)
+    if learning_rate is not None:
+        kwargs["learning_rate"] = learning_rate
     team = DecoTeam(algo, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), n_envs=1, seed=7, **kwargs)
     team.learn(100)
     out = {"theta": [], "critic": [], "mu": [], "lambda": []}
@@ -63,7 +65,7 @@ def test_the_actor_warmup_changes_only_the_actor():
 
 def test_mu_on_the_estimate_is_refused_without_an_estimator():
     with pytest.raises(ValueError, match=r"mu_source='estimate' needs a critic trained on R\(s, a; λ\); QIndependent"):
-        DecoTeam(QIndependent, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), mu_source="estimate")
+        DecoTeam(QIndependent, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator={"mu_source": "estimate"})
 
 
 def test_nlms_takes_the_normalised_lms_step():
@@ -86,8 +88,8 @@ def test_nlms_takes_the_normalised_lms_step():
 
 def test_nlms_is_refused_for_an_mlp_estimator():
     with pytest.raises(ValueError, match="needs a linear estimator"):
-        DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator_step="nlms")
+        DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator={"step": "nlms"})
     with pytest.raises(ValueError, match="EstimatorConfig.step must be one of"):
-        DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator_step="adam")
+        DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator=EstimatorConfig(step="adam"))
     linear = RewardEstimator(3, net_arch=[])
     assert float(linear.sample_gradient_sq_norm(th.tensor([[1.0, 2.0, 0.0]]))) == 6.0  # ‖x‖² + the bias

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import networkx as nx
 import pytest
@@ -94,7 +95,7 @@ def test_fits_that_do_not_qualify_say_why():
     assert fit_obstacle(list(make_team(estimator_kwargs={"architecture": "pooled"}).models.values())) is None
     other = make_team()
     model = other.models[other.agents[1]]
-    model.reward_estimator = OwnEstimator(model.reward_estimator.input_dim)
+    model.estimator.network = OwnEstimator(model.reward_estimator.input_dim)
     assert fit_obstacle(list(other.models.values())) == "the OwnEstimator estimator (stacked fits need MLPs)"
     streams = make_team(rng_streams="agent")
     assert fit_obstacle(list(streams.models.values())) == "each agent draws from its own random streams"
@@ -105,8 +106,9 @@ def test_fits_that_do_not_qualify_say_why():
     own = list(make_team(OwnRolloutEnd).models.values())
     assert truncated_fit_obstacle(own) == "OwnRolloutEnd has its own finish_rollout()"
     team = make_team()
-    team.models[team.agents[2]].estimator_batch_size = 32
-    assert fit_obstacle(list(team.models.values())) == "different estimator_batch_size"
+    estimator = team.models[team.agents[2]].estimator
+    estimator.config = dataclasses.replace(estimator.config, batch_size=32)
+    assert fit_obstacle(list(team.models.values())) == "different estimator batch_size"
     start = [m.reward_estimator.parameters_vector() for m in team.models.values()]
     team.learn(32)  # and fits agent by agent
     after = [m.reward_estimator.parameters_vector() for m in team.models.values()]

@@ -21,13 +21,13 @@ from sb3_deco.common.buffers import DecoRolloutBuffer
 from sb3_deco.common.estimator_config import restore_estimator_config
 from sb3_deco.common.load_checks import class_path
 from sb3_deco.common.normalization import AgentNormalizer
+from sb3_deco.common.schedules import Warmup
 from sb3_deco.common.utils import flat_dim
 
 #: The learner these functions take: a :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`, whose methods
 #: they are. Annotated loosely, because base_algorithm imports this module (a typed import would be a cycle).
 Learner = Any
 
-MU_SOURCES = ("reward", "estimate")
 OBJECTIVES = ("discounted", "average")
 #: The mixed critics' shared initial value is drawn from the estimator config's ``seed + CRITIC_SEED_OFFSET``.
 CRITIC_SEED_OFFSET = 7919
@@ -53,20 +53,16 @@ def check_settings(model: Learner, objective: str, critic_input: str) -> None:
         )
 
 
-def check_reward_settings(model: Learner, mu_source: str, actor_warmup_steps: int, q_advantage: str) -> None:
+def check_reward_settings(model: Learner, q_advantage: str) -> None:
     """
-    :param mu_source: the ``mu_source`` argument
-    :param actor_warmup_steps: the ``actor_warmup_steps`` argument
     :param q_advantage: the ``q_advantage`` argument
     :raises ValueError: for a value outside its choices, or ``mu_source="estimate"`` without a critic on ``r̂``
     """
-    if mu_source not in MU_SOURCES:
-        raise ValueError(f"mu_source must be one of {MU_SOURCES}, got {mu_source!r}")
-    if mu_source == "estimate" and not (model.uses_reward_estimator and model.reward_source == "estimate"):
+    if model.estimator_config.mu_source == "estimate" and not (
+        model.uses_reward_estimator and model.reward_source == "estimate"
+    ):
         has = "no reward estimator" if not model.uses_reward_estimator else f"a critic on {model.reward_source} rewards"
         raise ValueError(f"mu_source='estimate' needs a critic trained on R(s, a; λ); {type(model).__name__} has {has}")
-    if int(actor_warmup_steps) != actor_warmup_steps or actor_warmup_steps < 0:
-        raise ValueError(f"actor_warmup_steps must be an integer >= 0, got {actor_warmup_steps!r}")
     if q_advantage not in Q_ADVANTAGES:
         raise ValueError(f"q_advantage must be one of {Q_ADVANTAGES}, got {q_advantage!r}")
 
@@ -113,6 +109,9 @@ def setup_model(model: Learner) -> None:
     """
     # After a load, the config is the saved one (or, in an older file, made of the flat options saved).
     model.estimator_config = restore_estimator_config(model.__dict__)
+    warmup = model.__dict__.pop("actor_warmup_steps", 0)  # a file saved before the warm-up became a schedule
+    if warmup:
+        model.learning_rate = Warmup(model.learning_rate, warmup)
     model._setup_lr_schedule()
     model.critic_lr_schedule = FloatSchedule(
         model.learning_rate if model.critic_learning_rate is None else model.critic_learning_rate

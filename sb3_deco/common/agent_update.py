@@ -183,19 +183,16 @@ def standardised_rollout_actions(model: Learner) -> np.ndarray:
 # ------------------------------------------------------------------ the update (step 6)
 def update_learning_rate(model: Learner) -> None:
     """
-    Set the actor's and the critic's learning rates for this update (0 for the actor during the warm-up), and
-    record them.
+    Set the actor's and the critic's learning rates for this update, and record them.
     """
-    # A StepDecay actor counts its steps from the end of the warm-up, so it starts its schedule afresh.
+    # An actor's warm-up is its rate's (schedules.Warmup).
     actor_lr, critic_lr = (
-        rate.at(step) if isinstance(rate, StepDecay) else schedule(model._current_progress_remaining)
-        for rate, schedule, step in (
-            (model.learning_rate, model.lr_schedule, model._step - model.actor_warmup_steps),
-            (model.critic_learning_rate, model.critic_lr_schedule, model._step),
+        rate.at(model._step) if isinstance(rate, StepDecay) else schedule(model._current_progress_remaining)
+        for rate, schedule in (
+            (model.learning_rate, model.lr_schedule),
+            (model.critic_learning_rate, model.critic_lr_schedule),
         )
     )
-    if model._step <= model.actor_warmup_steps:
-        actor_lr = 0.0  # warm-up: critics and estimators learn first
     model.logger.record("train/learning_rate", actor_lr)
     model.logger.record("train/critic_learning_rate", critic_lr)
     actor_group, critic_group = model.policy.optimizer.param_groups

@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import pathlib
-from collections.abc import Sequence
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -41,7 +40,6 @@ from stable_baselines3.common.utils import obs_as_tensor
 from sb3_deco.common import agent_rng, agent_setup, agent_update, divergence, estimation, param_checks
 from sb3_deco.common.agent_setup import CRITIC_INPUTS as CRITIC_INPUTS
 from sb3_deco.common.agent_setup import CRITIC_SEED_OFFSET as CRITIC_SEED_OFFSET
-from sb3_deco.common.agent_setup import MU_SOURCES as MU_SOURCES
 from sb3_deco.common.agent_setup import OBJECTIVES as OBJECTIVES
 from sb3_deco.common.agent_setup import Q_ADVANTAGES as Q_ADVANTAGES
 from sb3_deco.common.buffers import DecoRolloutBuffer
@@ -49,11 +47,13 @@ from sb3_deco.common.critics import CompatibleQCritic
 from sb3_deco.common.divergence import DIVERGENCE_ADVICE as DIVERGENCE_ADVICE
 from sb3_deco.common.divergence import TrainingDivergedError as TrainingDivergedError
 from sb3_deco.common.estimation import Estimator
+from sb3_deco.common.estimator_config import MU_SOURCES as MU_SOURCES
 from sb3_deco.common.estimator_config import EstimatorConfig, resolve_estimator_config
 from sb3_deco.common.load_checks import check_model_file
 from sb3_deco.common.normalization import AgentNormalizer, normalize_config
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
 from sb3_deco.common.reward_estimators import RewardEstimator
+from sb3_deco.common.schedules import deprecated_warmup
 from sb3_deco.common.utils import flat_dim
 
 SelfDeco = TypeVar("SelfDeco", bound="DecoOnPolicyAlgorithm")
@@ -66,6 +66,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
 
     :param policy: the policy model to use (``"MlpPolicy"`` or a :class:`DecoPolicy` subclass)
     :param env: the agent's VecEnv view, given by :class:`~sb3_deco.common.team.DecoTeam`
+        (:class:`~sb3_deco.common.agent_vec_env.AgentVecEnv`), which also carries the agent's place in the team: the
+        global state's space ``state_space``, every agent's action space ``joint_action_spaces``, ``agent_index``
     :param learning_rate: actor learning rate: constant, a schedule of the progress remaining, or a
         :class:`~sb3_deco.common.schedules.StepDecay` on the step count (the paper's ``β_t = 1/t^0.95``)
     :param critic_learning_rate: critic learning rate, of the same kinds; the actor's when None
@@ -89,12 +91,6 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         or a dict of its fields): their networks, fits, replay, ``μ``'s rate and the seed of the shared ``λ``. The
         former flat keywords (``estimator_learning_rate=``, ``estimator_kwargs=``, ``mu_learning_rate=``, ...) are
         still taken, with a ``DeprecationWarning``
-    :param mu_source: what ``μ`` tracks: ``"reward"`` (the agent's own ``r^i``, Alg. 1 line 7 as written; ``r̄``
-        for the Central baselines) or ``"estimate"`` (``r̂ = R(s, a; λ^i)`` on the same samples, before the local
-        fit: the estimate the critic's TD error pairs ``μ`` with; Deco and Decentral only)
-    :param actor_warmup_steps: the actor's rate is 0 for the first this many steps per env copy, while critics,
-        estimators and ``μ`` learn (0 is the paper's listing). A ``StepDecay`` actor rate then starts
-        its schedule afresh: step ``t`` uses ``β_{t − T0}``, so the first actor step reads a trained critic
     :param normalize: running normalisation of the actor's observation, the global state and the rewards (off by
         default): ``True``, or a dict of some of ``obs``, ``reward``, ``clip_obs``, ``clip_reward``, ``epsilon``
         (:mod:`~sb3_deco.common.normalization`); the statistics are saved with the agent and used by ``predict``
@@ -103,9 +99,6 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param q_advantage: Q variants: the first term of Eq. 5's advantage, ``"critic"`` (``Q(s, a^i)``, Eq. 5 as
         written), ``"return"`` (its TD(λ) target) or ``"auto"`` (the library's choice: ``"return"`` for every
         action type and critic, from the studies in docs/decisions.md; see :class:`~sb3_deco.QDeco`)
-    :param state_space: the global state's space (taken from the team's view when None)
-    :param joint_action_spaces: every agent's action space, in agent order (from the view when None)
-    :param agent_index: this agent's index in ``possible_agents`` (from the view when None)
     :param stats_window_size: window of the episode statistics
     :param tensorboard_log: TensorBoard folder (set by the team)
     :param policy_kwargs: keyword arguments of the policy
@@ -113,7 +106,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     :param seed: seed of this agent's networks (the team gives ``seed + i``)
     :param device: torch device
     :param _init_setup_model: build the networks at construction
-    :param deprecated_estimator_options: the former flat keywords of ``estimator`` (see there)
+    :param deprecated: the former flat keywords of ``estimator`` (see there), and ``actor_warmup_steps=T0``, now
+        ``learning_rate=Warmup(rate, T0)`` (:class:`~sb3_deco.common.schedules.Warmup`)
     """
 
     policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy, "CnnPolicy": DecoCnnPolicy}  # type: ignore[assignment]
@@ -166,14 +160,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         critic_input: str = "state",
         estimator: EstimatorConfig | dict[str, Any] | None = None,
         normalize: bool | dict[str, Any] | None = False,
-        mu_source: str = "reward",
-        actor_warmup_steps: int = 0,
         n_baseline_samples: int = 16,
         critic_epochs: int = 0,
         q_advantage: str = "auto",
-        state_space: spaces.Space | None = None,
-        joint_action_spaces: Sequence[spaces.Space] | None = None,
-        agent_index: int | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -181,9 +170,10 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         seed: int | None = None,
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
-        **deprecated_estimator_options: Any,
+        **deprecated: Any,
     ):
         # Out-of-range numbers fail here, by name, not in the middle of a rollout.
+        learning_rate = deprecated_warmup(learning_rate, deprecated, type(self).__name__)
         param_checks.check_learner_numbers(locals())
         super().__init__(
             policy,  # type: ignore[arg-type]
@@ -205,7 +195,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
             device=device,
             _init_setup_model=False,
         )
-        config = resolve_estimator_config(estimator, deprecated_estimator_options, type(self).__name__)
+        config = resolve_estimator_config(estimator, deprecated, type(self).__name__)
         agent_setup.check_settings(self, objective, critic_input)
         self.critic_learning_rate = critic_learning_rate
         self.batch_size = batch_size
@@ -217,8 +207,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         #: The reward estimators' settings; a learner built alone draws ``λ`` from seed 0.
         self.estimator_config = config if config.seed is not None else dataclasses.replace(config, seed=0)
         self.normalize = normalize_config(normalize)
-        agent_setup.check_reward_settings(self, mu_source, actor_warmup_steps, q_advantage)
-        self.mu_source, self.actor_warmup_steps = mu_source, int(actor_warmup_steps)
+        agent_setup.check_reward_settings(self, q_advantage)
         #: Running statistics of the inputs and rewards (None unless ``normalize``); kept by a reload.
         self.normalizer: AgentNormalizer | None = None
         self.n_baseline_samples = n_baseline_samples
@@ -231,16 +220,17 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         #: This agent's own (torch, numpy) random states, or None to draw from the global streams as SB3 does
         #: (:meth:`own_random_streams`).
         self._rng_streams: tuple[th.Tensor, dict[str, Any]] | None = None
-        self.state_space = state_space if state_space is not None else getattr(env, "state_space", None)
-        if joint_action_spaces is None:
-            joint_action_spaces = getattr(env, "joint_action_spaces", None)
+        # The team's view of the env carries the agent's place in the team (AgentVecEnv).
+        self.state_space: spaces.Space | None = getattr(env, "state_space", None)
+        joint_action_spaces = getattr(env, "joint_action_spaces", None)
         self.joint_action_spaces = list(joint_action_spaces) if joint_action_spaces is not None else None
-        self.agent_index = agent_index if agent_index is not None else getattr(env, "agent_index", 0)
+        self.agent_index: int = getattr(env, "agent_index", 0)
         if env is not None:
             if self.state_space is None or self.joint_action_spaces is None:
                 raise ValueError(
                     f"{type(self).__name__} needs the global state and joint action spaces: build it through "
-                    "sb3_deco.DecoTeam(...), or pass state_space and joint_action_spaces"
+                    "sb3_deco.DecoTeam(...), or give it an env with state_space, joint_action_spaces and agent_index "
+                    "(as sb3_deco.common.agent_vec_env.AgentVecEnv has)"
                 )
             self._check_spaces()
             if _init_setup_model:  # not for load's placeholder, whose settings are the defaults
@@ -302,13 +292,15 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     @property
     def reward_estimator(self) -> RewardEstimator:
         """The network of :attr:`estimator`, ``R(s, a; λ^i)``."""
-        assert self.estimator is not None, f"{type(self).__name__} has no reward estimator"
+        if self.estimator is None:
+            raise AttributeError(f"{type(self).__name__} has no reward estimator")
         return self.estimator.network
 
     @property
     def estimator_optimizer(self) -> th.optim.Optimizer:
         """The optimiser of :attr:`estimator`."""
-        assert self.estimator is not None, f"{type(self).__name__} has no reward estimator"
+        if self.estimator is None:
+            raise AttributeError(f"{type(self).__name__} has no reward estimator")
         return self.estimator.optimizer
 
     def save(self, path: str | pathlib.Path | io.BufferedIOBase, *args: Any, **kwargs: Any) -> None:

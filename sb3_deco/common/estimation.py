@@ -361,7 +361,7 @@ def local_fit_data(model: Learner, block: int, n_blocks: int) -> tuple[th.Tensor
     if block == 0:
         # Only the Central baselines see the team reward; everyone else tracks its own.
         source = buf.flat("team_rewards") if model.reward_source == "team" else rewards
-        if model.mu_source == "estimate":
+        if estimator is not None and estimator.config.mu_source == "estimate":
             source = estimator.predict(model._estimator_inputs())
         rate = rate_at(model.estimator_config.mu_learning_rate, model._step)
         model.mu = float(track_average(model.mu, float(source.mean()), rate))

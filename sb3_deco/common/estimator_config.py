@@ -34,9 +34,12 @@ FLAT_KEYWORDS = {
     "estimator_max_grad_norm": "max_grad_norm",
     "estimator_step": "step",
     "mu_learning_rate": "mu_learning_rate",
+    "mu_source": "mu_source",
     "estimator_seed": "seed",
     "estimator_neighbours": "neighbours",
 }
+#: What ``μ`` can track.
+MU_SOURCES = ("reward", "estimate")
 #: The fields that hold classes.
 CLASS_FIELDS = ("activation_fn", "optimizer_class")
 #: The keys of the former ``estimator_kwargs`` that are fields; the others go to ``architecture_kwargs``.
@@ -75,6 +78,10 @@ class EstimatorConfig:
     :param optimizer_class: the fit's optimiser (plain SGD by default, so that no moments need mixing)
     :param optimizer_kwargs: its keywords besides the learning rate
     :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ`` (constant or ``StepDecay``)
+    :param mu_source: what ``μ`` tracks: ``"reward"`` (the agent's own ``r^i``, Alg. 1 line 7 as written; ``r̄``
+        for the Central baselines) or ``"estimate"`` (``r̂ = R(s, a; λ^i)`` on the same samples, before the local
+        fit: the estimate the critic's TD error pairs ``μ`` with; Deco and Decentral only). An option of the online
+        linear study (:mod:`sb3_deco.contrib.linear`)
     :param seed: seed of the shared initial ``λ`` (the same for every agent, so that averaging is meaningful);
         None: a team draws one from its seed, a learner built alone uses 0
     :param neighbours: the agents (indices in ``possible_agents``) whose actions ``R`` reads besides this agent's
@@ -97,6 +104,7 @@ class EstimatorConfig:
     optimizer_class: type[th.optim.Optimizer] = th.optim.SGD
     optimizer_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
     mu_learning_rate: float | StepDecay = 0.1
+    mu_source: str = "reward"
     seed: int | None = None
     neighbours: Sequence[int] | None = None
 
@@ -110,6 +118,8 @@ class EstimatorConfig:
             check_number("EstimatorConfig.max_grad_norm", self.max_grad_norm, 0.0, low_open=True, allow_inf=True)
         if self.step not in ESTIMATOR_STEPS:
             raise ValueError(f"EstimatorConfig.step must be one of {ESTIMATOR_STEPS}, got {self.step!r}")
+        if self.mu_source not in MU_SOURCES:
+            raise ValueError(f"EstimatorConfig.mu_source must be one of {MU_SOURCES}, got {self.mu_source!r}")
         if self.architecture not in ESTIMATOR_ARCHITECTURES:
             raise ValueError(
                 f"EstimatorConfig.architecture (the estimator architecture) must be one of {ESTIMATOR_ARCHITECTURES}, "

@@ -7,6 +7,7 @@ instead, so they must continue where they were after a save and reload, or acros
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 
@@ -56,3 +57,54 @@ class StepDecay:
 def rate_at(rate: float | StepDecay, t: int) -> float:
     """:return: a constant rate, or a :class:`StepDecay`'s rate at step ``t``"""
     return rate.at(t) if isinstance(rate, StepDecay) else float(rate)
+
+
+class Warmup(StepDecay):
+    """
+    A learning rate that is 0 for the first ``steps`` steps (per env copy), then ``rate``: the actor's warm-up of the
+    online linear study, while the critics, estimators and ``μ`` learn first (0 steps is the paper's listing). A
+    ``StepDecay`` rate starts its schedule afresh at the end of the warm-up: step ``t`` uses ``β_{t − steps}``, so the
+    first actor step reads a trained critic.
+
+    :param rate: the rate after the warm-up: a constant or a :class:`StepDecay`
+    :param steps: the warm-up's length, ``T0 ≥ 0``
+    """
+
+    def __init__(self, rate: float | StepDecay, steps: int):
+        if int(steps) != steps or steps < 0:
+            raise ValueError(f"Warmup steps must be an integer >= 0, got {steps!r}")
+        if not isinstance(rate, StepDecay) and (callable(rate) or float(rate) < 0):
+            raise ValueError(f"Warmup needs a constant rate >= 0 or a StepDecay, got {rate!r}")
+        self.rate, self.steps = rate, int(steps)
+
+    def at(self, t: int) -> float:
+        """:return: 0 during the warm-up, then the rate at step ``t − steps``"""
+        return 0.0 if int(t) <= self.steps else rate_at(self.rate, int(t) - self.steps)
+
+    def __repr__(self) -> str:
+        return f"Warmup({self.rate!r}, steps={self.steps})"
+
+    def __eq__(self, other: Any) -> bool:
+        return isinstance(other, Warmup) and (self.rate, self.steps) == (other.rate, other.steps)
+
+    def __hash__(self) -> int:
+        return hash((self.rate, self.steps))
+
+
+def deprecated_warmup(learning_rate: Any, options: dict[str, Any], owner: str) -> Any:
+    """
+    :param learning_rate: the actor's ``learning_rate``
+    :param options: a learner's deprecated keywords; ``actor_warmup_steps`` is taken out of it
+    :param owner: the learner's class name, for the warning
+    :return: the rate, in a :class:`Warmup` where ``actor_warmup_steps`` was passed
+    """
+    if "actor_warmup_steps" not in options:
+        return learning_rate
+    steps = options.pop("actor_warmup_steps")
+    warnings.warn(
+        f"{owner}: actor_warmup_steps= is deprecated; pass learning_rate=Warmup(rate, steps) "
+        "(sb3_deco.common.schedules.Warmup)",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    return Warmup(learning_rate, steps) if steps else learning_rate

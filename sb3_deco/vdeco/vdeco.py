@@ -59,13 +59,15 @@ class VDeco(DecoOnPolicyAlgorithm):
     @property
     def truncated_estimator(self) -> RewardEstimator:
         """The network of :attr:`truncated`, ``R(s, a^i; ζ^i)``."""
-        assert self.truncated is not None, f"{type(self).__name__} has no truncated reward estimator"
+        if self.truncated is None:
+            raise AttributeError(f"{type(self).__name__} has no truncated reward estimator")
         return self.truncated.network
 
     @property
     def truncated_optimizer(self) -> th.optim.Optimizer:
         """The optimiser of :attr:`truncated`."""
-        assert self.truncated is not None, f"{type(self).__name__} has no truncated reward estimator"
+        if self.truncated is None:
+            raise AttributeError(f"{type(self).__name__} has no truncated reward estimator")
         return self.truncated.optimizer
 
     def _excluded_save_params(self) -> list[str]:

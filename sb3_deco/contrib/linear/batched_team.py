@@ -32,10 +32,11 @@ import torch as th
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.consensus import ConsensusManager
+from sb3_deco.common.estimator_config import EstimatorConfig
 from sb3_deco.common.linear_features import LinearFeaturePolicy, feature_logits
 from sb3_deco.common.losses import counterfactual_advantage, critic_loss, policy_gradient_loss, track_average
 from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, NLMS_EPSILON
-from sb3_deco.common.schedules import StepDecay, rate_at
+from sb3_deco.common.schedules import StepDecay, Warmup, rate_at
 
 if TYPE_CHECKING:
     from sb3_deco_envs.random_mdp import RandomNetworkedMDP
@@ -62,6 +63,9 @@ def online_linear_kwargs(
     joint_features: np.ndarray | None = None,
     estimator_features: np.ndarray | None = None,
     own_estimator_features: np.ndarray | None = None,
+    mu_source: str = "reward",
+    actor_warmup_steps: int = 0,
+    estimator_step: str = "sgd",
 ) -> dict[str, Any]:
     """
     The per-agent ``DecoTeam`` settings of the paper's online linear experiment: ``n_steps=1``, one epoch, plain
@@ -76,6 +80,10 @@ def online_linear_kwargs(
     :param estimator_features: ``(S, A^N, K')`` the table of ``R(s, a; λ)`` (``joint_features`` by default)
     :param own_estimator_features: ``(N, S, A, L')`` the table of V-Deco's ``R(s, a^i; ζ)`` (the policy's
         ``f(s, a^i)`` by default, as the paper)
+    :param mu_source: the study's option of what ``μ`` tracks (``EstimatorConfig.mu_source``)
+    :param actor_warmup_steps: the study's actor warm-up: the actor's rate is 0 for this many steps
+        (:class:`~sb3_deco.common.schedules.Warmup`)
+    :param estimator_step: ``"sgd"`` or ``"nlms"``, the estimators' step (``EstimatorConfig.step``)
     :return: keyword arguments of ``DecoTeam(algo_class, env, graph, n_envs=1, **kwargs)``
     """
     phi = env.reward_features_flat if joint_features is None else np.asarray(joint_features)
@@ -95,15 +103,20 @@ def online_linear_kwargs(
         ent_coef=0.0,
         vf_coef=0.5,
         max_grad_norm=float("inf"),
-        learning_rate=actor_rate,
+        learning_rate=Warmup(actor_rate, actor_warmup_steps) if actor_warmup_steps else actor_rate,
         critic_learning_rate=critic_rate,
-        estimator_learning_rate=squared_error_rate(critic_rate),
-        mu_learning_rate=critic_rate,
-        estimator_epochs=1,
-        estimator_batch_size=1,
-        estimator_buffer_size=0,
-        estimator_max_grad_norm=None,  # plain SGD, as the listing (and the batched path)
-        estimator_kwargs=dict(architecture="features", joint_features=phi_estimator, own_features=own),
+        estimator=EstimatorConfig(
+            learning_rate=squared_error_rate(critic_rate),
+            mu_learning_rate=critic_rate,
+            mu_source=mu_source,
+            epochs=1,
+            batch_size=1,
+            buffer_size=0,
+            max_grad_norm=None,  # plain SGD, as the listing (and the batched path)
+            step=estimator_step,
+            architecture="features",
+            architecture_kwargs=dict(joint_features=phi_estimator, own_features=own),
+        ),
     )
 
 
