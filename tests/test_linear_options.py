@@ -15,6 +15,10 @@ from sb3_deco_envs import random_mdp
 KW = dict(n_agents=5, n_states=6, seed=3)
 
 
+def make_env():
+    return random_mdp.parallel_env(**KW)
+
+
 def test_the_realisable_instance_puts_the_team_reward_in_the_span_of_phi():
     env = random_mdp.parallel_env(realisable=True, **KW)
     paper = random_mdp.parallel_env(**KW)
@@ -65,7 +69,7 @@ def test_the_actor_warmup_changes_only_the_actor():
 
 def test_mu_on_the_estimate_is_refused_without_an_estimator():
     with pytest.raises(ValueError, match=r"mu_source='estimate' needs a critic trained on R\(s, a; λ\); QIndependent"):
-        DecoTeam(QIndependent, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator={"mu_source": "estimate"})
+        DecoTeam(QIndependent, make_env, nx.cycle_graph(5), estimator={"mu_source": "estimate"})
 
 
 def test_nlms_takes_the_normalised_lms_step():
@@ -88,8 +92,8 @@ def test_nlms_takes_the_normalised_lms_step():
 
 def test_nlms_is_refused_for_an_mlp_estimator():
     with pytest.raises(ValueError, match="needs a linear estimator"):
-        DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator={"step": "nlms"})
+        DecoTeam(QDeco, make_env, nx.cycle_graph(5), estimator={"step": "nlms"})
     with pytest.raises(ValueError, match="EstimatorConfig.step must be one of"):
-        DecoTeam(QDeco, lambda: random_mdp.parallel_env(**KW), nx.cycle_graph(5), estimator=EstimatorConfig(step="adam"))
+        DecoTeam(QDeco, make_env, nx.cycle_graph(5), estimator=EstimatorConfig(step="adam"))
     linear = RewardEstimator(3, net_arch=[])
     assert float(linear.sample_gradient_sq_norm(th.tensor([[1.0, 2.0, 0.0]]))) == 6.0  # ‖x‖² + the bias
