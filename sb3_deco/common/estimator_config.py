@@ -127,6 +127,7 @@ class EstimatorConfig:
             )
         if isinstance(self.net_arch, str) or not all(isinstance(w, Integral) and w > 0 for w in self.net_arch):
             raise ValueError(f"EstimatorConfig.net_arch must be a list of positive layer sizes, got {self.net_arch!r}")
+        self.net_arch = [int(w) for w in self.net_arch]  # one form, whichever sequence was given (and saved)
         for name in ("architecture_kwargs", "optimizer_kwargs"):
             if not isinstance(getattr(self, name), Mapping):
                 raise ValueError(f"EstimatorConfig.{name} must be a dict, got {getattr(self, name)!r}")
@@ -142,17 +143,25 @@ class EstimatorConfig:
     @classmethod
     def make(cls, value: EstimatorConfig | Mapping[str, Any] | None) -> EstimatorConfig:
         """
-        :param value: a config, a dict of its fields, or None (the defaults)
+        :param value: a config, a dict of its fields (as :meth:`to_dict` gives them, classes as text included), or
+            None (the defaults)
         :return: the config
-        :raises ValueError: for a dict key that is no field, naming it
+        :raises ValueError: for a dict key that is no field, or a class given as text outside torch (never imported)
         """
         if isinstance(value, EstimatorConfig):
             return value
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(value or {}) - fields)
+        fields = dict(value or {})
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(fields) - known)
         if unknown:
-            raise ValueError(f"estimator= has no field(s) {unknown}; the fields are {sorted(fields)}")
-        return cls(**dict(value or {}))
+            raise ValueError(f"estimator= has no field(s) {unknown}; the fields are {sorted(known)}")
+        for name in CLASS_FIELDS:
+            if isinstance(fields.get(name), str):
+                module, _, qualname = fields[name].partition(":")
+                if module.split(".")[0] != "torch":
+                    raise ValueError(f"EstimatorConfig.{name}: {fields[name]!r} is not a torch class")
+                fields[name] = getattr(importlib.import_module(module), qualname)
+        return cls(**fields)
 
     def to_dict(self) -> dict[str, Any]:
         """
@@ -164,25 +173,7 @@ class EstimatorConfig:
             cls = out[name]
             if isinstance(cls, type) and cls.__module__.split(".")[0] == "torch":
                 out[name] = f"{cls.__module__}:{cls.__qualname__}"
-        if not isinstance(out["net_arch"], list):
-            out["net_arch"] = list(out["net_arch"])
         return out
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> EstimatorConfig:
-        """
-        :param data: what :meth:`to_dict` gave
-        :return: the config
-        :raises ValueError: for a class given as text outside torch (never imported)
-        """
-        fields = dict(data)
-        for name in CLASS_FIELDS:
-            if isinstance(fields.get(name), str):
-                module, _, qualname = fields[name].partition(":")
-                if module.split(".")[0] != "torch":
-                    raise ValueError(f"EstimatorConfig.{name}: {fields[name]!r} is not a torch class")
-                fields[name] = getattr(importlib.import_module(module), qualname)
-        return cls.make(fields)
 
 
 def flat_estimator_options(
@@ -266,5 +257,5 @@ def restore_estimator_config(attributes: dict[str, Any]) -> EstimatorConfig:
         return value
     fields, _ = flat_estimator_options(**flat)
     if isinstance(value, Mapping):
-        return dataclasses.replace(EstimatorConfig.from_dict(value), **fields)
+        return dataclasses.replace(EstimatorConfig.make(value), **fields)
     return EstimatorConfig(**fields)
