@@ -120,6 +120,19 @@ ESTIMATOR_STEPS = ("sgd", "nlms")
 NLMS_EPSILON = 1e-6
 
 
+def squared_errors(predictions: th.Tensor, targets: th.Tensor, gradient_sq_norm: th.Tensor | None = None) -> th.Tensor:
+    """
+    Each sample's loss in an estimator's fit, shared by the per-agent, stacked and batched linear fits.
+
+    :param predictions: the estimates
+    :param targets: their targets (no gradient flows through them)
+    :param gradient_sq_norm: ``‖∂R/∂w‖²`` per sample for normalised LMS (None: plain squared error)
+    :return: ``(r − R)²``, divided by ``ε + ‖∂R/∂w‖²`` for normalised LMS
+    """
+    errors = (targets.detach() - predictions) ** 2
+    return errors if gradient_sq_norm is None else errors / (NLMS_EPSILON + gradient_sq_norm)
+
+
 def fit_regression(
     model: nn.Module,
     optimizer: th.optim.Optimizer,
@@ -156,8 +169,8 @@ def fit_regression(
         predictions = model(inputs[idx])
         if normalized:
             with th.no_grad():
-                scale = NLMS_EPSILON + model.sample_gradient_sq_norm(inputs[idx])  # type: ignore[operator]
-            loss = ((predictions - targets[idx]) ** 2 / scale).mean()
+                gradient_sq_norm = model.sample_gradient_sq_norm(inputs[idx])  # type: ignore[operator]
+            loss = squared_errors(predictions, targets[idx], gradient_sq_norm).mean()
             mse = nn.functional.mse_loss(predictions.detach(), targets[idx]).item()
         else:
             loss = nn.functional.mse_loss(predictions, targets[idx])

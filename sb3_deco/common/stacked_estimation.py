@@ -22,7 +22,7 @@ from torch import nn
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.estimation import Estimator
-from sb3_deco.common.reward_estimators import NLMS_EPSILON, AgentPooledEstimator, RewardEstimator
+from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, squared_errors
 from sb3_deco.common.stacked_update import (
     ELEMENTWISE_OPTIMIZERS,
     _is_mlp,
@@ -263,11 +263,12 @@ def fit_regression_stacked(
         idx = order[:, start : start + batch_size]
         x = th.stack([agent_inputs[rows] for agent_inputs, rows in zip(inputs, idx, strict=True)])
         y = th.stack([agent_targets[rows] for agent_targets, rows in zip(targets, idx, strict=True)])
-        squared = (_stacked_forward(stack, estimators[0], x) - y) ** 2
+        predictions = _stacked_forward(stack, estimators[0], x)
+        squared = squared_errors(predictions, y)
         if normalized:
             with th.no_grad():
-                scale = NLMS_EPSILON + estimators[0].sample_gradient_sq_norm(x)
-            loss = (squared / scale).mean(dim=1)
+                gradient_sq_norm = estimators[0].sample_gradient_sq_norm(x)
+            loss = squared_errors(predictions, y, gradient_sq_norm).mean(dim=1)
             mse = squared.detach().mean(dim=1)
         else:
             loss = squared.mean(dim=1)

@@ -35,7 +35,7 @@ from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.estimator_config import EstimatorConfig
 from sb3_deco.common.linear_features import LinearFeaturePolicy, feature_logits
 from sb3_deco.common.losses import counterfactual_advantage, critic_loss, policy_gradient_loss, track_average
-from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, NLMS_EPSILON
+from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, squared_errors
 from sb3_deco.common.schedules import StepDecay, Warmup, rate_at
 
 if TYPE_CHECKING:
@@ -170,13 +170,14 @@ class BatchedLinearTeam:
         self.algo_class, self.env = algo_class, env
         self.n_agents, self.n_actions = env.n_agents, env.n_actions
         self.rates = {
-            "actor": learning_rate,
+            # The per-agent path's warm-up, the same schedule (0, then β_{t − T0}).
+            "actor": Warmup(learning_rate, actor_warmup_steps) if actor_warmup_steps else learning_rate,
             "critic": critic_learning_rate,
             "estimator": estimator_learning_rate,
             "mu": mu_learning_rate,
         }
         self.ent_coef, self.vf_coef = ent_coef, vf_coef
-        self.mu_source, self.actor_warmup_steps = mu_source, int(actor_warmup_steps)
+        self.mu_source = mu_source
         if estimator_step not in ESTIMATOR_STEPS:
             raise ValueError(f"estimator_step must be one of {ESTIMATOR_STEPS}, got {estimator_step!r}")
         self.nlms = estimator_step == "nlms"
@@ -284,9 +285,6 @@ class BatchedLinearTeam:
         self.t += 1
         self.reward_sum += float(rewards_64.mean())
         rate = {name: rate_at(r, self.t) for name, r in self.rates.items()}
-        rate["actor"] = rate_at(self.rates["actor"], self.t - self.actor_warmup_steps)  # afresh after the warm-up
-        if self.t <= self.actor_warmup_steps:
-            rate["actor"] = 0.0
         phi_sa = self.estimator_features[s, (actions * self._place).sum()]  # (K',)
 
         # 2–3. Local fits interleaved with the consensus rounds, as the team loop's end_rollout does them.
@@ -299,9 +297,7 @@ class BatchedLinearTeam:
                     source = (self.lam @ phi_sa).detach()  # r̂ before this step's fit
                 self.mu = th.as_tensor(track_average(self.mu, source, rate["mu"]))
             if r < blocks and self.lam is not None:
-                errors = critic_loss(rewards, self.lam @ phi_sa)
-                if self.nlms:
-                    errors = errors / (NLMS_EPSILON + phi_sa @ phi_sa)
+                errors = squared_errors(self.lam @ phi_sa, rewards, phi_sa @ phi_sa if self.nlms else None)
                 self._sgd(errors.sum(), [(self.lam, rate["estimator"])])
             if rounds > 0:
                 self._mix()
@@ -354,9 +350,8 @@ class BatchedLinearTeam:
         """A V actor's TD reward: ``R(s, a^i; ζ)`` (V-Deco, fitted here), ``R(s, a; λ)`` (V-Decentral), else ``r``."""
         if self.zeta is not None:
             own = self.own_features[th.arange(self.n_agents), state, actions]  # (N, L')
-            errors = critic_loss(critic_rewards, (self.zeta * own).sum(-1))
-            if self.nlms:
-                errors = errors / (NLMS_EPSILON + (own * own).sum(-1))
+            norm = (own * own).sum(-1) if self.nlms else None
+            errors = squared_errors((self.zeta * own).sum(-1), critic_rewards, norm)
             self._sgd(errors.sum(), [(self.zeta, rate["estimator"])])
             with th.no_grad():
                 return (self.zeta * own).sum(-1)
