@@ -52,7 +52,6 @@ from sb3_deco.common.estimator_config import EstimatorConfig, resolve_estimator_
 from sb3_deco.common.load_checks import check_model_file
 from sb3_deco.common.normalization import AgentNormalizer, normalize_config
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
-from sb3_deco.common.reward_estimators import RewardEstimator
 from sb3_deco.common.schedules import deprecated_warmup
 from sb3_deco.common.utils import flat_dim
 
@@ -289,19 +288,8 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     # The reward estimator (estimation.Estimator); its network and optimiser under the names the saved zips use.
     _setup_estimators = estimation.setup_estimators
 
-    @property
-    def reward_estimator(self) -> RewardEstimator:
-        """The network of :attr:`estimator`, ``R(s, a; λ^i)``."""
-        if self.estimator is None:
-            raise AttributeError(f"{type(self).__name__} has no reward estimator")
-        return self.estimator.network
-
-    @property
-    def estimator_optimizer(self) -> th.optim.Optimizer:
-        """The optimiser of :attr:`estimator`."""
-        if self.estimator is None:
-            raise AttributeError(f"{type(self).__name__} has no reward estimator")
-        return self.estimator.optimizer
+    reward_estimator = estimation.estimator_part("estimator", "network", "The network of ``estimator``, R(s, a; λ^i).")
+    estimator_optimizer = estimation.estimator_part("estimator", "optimizer", "The optimiser of ``estimator``.")
 
     def save(self, path: str | pathlib.Path | io.BufferedIOBase, *args: Any, **kwargs: Any) -> None:
         """SB3's ``save``, with the estimator config written as a dict of its fields (plain data where they are)."""

@@ -286,6 +286,26 @@ class Estimator:
 
 
 # ------------------------------------------------------------------ the learner's hooks
+def estimator_part(owner: str, part: str, doc: str) -> Any:
+    """
+    A learner's read-only attribute for a part of one of its estimators, under the name its saved zips use
+    (``reward_estimator`` for ``estimator.network``): SB3 saves and loads state dicts by attribute name.
+
+    :param owner: the learner's attribute that holds the :class:`Estimator` (``"estimator"``, ``"truncated"``)
+    :param part: the estimator's attribute (``"network"``, ``"optimizer"``)
+    :param doc: the attribute's docstring
+    :return: the property; it raises AttributeError on a learner without that estimator
+    """
+
+    def get(model: Learner) -> Any:
+        estimator = getattr(model, owner, None)
+        if estimator is None:
+            raise AttributeError(f"{type(model).__name__} has no {owner} estimator")
+        return getattr(estimator, part)
+
+    return property(get, doc=doc)
+
+
 def setup_estimators(model: Learner) -> None:
     """Build the team-reward estimator ``R(s, a; λ)`` (``model.estimator``), for learners that use one."""
     model.estimator = None

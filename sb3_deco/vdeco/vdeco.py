@@ -9,9 +9,8 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.estimation import Estimator
+from sb3_deco.common.estimation import Estimator, estimator_part
 from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
-from sb3_deco.common.reward_estimators import RewardEstimator
 from sb3_deco.common.utils import flatten_batch
 
 
@@ -56,19 +55,8 @@ class VDeco(DecoOnPolicyAlgorithm):
                 joint=False,
             )
 
-    @property
-    def truncated_estimator(self) -> RewardEstimator:
-        """The network of :attr:`truncated`, ``R(s, a^i; ζ^i)``."""
-        if self.truncated is None:
-            raise AttributeError(f"{type(self).__name__} has no truncated reward estimator")
-        return self.truncated.network
-
-    @property
-    def truncated_optimizer(self) -> th.optim.Optimizer:
-        """The optimiser of :attr:`truncated`."""
-        if self.truncated is None:
-            raise AttributeError(f"{type(self).__name__} has no truncated reward estimator")
-        return self.truncated.optimizer
+    truncated_estimator = estimator_part("truncated", "network", "The network of ``truncated``, R(s, a^i; ζ^i).")
+    truncated_optimizer = estimator_part("truncated", "optimizer", "The optimiser of ``truncated``.")
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "truncated"]
