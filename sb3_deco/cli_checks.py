@@ -17,6 +17,8 @@ from typing import Any
 
 import yaml
 
+from sb3_deco.common.estimator_config import FLAT_KEYWORDS
+
 
 class CLIError(ValueError):
     """A bad command line; the message names the argument and says what is valid."""
@@ -98,6 +100,8 @@ ALGO_INTERNAL = {
     "estimator_neighbours",
     "_init_setup_model",
 }
+#: The learners' former keywords, still taken (with a DeprecationWarning naming ``estimator:``'s fields).
+DEPRECATED_ALGO = tuple(k for k in (*FLAT_KEYWORDS, "estimator_kwargs", "actor_warmup_steps") if k not in ALGO_INTERNAL)
 #: DecoTeam's own arguments that a hyperparameter file cannot give (objects, or set by the command line).
 TEAM_INTERNAL = {"self", "algo_class", "env", "graph", "monitor_dir", "algo_kwargs", "fixed_policies"}
 #: Arguments set by an option of ``train``, never by a hyperparameter.
@@ -129,7 +133,9 @@ def user_parameters(algo_class: type, team_class: type) -> dict[str, Argument]:
     """:return: the hyperparameters a user may set for ``algo_class`` in a team of ``team_class``, by name"""
     algo = {k: v for k, v in _init_parameters(algo_class).items() if k not in ALGO_INTERNAL | set(OPTION_KEYS)}
     team = {k: v for k, v in _init_parameters(team_class).items() if k not in TEAM_INTERNAL | set(OPTION_KEYS)}
-    return {**algo, **team}
+    old = inspect.Parameter.KEYWORD_ONLY
+    deprecated: dict[str, Argument] = {k: (inspect.Parameter(k, old), {}, algo_class.__name__) for k in DEPRECATED_ALGO}
+    return {**deprecated, **algo, **team}
 
 
 def _fits(value: Any, hint: Any) -> bool:

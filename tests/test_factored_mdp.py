@@ -68,7 +68,7 @@ def test_kappa_hop_estimators_read_own_and_pooled_neighbour_actions(kappa, want,
     make = lambda: FactoredNetworkedMDP(n_agents=6, n_actions=3, max_steps=8)  # noqa: E731
     team = DecoTeam(QDeco, make, nx.cycle_graph(6), seed=0, estimator_kappa=kappa, **TRAIN)
     model = team.models["agent_0"]
-    assert model.estimator_neighbours == want
+    assert model.estimator_config.neighbours == want
     assert model.reward_estimator.input_dim == 10 + 2 * 3  # one-hot state, own action, mean of the neighbours'
     team.learn(32)
     buf = model.rollout_buffer
@@ -80,7 +80,7 @@ def test_kappa_hop_estimators_read_own_and_pooled_neighbour_actions(kappa, want,
     assert len({m.consensus_vector().numel() for m in team.models.values()}) == 1
     team.save(str(tmp_path / "team"))
     loaded = DecoTeam.load(str(tmp_path / "team"), env=make, safe=True)
-    assert loaded.models["agent_3"].estimator_neighbours == sorted((3 + d) % 6 for d in want)
+    assert loaded.models["agent_3"].estimator_config.neighbours == sorted((3 + d) % 6 for d in want)
     x = np.zeros((2, 10), dtype=np.float32)
     a = np.eye(18, dtype=np.float32)[:2]
     np.testing.assert_array_equal(
