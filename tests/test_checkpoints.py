@@ -59,7 +59,7 @@ class Snapshot(TeamCallback):
 def team_state(team):
     state = {"num_timesteps": team.num_timesteps, "rng": team.consensus.rng_state()}
     for agent, model in team.models.items():
-        replay = model._reward_replay
+        replay = model.estimator.replay
         state[agent] = {
             "num_timesteps": model.num_timesteps,
             "progress": model._current_progress_remaining,
@@ -84,8 +84,9 @@ def test_resume_continues_counters_schedules_consensus_draws_and_replay(tmp_path
         w = want[agent]
         assert model.num_timesteps == w["num_timesteps"] and model.mu == w["mu"]
         inputs, targets, pos, size = w["replay"]
-        assert (model._reward_replay["pos"], model._reward_replay["size"]) == (pos, size)
-        assert th.equal(model._reward_replay["inputs"], inputs) and th.equal(model._reward_replay["targets"], targets)
+        replay = model.estimator.replay
+        assert (replay["pos"], replay["size"]) == (pos, size)
+        assert th.equal(replay["inputs"], inputs) and th.equal(replay["targets"], targets)
         assert th.equal(th.nn.utils.parameters_to_vector(model.policy.parameters()), w["params"])
     # The schedules go on where they were: one update later, progress and rates match the uninterrupted run's
     # (learn gets the steps still to run of the original budget, as in SB3).

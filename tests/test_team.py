@@ -601,12 +601,12 @@ def test_the_reward_replay_grows_with_use_and_gives_the_same_run():
     for _ in range(5):
         split.learn(16, reset_num_timesteps=False)
     for agent in one.agents:
-        a, b = one.models[agent]._reward_replay, split.models[agent]._reward_replay
+        a, b = one.models[agent].estimator.replay, split.models[agent].estimator.replay
         assert a["size"] == b["size"] == 50 and a["pos"] == b["pos"] == 30
         assert th.equal(a["inputs"], b["inputs"]) and th.equal(a["targets"], b["targets"])
     assert th.equal(all_parameters(one), all_parameters(split))
     big = make_team(QDeco, estimator_buffer_size=100_000).learn(32)
-    assert len(big.models["agent_0"]._reward_replay["inputs"]) == 32, "only what was written"
+    assert len(big.models["agent_0"].estimator.replay["inputs"]) == 32, "only what was written"
 
 
 def test_memory_above_the_limit_is_refused_before_it_is_allocated(tmp_path):
@@ -617,7 +617,7 @@ def test_memory_above_the_limit_is_refused_before_it_is_allocated(tmp_path):
         MemoryError, match=r"memory_limit=0.01 GiB: replay [0-9.]+ GiB \(EstimatorConfig.buffer_size=10000000"
     ):
         team.learn(10**7)
-    assert not hasattr(team.models["agent_0"], "_reward_replay"), "refused before any replay was allocated"
+    assert team.models["agent_0"].estimator.replay is None, "refused before any replay was allocated"
     team.save(str(tmp_path / "t"))
     loaded = DecoTeam.load(str(tmp_path / "t"), env=lambda: TinyTeamEnv(), memory_limit=0.01)
     with pytest.raises(MemoryError, match="EstimatorConfig.buffer_size=10000000"):

@@ -175,7 +175,8 @@ def run_case(case: ZooEnv, folder: str, measure: bool = False) -> dict[str, Any]
     agreed = all(np.array_equal(before[a], after[a]) for a in obs)
     valid = all(probe.action_space(a).contains(np.asarray(after[a], dtype=probe.action_space(a).dtype)) for a in obs)
     probe.step(after)
-    replay_rows = {a: len(m._reward_replay["inputs"]) for a, m in team.models.items() if hasattr(m, "_reward_replay")}
+    replays = {a: getattr(m, "estimator", None) for a, m in team.models.items()}
+    replay_rows = {a: len(e.replay["inputs"]) for a, e in replays.items() if e is not None and e.replay is not None}
     measured = {"estimate": estimate, "trained_kib": trained_kib} if measure else {}
     return {
         **measured,
@@ -252,7 +253,7 @@ def test_an_image_state_is_pooled_as_image_observations_are():
     assert model.state_dim == 192 and model.policy.critic[0].in_features == 192
     team.learn(8)
     assert 0 <= model.rollout_buffer.states.min() and model.rollout_buffer.states.max() <= 1
-    assert len(model._reward_replay["inputs"]) == 8, "the replay holds the 8 samples written"
+    assert len(model.estimator.replay["inputs"]) == 8, "the replay holds the 8 samples written"
 
 
 def test_a_team_too_large_for_the_memory_limit_is_refused_before_it_is_built():
