@@ -10,6 +10,7 @@ from sb3_deco.common.callbacks import TeamCallback, TeamCheckpointCallback, Team
 from sb3_deco.common.consensus import ConsensusManager
 from sb3_deco.common.consensus_config import ConsensusConfig
 from sb3_deco.common.distributed_team import DistributedDecoTeam, NullPolicy
+from sb3_deco.common.estimator_config import EstimatorConfig
 from sb3_deco.common.team import DecoTeam
 from sb3_deco.common.team_config import TeamConfig
 from sb3_deco.qdeco import QDeco, QDecoJointCritic
@@ -21,6 +22,7 @@ __all__ = [
     "ConsensusManager",
     "DecoTeam",
     "DistributedDecoTeam",
+    "EstimatorConfig",
     "NullPolicy",
     "QCentral",
     "QDeco",

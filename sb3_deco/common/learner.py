@@ -72,7 +72,6 @@ class Learner(Protocol):
     lr_schedule: Schedule
     critic_learning_rate: float | Schedule | None
     critic_lr_schedule: Schedule
-    actor_warmup_steps: int
     _current_progress_remaining: float
     _n_updates: int
     #: its own (torch, numpy) random states, or None (:mod:`~sb3_deco.common.agent_rng`)

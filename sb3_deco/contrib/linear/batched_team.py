@@ -32,10 +32,11 @@ import torch as th
 
 from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.consensus import ConsensusManager, RoundSchedule, mix_stacked
+from sb3_deco.common.estimator_config import EstimatorConfig
 from sb3_deco.common.linear_features import LinearFeaturePolicy, feature_logits
 from sb3_deco.common.losses import counterfactual_advantage, critic_loss, policy_gradient_loss, track_average
-from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, NLMS_EPSILON
-from sb3_deco.common.schedules import StepDecay, rate_at
+from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, squared_errors
+from sb3_deco.common.schedules import StepDecay, Warmup, rate_at
 
 if TYPE_CHECKING:
     from sb3_deco_envs.random_mdp import RandomNetworkedMDP
@@ -62,6 +63,9 @@ def online_linear_kwargs(
     joint_features: np.ndarray | None = None,
     estimator_features: np.ndarray | None = None,
     own_estimator_features: np.ndarray | None = None,
+    mu_source: str = "reward",
+    actor_warmup_steps: int = 0,
+    estimator_step: str = "sgd",
 ) -> dict[str, Any]:
     """
     The per-agent ``DecoTeam`` settings of the paper's online linear experiment: ``n_steps=1``, one epoch, plain
@@ -76,6 +80,10 @@ def online_linear_kwargs(
     :param estimator_features: ``(S, A^N, K')`` the table of ``R(s, a; λ)`` (``joint_features`` by default)
     :param own_estimator_features: ``(N, S, A, L')`` the table of V-Deco's ``R(s, a^i; ζ)`` (the policy's
         ``f(s, a^i)`` by default, as the paper)
+    :param mu_source: the study's option of what ``μ`` tracks (``EstimatorConfig.mu_source``)
+    :param actor_warmup_steps: the study's actor warm-up: the actor's rate is 0 for this many steps
+        (:class:`~sb3_deco.common.schedules.Warmup`)
+    :param estimator_step: ``"sgd"`` or ``"nlms"``, the estimators' step (``EstimatorConfig.step``)
     :return: keyword arguments of ``DecoTeam(algo_class, env, graph, n_envs=1, **kwargs)``
     """
     phi = env.reward_features_flat if joint_features is None else np.asarray(joint_features)
@@ -95,15 +103,20 @@ def online_linear_kwargs(
         ent_coef=0.0,
         vf_coef=0.5,
         max_grad_norm=float("inf"),
-        learning_rate=actor_rate,
+        learning_rate=Warmup(actor_rate, actor_warmup_steps) if actor_warmup_steps else actor_rate,
         critic_learning_rate=critic_rate,
-        estimator_learning_rate=squared_error_rate(critic_rate),
-        mu_learning_rate=critic_rate,
-        estimator_epochs=1,
-        estimator_batch_size=1,
-        estimator_buffer_size=0,
-        estimator_max_grad_norm=None,  # plain SGD, as the listing (and the batched path)
-        estimator_kwargs=dict(architecture="features", joint_features=phi_estimator, own_features=own),
+        estimator=EstimatorConfig(
+            learning_rate=squared_error_rate(critic_rate),
+            mu_learning_rate=critic_rate,
+            mu_source=mu_source,
+            epochs=1,
+            batch_size=1,
+            buffer_size=0,
+            max_grad_norm=None,  # plain SGD, as the listing (and the batched path)
+            step=estimator_step,
+            architecture="features",
+            architecture_kwargs=dict(joint_features=phi_estimator, own_features=own),
+        ),
     )
 
 
@@ -157,13 +170,14 @@ class BatchedLinearTeam:
         self.algo_class, self.env = algo_class, env
         self.n_agents, self.n_actions = env.n_agents, env.n_actions
         self.rates = {
-            "actor": learning_rate,
+            # The per-agent path's warm-up, the same schedule (0, then β_{t − T0}).
+            "actor": Warmup(learning_rate, actor_warmup_steps) if actor_warmup_steps else learning_rate,
             "critic": critic_learning_rate,
             "estimator": estimator_learning_rate,
             "mu": mu_learning_rate,
         }
         self.ent_coef, self.vf_coef = ent_coef, vf_coef
-        self.mu_source, self.actor_warmup_steps = mu_source, int(actor_warmup_steps)
+        self.mu_source = mu_source
         if estimator_step not in ESTIMATOR_STEPS:
             raise ValueError(f"estimator_step must be one of {ESTIMATOR_STEPS}, got {estimator_step!r}")
         self.nlms = estimator_step == "nlms"
@@ -271,9 +285,6 @@ class BatchedLinearTeam:
         self.t += 1
         self.reward_sum += float(rewards_64.mean())
         rate = {name: rate_at(r, self.t) for name, r in self.rates.items()}
-        rate["actor"] = rate_at(self.rates["actor"], self.t - self.actor_warmup_steps)  # afresh after the warm-up
-        if self.t <= self.actor_warmup_steps:
-            rate["actor"] = 0.0
         phi_sa = self.estimator_features[s, (actions * self._place).sum()]  # (K',)
 
         # 2–3. Local fits interleaved with the consensus rounds, as the team loop's end_rollout does them.
@@ -285,9 +296,7 @@ class BatchedLinearTeam:
                     source = (self.lam @ phi_sa).detach()  # r̂ before this step's fit
                 self.mu = th.as_tensor(track_average(self.mu, source, rate["mu"]))
             if fits and self.lam is not None:
-                errors = critic_loss(rewards, self.lam @ phi_sa)
-                if self.nlms:
-                    errors = errors / (NLMS_EPSILON + phi_sa @ phi_sa)
+                errors = squared_errors(self.lam @ phi_sa, rewards, phi_sa @ phi_sa if self.nlms else None)
                 self._sgd(errors.sum(), [(self.lam, rate["estimator"])])
             if mixes:
                 self._mix()
@@ -340,9 +349,8 @@ class BatchedLinearTeam:
         """A V actor's TD reward: ``R(s, a^i; ζ)`` (V-Deco, fitted here), ``R(s, a; λ)`` (V-Decentral), else ``r``."""
         if self.zeta is not None:
             own = self.own_features[th.arange(self.n_agents), state, actions]  # (N, L')
-            errors = critic_loss(critic_rewards, (self.zeta * own).sum(-1))
-            if self.nlms:
-                errors = errors / (NLMS_EPSILON + (own * own).sum(-1))
+            norm = (own * own).sum(-1) if self.nlms else None
+            errors = squared_errors((self.zeta * own).sum(-1), critic_rewards, norm)
             self._sgd(errors.sum(), [(self.zeta, rate["estimator"])])
             with th.no_grad():
                 return (self.zeta * own).sum(-1)
