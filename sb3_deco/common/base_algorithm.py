@@ -290,7 +290,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     # The reward estimator (estimation.Estimator); its network and optimiser under the names the saved zips use.
     _setup_estimators = estimation.setup_estimators
 
-    reward_estimator: th.nn.Module = estimation.estimator_part("estimator", "network", "``estimator``'s network, R(s, a; λ^i).")
+    reward_estimator: th.nn.Module = estimation.estimator_part(
+        "estimator", "network", "``estimator``'s network, R(s, a; λ^i)."
+    )
     estimator_optimizer = estimation.estimator_part("estimator", "optimizer", "The optimiser of ``estimator``.")
 
     def save(self, path: str | pathlib.Path | io.BufferedIOBase, *args: Any, **kwargs: Any) -> None:
