@@ -63,7 +63,7 @@ pygments_dark_style = "monokai"
 def _resolve_by_public_name(app, env, node, contnode):
     """Link a reference to a documented object by the trailing part of its name.
 
-    The docstrings name classes by their module paths (``sb3_deco.common.team.DecoTeam``), while the reference
+    The docstrings name classes by their module paths (``sb3_deco.common.team.team.DecoTeam``), while the reference
     documents the names a user imports (``sb3_deco.DecoTeam``). Where exactly one documented object ends with the
     same last one or two name components, the reference links there; otherwise it stays plain text.
     """
@@ -99,7 +99,7 @@ def _viewcode_backlink_anchors(app, doctree, docname):
 
     viewcode links back from a module's source page to ``<prefix>.<qualname>``, with one prefix per module: the
     path of the first object of that module it met. Objects of one module documented under other paths (the
-    public ``sb3_deco.ConsensusManager`` beside ``sb3_deco.common.consensus.metropolis_weights``) would get a
+    public ``sb3_deco.ConsensusManager`` beside ``sb3_deco.common.consensus.manager.metropolis_weights``) would get a
     link to an anchor that does not exist; this adds that anchor beside the object's own.
     """
     modules = getattr(app.env, "_viewcode_modules", {})

@@ -12,7 +12,7 @@ samples per agent, the same total of joint env steps):
 - **Q-Deco**, **V-Deco** (private rewards, consensus on ``λ``), and **IPPO** (``VIndependent``: each agent PPO on
   its own private reward), all ``DecoTeam`` on mpe2 copies with the library's defaults (``torch_threads=1``);
 - **Q-Deco, agent by agent**: Q-Deco with ``stack_agents=False``, each agent acting and updating on its own
-  (:mod:`sb3_deco.common.stacked_update` stacks them by default; the results are equal to rounding);
+  (:mod:`sb3_deco.common.agent.stacked_update` stacks them by default; the results are equal to rounding);
 - **Q-Deco, batched env**: the same on :class:`sb3_deco_envs.spread_vec.VectorSpread`, which steps all copies at once;
 - **2 env procs**: the recipe with SuperSuit's ``num_cpus=2`` and Q-Deco with ``env_workers=2``, the copies
   stepped in two worker processes;
@@ -53,7 +53,7 @@ import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 
 from sb3_deco import DecoTeam, QDeco, VDeco, VIndependent  # noqa: E402
-from sb3_deco.common.evaluation import run_episodes  # noqa: E402
+from sb3_deco.common.team.evaluation import run_episodes  # noqa: E402
 from sb3_deco_envs import spread  # noqa: E402
 from sb3_deco_envs.spread_vec import VectorSpread  # noqa: E402
 

@@ -53,7 +53,7 @@ import torch as th  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
 from sb3_deco import DecoTeam, QDeco  # noqa: E402
-from sb3_deco.common.team_callback import TeamCallback  # noqa: E402
+from sb3_deco.common.team.callback import TeamCallback  # noqa: E402
 from sb3_deco_envs.credit_bed import CreditBed  # noqa: E402
 
 MODES = ("exact", "critic", "critic_team", "return", "return_exact")

@@ -79,7 +79,7 @@ def days(job: dict) -> dict[str, int]:
 
 def evaluate(policy: Any, reward: str, window: dict[str, int]) -> dict[str, float]:
     """:return: district cost, its parts, both team returns and the KPIs of ``policy`` on the held-out period"""
-    from sb3_deco.common.evaluation import run_episodes
+    from sb3_deco.common.team.evaluation import run_episodes
     from sb3_deco_envs.citylearn import parallel_env
 
     stats = run_episodes(parallel_env(reward=reward, split="eval", **window), policy, n_episodes=1, seed=0)
@@ -104,7 +104,7 @@ def curve(monitor: str, budget: int) -> list[float | None]:
 
 def r2_recorder() -> Any:
     """:return: a team callback that keeps ``(joint steps, team/estimator_r2)`` after every rollout's update"""
-    from sb3_deco.common.team_callback import TeamCallback
+    from sb3_deco.common.team.callback import TeamCallback
 
     class R2Curve(TeamCallback):
         def _on_training_start(self) -> None:

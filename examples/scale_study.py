@@ -39,7 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import train_spread  # noqa: E402
 
 from sb3_deco import DecoTeam  # noqa: E402
-from sb3_deco.common.evaluation import random_policy, run_episodes  # noqa: E402
+from sb3_deco.common.team.evaluation import random_policy, run_episodes  # noqa: E402
 from sb3_deco_envs.spread import PrivateSpread  # noqa: E402
 from sb3_deco_envs.spread_vec import VectorSpread  # noqa: E402
 

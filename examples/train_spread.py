@@ -39,7 +39,7 @@ from torch import nn  # noqa: E402
 
 import sb3_deco  # noqa: E402
 from sb3_deco import DecoTeam  # noqa: E402
-from sb3_deco.common.evaluation import EpisodeStats, random_policy, run_episodes, stand_still_policy  # noqa: E402
+from sb3_deco.common.team.evaluation import EpisodeStats, random_policy, run_episodes, stand_still_policy  # noqa: E402
 from sb3_deco_envs import spread  # noqa: E402
 from sb3_deco_envs.spread_vec import VectorSpread  # noqa: E402
 

@@ -12,7 +12,7 @@ both can write, e.g. on a shared file system)::
 
 Every rank steps a replica of the same seeded env and holds the learner of its own agent; the ranks exchange the
 joint action at every step and parameter vectors with their graph neighbours (a ring) at consensus, never rewards
-(:mod:`sb3_deco.common.distributed_team`). After training each rank saves its agent into ``--out``, the live ranks
+(:mod:`sb3_deco.common.team.distributed`). After training each rank saves its agent into ``--out``, the live ranks
 agree on who failed and write ``team.json``; the lowest live rank loads the whole team in one process with
 ``DecoTeam.load`` (a dead rank's agent taking the null action, as in training after its death) and evaluates it
 against the uniform random policy on the same reset seeds; it writes ``summary.json``.
@@ -56,9 +56,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 import sb3_deco
 from sb3_deco import DecoTeam
 from sb3_deco.cli import load_hyperparams
-from sb3_deco.common.distributed_team import DistributedDecoTeam, NullPolicy
-from sb3_deco.common.evaluation import random_policy, run_episodes
-from sb3_deco.common.team_config import team_keywords
+from sb3_deco.common.team.config import team_keywords
+from sb3_deco.common.team.distributed import DistributedDecoTeam, NullPolicy
+from sb3_deco.common.team.evaluation import random_policy, run_episodes
 from sb3_deco_envs import spread
 from sb3_deco_envs.spread_vec import VectorSpread
 

@@ -36,7 +36,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)  # the zoo's list of envs lives with its test
 
 from sb3_deco import QDeco, VDeco, VIndependent  # noqa: E402
-from sb3_deco.common.evaluation import random_policy, run_episodes  # noqa: E402
+from sb3_deco.common.team.evaluation import random_policy, run_episodes  # noqa: E402
 from tests.test_zoo import ZOO, ZooEnv, build_team  # noqa: E402
 
 LEARNERS = {"Q-Deco": QDeco, "V-Deco": VDeco, "IPPO": VIndependent}

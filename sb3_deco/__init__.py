@@ -5,14 +5,14 @@ Implements Q-Deco and V-Deco of "Decentralized Counterfactual Multi-Agent Actor-
 """
 
 from sb3_deco.baselines import QCentral, QDecentral, QIndependent, VCentral, VDecentral, VIndependent
-from sb3_deco.common.base_algorithm import TrainingDivergedError
-from sb3_deco.common.callbacks import TeamCallback, TeamCheckpointCallback, TeamEvalCallback
-from sb3_deco.common.consensus import ConsensusManager
-from sb3_deco.common.consensus_config import ConsensusConfig
-from sb3_deco.common.distributed_team import DistributedDecoTeam, NullPolicy
-from sb3_deco.common.estimator_config import EstimatorConfig
-from sb3_deco.common.team import DecoTeam
-from sb3_deco.common.team_config import TeamConfig
+from sb3_deco.common.agent.base_algorithm import TrainingDivergedError
+from sb3_deco.common.consensus.config import ConsensusConfig
+from sb3_deco.common.consensus.manager import ConsensusManager
+from sb3_deco.common.estimation.config import EstimatorConfig
+from sb3_deco.common.team.callbacks import TeamCallback, TeamCheckpointCallback, TeamEvalCallback
+from sb3_deco.common.team.config import TeamConfig
+from sb3_deco.common.team.distributed import DistributedDecoTeam, NullPolicy
+from sb3_deco.common.team.team import DecoTeam
 from sb3_deco.qdeco import QDeco, QDecoJointCritic
 from sb3_deco.vdeco import VDeco
 from sb3_deco.version import __version__

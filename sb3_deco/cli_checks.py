@@ -17,9 +17,9 @@ from typing import Any
 
 import yaml
 
-from sb3_deco.common.consensus_config import ConsensusConfig
-from sb3_deco.common.estimator_config import FLAT_KEYWORDS
-from sb3_deco.common.team_config import TeamConfig
+from sb3_deco.common.consensus.config import ConsensusConfig
+from sb3_deco.common.estimation.config import FLAT_KEYWORDS
+from sb3_deco.common.team.config import TeamConfig
 
 
 class CLIError(ValueError):

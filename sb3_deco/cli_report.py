@@ -14,7 +14,7 @@ import numpy as np
 
 from sb3_deco.cli_checks import CLIError, check_animation_path, check_figure_path, env_short_name, parse_kwargs
 from sb3_deco.cli_setup import ENVS, MONITOR_FILE, find_run, load_run_team, one_line
-from sb3_deco.common.evaluation import random_policy, run_episodes
+from sb3_deco.common.team.evaluation import random_policy, run_episodes
 
 
 def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:

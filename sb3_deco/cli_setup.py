@@ -23,11 +23,11 @@ from pettingzoo import ParallelEnv
 
 import sb3_deco
 from sb3_deco.cli_checks import CLIError
-from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.env_resolution import check_graph
-from sb3_deco.common.persistence import TEAM_FILE, team_folder
-from sb3_deco.common.team import DecoTeam
-from sb3_deco.common.team_config import DEPRECATED_KEYWORDS, HYPERPARAM_SECTIONS, OLD_CONSENSUS_KEYWORD
+from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.team.config import DEPRECATED_KEYWORDS, HYPERPARAM_SECTIONS, OLD_CONSENSUS_KEYWORD
+from sb3_deco.common.team.persistence import TEAM_FILE, team_folder
+from sb3_deco.common.team.team import DecoTeam
+from sb3_deco.common.vec_env.resolution import check_graph
 from sb3_deco.env_registry import current_module, registered_envs
 
 ALGOS: dict[str, type[DecoOnPolicyAlgorithm]] = {

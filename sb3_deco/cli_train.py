@@ -36,14 +36,14 @@ from sb3_deco.cli_setup import (
     run_env,
     saved_steps,
 )
-from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.callbacks import BEST_FILE, TeamCheckpointCallback, TeamEvalCallback
-from sb3_deco.common.consensus import ConsensusManager
-from sb3_deco.common.env_resolution import probe_agents
+from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.consensus.manager import ConsensusManager
 from sb3_deco.common.param_checks import check_learner_numbers
-from sb3_deco.common.persistence import team_folder
-from sb3_deco.common.team import DecoTeam
-from sb3_deco.common.team_config import HYPERPARAM_SECTIONS, team_keywords
+from sb3_deco.common.team.callbacks import BEST_FILE, TeamCheckpointCallback, TeamEvalCallback
+from sb3_deco.common.team.config import HYPERPARAM_SECTIONS, team_keywords
+from sb3_deco.common.team.persistence import team_folder
+from sb3_deco.common.team.team import DecoTeam
+from sb3_deco.common.vec_env.resolution import probe_agents
 
 #: ``train``'s options that ``resume`` reuses, as ``config.yml`` records them (with ``train``'s defaults).
 RUN_OPTIONS = {"save_freq": 100_000, "eval_freq": 0, "eval_episodes": 20, "eval_seed": 10_000, "tensorboard": False}

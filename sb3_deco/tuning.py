@@ -21,10 +21,10 @@ import networkx as nx
 import numpy as np
 import yaml
 
-from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.batched_env import is_batched_env
-from sb3_deco.common.team import DecoTeam
-from sb3_deco.common.team_config import team_keywords
+from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.team.config import team_keywords
+from sb3_deco.common.team.team import DecoTeam
+from sb3_deco.common.vec_env.batched import is_batched_env
 
 optuna: Any
 try:

@@ -114,7 +114,7 @@ class CityLearnDistrict(ParallelEnv, EzPickle):
     """
 
     metadata = {"name": "citylearn_district_v0", "render_modes": []}
-    #: The numeric infos evaluation records per episode (``sb3_deco.common.evaluation.run_episodes``).
+    #: The numeric infos evaluation records per episode (``sb3_deco.common.team.evaluation.run_episodes``).
     info_keys = STEP_INFOS + KPIS
 
     def __init__(

@@ -1,7 +1,7 @@
 """Fixed battery controllers for :mod:`sb3_deco_envs.citylearn`: the references a learned district is compared with.
 
 Each controller acts per building on the env's own (scaled) observations, so it serves both as a whole-district
-policy (``controller(observations) -> actions``, what :func:`sb3_deco.common.evaluation.run_episodes` calls) and,
+policy (``controller(observations) -> actions``, what :func:`sb3_deco.common.team.evaluation.run_episodes` calls) and,
 through :meth:`~BatteryRule.agent_policy`, as one building's entry in ``DecoTeam(fixed_policies=...)``, which
 passes a batch of that building's observations.
 

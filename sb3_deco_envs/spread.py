@@ -90,7 +90,7 @@ class PrivateSpread(ParallelEnv, EzPickle):
 
     # The team code may then build the global state from the observations it already holds.
     state_is_concat_obs = True
-    #: The numeric infos evaluation records per episode (``sb3_deco.common.evaluation.run_episodes``).
+    #: The numeric infos evaluation records per episode (``sb3_deco.common.team.evaluation.run_episodes``).
     info_keys = ("occupied_landmarks", "collisions")
 
     def __init__(

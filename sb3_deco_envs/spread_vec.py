@@ -9,7 +9,7 @@ fraction of their cost.
 
 The interface is *batched* (``is_batched = True``): ``reset`` and ``step`` take and return per-agent
 arrays over copies, and copies whose episode ended are reset automatically, their last observation kept
-in ``infos["final_obs"]``. :class:`sb3_deco.common.batched_env.BatchedJointEnv` adapts it to the team's
+in ``infos["final_obs"]``. :class:`sb3_deco.common.vec_env.batched.BatchedJointEnv` adapts it to the team's
 joint env, so the team takes it in place of an env factory::
 
     from sb3_deco_envs.spread_vec import VectorSpread

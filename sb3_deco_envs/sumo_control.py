@@ -10,7 +10,7 @@ statistics.
   queue on its outgoing lane. The minimum green time is the env's: sumo-rl keeps a phase until it has been green
   for ``min_green`` seconds (after ``yellow_time``), whatever any policy asks.
 
-Both are policies in :func:`sb3_deco.common.evaluation.run_episodes`'s form (observations -> actions), so a
+Both are policies in :func:`sb3_deco.common.team.evaluation.run_episodes`'s form (observations -> actions), so a
 script runs them, and a trained team, through the same env and :func:`evaluate_trips`.
 """
 
@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_deco.common.evaluation import EpisodeStats, run_episodes
+from sb3_deco.common.team.evaluation import EpisodeStats, run_episodes
 from sb3_deco_envs.sumo import TRIP_KEYS, SumoParallelEnv, resco_env
 
 

@@ -2,7 +2,7 @@
 
 VMAS (Bettini et al., "VMAS: A Vectorized Multi-Agent Simulator for Collective Robot Learning", DARS 2022) steps
 all copies of a scenario at once with torch tensors. :class:`VmasEnv` gives it the batched interface of
-:mod:`sb3_deco.common.batched_env` (agent -> ``(num_envs, ...)`` numpy arrays; copies that end are reset, and
+:mod:`sb3_deco.common.vec_env.batched` (agent -> ``(num_envs, ...)`` numpy arrays; copies that end are reset, and
 ``infos["final_obs"]`` holds a row per copy, the last observation of each copy that ended), so a team trains on it
 without one PettingZoo env per copy::
 

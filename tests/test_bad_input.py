@@ -12,7 +12,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_deco import DecoTeam, QDecentral, QDeco, VDeco
-from sb3_deco.common.base_algorithm import TrainingDivergedError
+from sb3_deco.common.agent.base_algorithm import TrainingDivergedError
 from sb3_deco_envs.spread import mpe_spread as simple_spread_v3
 from tests.conftest import TinyTeamEnv
 

@@ -6,7 +6,7 @@ import pytest
 import torch as th
 
 from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, QIndependent, VCentral, VDecentral, VIndependent
-from sb3_deco.common.losses import counterfactual_advantage
+from sb3_deco.common.agent.losses import counterfactual_advantage
 from tests.conftest import TinyTeamEnv
 
 SMALL = dict(n_steps=8, batch_size=16, n_epochs=2, estimator_batch_size=16, estimator_epochs=2)

@@ -9,7 +9,8 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, QDecoJointCritic, VCentral, VDecentral, VDeco
-from sb3_deco.common.linear_features import FeatureTableRegressor, JointFeatureCritic
+from sb3_deco.common.agent.linear_policy import JointFeatureCritic
+from sb3_deco.common.estimation.linear_features import FeatureTableRegressor
 from sb3_deco.common.schedules import StepDecay
 from sb3_deco.common.utils import flatten_batch
 from sb3_deco.contrib.linear.batched_team import BatchedLinearTeam, online_linear_kwargs

@@ -14,7 +14,7 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from sb3_deco import DecoTeam, QDeco
-from sb3_deco.common.batched_env import BatchedJointEnv
+from sb3_deco.common.vec_env.batched import BatchedJointEnv
 from sb3_deco_envs import cacc
 from sb3_deco_envs.cacc_vec import VectorCACC
 from sb3_deco_envs.neighbourhood_reward import (

@@ -21,8 +21,8 @@ import pytest
 import torch as th
 
 from sb3_deco import DecoTeam, QDeco, TeamCallback, TeamCheckpointCallback, TeamEvalCallback, VDeco
-from sb3_deco.common.persistence import LATEST_FILE, save_checkpoint, team_folder, version_steps
 from sb3_deco.common.schedules import StepDecay
+from sb3_deco.common.team.persistence import LATEST_FILE, save_checkpoint, team_folder, version_steps
 from tests import conftest
 from tests.conftest import TinyTeamEnv
 
@@ -130,7 +130,7 @@ SAVER = textwrap.dedent(
     sys.path.insert(0, {root!r})
     import networkx as nx
     from sb3_deco import DecoTeam, QDeco
-    from sb3_deco.common.persistence import save_checkpoint
+    from sb3_deco.common.team.persistence import save_checkpoint
     from tests.conftest import TinyTeamEnv
     team = DecoTeam(QDeco, lambda: TinyTeamEnv(n_agents=4), nx.cycle_graph(4), n_envs=2, n_steps=8, batch_size=16,
                     n_epochs=1, estimator_batch_size=16, seed=0)

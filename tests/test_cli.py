@@ -130,7 +130,7 @@ def test_the_valid_keys_offered_are_the_users_only(tmp_path, capsys):
 def test_a_valid_hyperparameter_of_each_kind_passes_the_checks():
     from sb3_deco import QDeco
     from sb3_deco.cli_checks import check_hyperparams, parse_kwargs
-    from sb3_deco.common.team import DecoTeam
+    from sb3_deco.common.team.team import DecoTeam
 
     items = ["learning_rate:1e-3", "clip_range:None", "normalize:True", "estimator_kwargs:{architecture: pooled}"]
     params = parse_kwargs([*items, "device:cpu", "n_envs:2", "critic_learning_rate:3", "policy:MlpPolicy"], "-params")

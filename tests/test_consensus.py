@@ -6,8 +6,8 @@ import pytest
 import torch as th
 
 from sb3_deco import QDeco
-from sb3_deco.common import consensus
-from sb3_deco.common.consensus import ConsensusManager, laplacian_weights, metropolis_weights, validate_weights
+from sb3_deco.common.consensus import manager as consensus
+from sb3_deco.common.consensus.manager import ConsensusManager, laplacian_weights, metropolis_weights, validate_weights
 from sb3_deco.contrib.linear import batched_team
 from sb3_deco_envs import random_mdp
 

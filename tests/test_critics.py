@@ -10,8 +10,8 @@ from torch import nn
 
 from sb3_deco import DecoTeam, QDeco, VDeco
 from sb3_deco.baselines import QCentral
-from sb3_deco.common.critics import CompatibleQCritic, DecomposedQCritic
-from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.agent.critics import CompatibleQCritic, DecomposedQCritic
+from sb3_deco.common.agent.policies import DecoPolicy
 from sb3_deco_envs.credit_bed import CreditBed
 
 

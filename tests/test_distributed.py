@@ -40,7 +40,7 @@ def poisoned(vectors: dict[str, th.Tensor], poison: dict[str, list[float]]) -> d
 def worker(rank, world, port, out, job):
     os.environ["MASTER_ADDR"], os.environ["MASTER_PORT"] = "127.0.0.1", str(port)
     dist.init_process_group("gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=20))
-    from sb3_deco.common.distributed import DistributedConsensus, PeerFailureError
+    from sb3_deco.common.consensus.distributed import DistributedConsensus, PeerFailureError
 
     n = job["n_agents"]
     agents = [f"agent_{i}" for i in range(n)]
@@ -58,8 +58,8 @@ def worker(rank, world, port, out, job):
     local = {a: v for a, v in start.items() if a in {agents[i] for i in consensus.local}}
     result: dict = {}
     if job.get("count_rule"):  # count the calls of the consensus module's rule
-        from sb3_deco.common import consensus as rule
-        from sb3_deco.common import distributed
+        from sb3_deco.common.consensus import distributed
+        from sb3_deco.common.consensus import manager as rule
 
         result["same_rule"] = distributed.aggregate is rule.aggregate
         calls = result["rule_calls"] = []
@@ -85,7 +85,7 @@ PRELOAD = [
     "torch.distributed",
     "torch._dynamo",
     "sb3_deco",
-    "sb3_deco.common.distributed_team",
+    "sb3_deco.common.team.distributed",
     "sb3_deco_envs.spread",
     "sb3_deco_envs.spread_vec",
 ]

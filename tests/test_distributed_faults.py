@@ -55,8 +55,8 @@ class SleepAtSecondRollout(BaseCallback):
 def team_worker(rank, world, port, out, job):
     os.environ["MASTER_ADDR"], os.environ["MASTER_PORT"] = "127.0.0.1", str(port)
     dist.init_process_group("gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=60))
-    from sb3_deco.common.distributed import PeerFailureError
-    from sb3_deco.common.distributed_team import DistributedDecoTeam
+    from sb3_deco.common.consensus.distributed import PeerFailureError
+    from sb3_deco.common.team.distributed import DistributedDecoTeam
 
     result: dict = {}
     start = time.time()
@@ -96,7 +96,7 @@ def team_worker(rank, world, port, out, job):
 
 
 def test_survivors_of_a_dead_lead_agree_on_the_save_and_it_loads_in_one_process(tmp_path):
-    from sb3_deco.common.distributed_team import NullPolicy
+    from sb3_deco.common.team.distributed import NullPolicy
 
     # Path graph 0 - 2 - 1, one agent per rank. Rank 0 (the lead) dies in the last consensus round: rank 2, its
     # neighbour, sees it; rank 1 has no message from it left to miss, until the save.
@@ -140,7 +140,7 @@ def test_a_rank_that_sleeps_past_timeout_is_waited_for_not_dropped(tmp_path):
 def frozen_worker(rank, world, port, out, job):
     os.environ["MASTER_ADDR"], os.environ["MASTER_PORT"] = "127.0.0.1", str(port)
     dist.init_process_group("gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=60))
-    from sb3_deco.common.distributed import DistributedConsensus, PeerFailureError
+    from sb3_deco.common.consensus.distributed import DistributedConsensus, PeerFailureError
 
     consensus = DistributedConsensus(
         nx.complete_graph(2), ["agent_0", "agent_1"], timeout=job["timeout"], on_peer_failure="drop"
@@ -189,7 +189,7 @@ import datetime, sys, time
 import networkx as nx
 import torch as th
 import torch.distributed as dist
-from sb3_deco.common.distributed import DistributedConsensus
+from sb3_deco.common.consensus.distributed import DistributedConsensus
 
 rank, port = int(sys.argv[1]), sys.argv[2]
 address = f"tcp://127.0.0.1:{port}"

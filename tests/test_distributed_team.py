@@ -68,8 +68,8 @@ class DieAtSecondRollout(BaseCallback):
 def worker(rank, world, port, out, job):
     os.environ["MASTER_ADDR"], os.environ["MASTER_PORT"] = "127.0.0.1", str(port)
     dist.init_process_group("gloo", rank=rank, world_size=world, timeout=datetime.timedelta(seconds=30))
-    from sb3_deco.common.distributed import PeerFailureError
-    from sb3_deco.common.distributed_team import DistributedDecoTeam
+    from sb3_deco.common.consensus.distributed import PeerFailureError
+    from sb3_deco.common.team.distributed import DistributedDecoTeam
 
     algo, env_kwargs, consensus = CASES[job["case"]]
     result: dict = {}

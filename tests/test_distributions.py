@@ -8,14 +8,14 @@ from gymnasium import spaces
 from torch.distributions import AffineTransform, Normal, TanhTransform, TransformedDistribution
 
 from sb3_deco import DecoTeam, QDeco, VDeco
-from sb3_deco.common.distributions import (
+from sb3_deco.common.agent.distributions import (
     BETA_EPS,
     BetaDistribution,
     ClippedGaussianDistribution,
     SquashedGaussianDistribution,
     make_box_distribution,
 )
-from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.agent.policies import DecoPolicy
 from tests.conftest import TinyTeamEnv
 
 BOX = spaces.Box(np.array([0.0, -2.0, 1.0], np.float32), np.array([1.0, 3.0, 1.5], np.float32))

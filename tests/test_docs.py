@@ -170,7 +170,7 @@ def test_the_link_checker_finds_missing_pages_and_anchors(tmp_path):
         '<a href="https://example.org/x.html#nowhere">external, not fetched</a>\n<img src="missing.png">\n'
     )
     (tmp_path / "api" / "team.html").write_text(
-        '<dt id="sb3_deco.common.team.DecoTeam"><span id="sb3_deco.DecoTeam"></span></dt>\n'
+        '<dt id="sb3_deco.common.team.team.DecoTeam"><span id="sb3_deco.DecoTeam"></span></dt>\n'
         '<a href="../index.html#top">back</a>\n<a href="../index.html#sb3_deco.DecoTeam">[docs]</a>\n'
     )
     problems = check_links.broken_links(tmp_path)

@@ -11,9 +11,9 @@ import pytest
 import torch as th
 
 from sb3_deco import DecoTeam, EstimatorConfig, QDeco, VDeco
-from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.estimation import Estimator
-from sb3_deco.common.stacked_estimation import fit_stacked
+from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.estimation.estimator import Estimator
+from sb3_deco.common.team.fits import fit_stacked
 from tests.conftest import TinyTeamEnv
 from tests.data.make_saved_teams import env_factory
 

@@ -7,7 +7,7 @@ import pytest
 import torch as th
 
 from sb3_deco import DecoTeam, QDeco
-from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
+from sb3_deco.common.estimation.networks import AgentPooledEstimator, RewardEstimator, fit_regression
 from tests.conftest import TinyTeamEnv
 
 

@@ -9,9 +9,9 @@ from torch import nn
 
 from sb3_deco import DecoTeam
 from sb3_deco.baselines import QCentral, QDecentral
-from sb3_deco.common.critics import CompatibleQCritic
-from sb3_deco.common.distributed_team import NullPolicy
-from sb3_deco.common.team_builder import check_joint_compatible
+from sb3_deco.common.agent.critics import CompatibleQCritic
+from sb3_deco.common.team.builder import check_joint_compatible
+from sb3_deco.common.team.distributed import NullPolicy
 from sb3_deco.qdeco.qdeco import QDecoJointCritic
 from sb3_deco_envs.credit_bed import CreditBed
 

@@ -83,7 +83,7 @@ def test_the_core_imports_no_algorithm_and_no_env():
 def test_the_envs_import_no_algorithm():
     graph = import_graph()
     algorithms = ("sb3_deco.qdeco", "sb3_deco.vdeco", "sb3_deco.baselines", "sb3_deco.contrib")
-    algorithms += ("sb3_deco.common.base_algorithm", "sb3_deco.common.team")
+    algorithms += ("sb3_deco.common.agent.base_algorithm", "sb3_deco.common.team.team")
     wrong = sorted(
         (m, t) for m in graph if m.startswith("sb3_deco_envs") for t in graph.successors(m) if t.startswith(algorithms)
     )
@@ -100,7 +100,34 @@ def test_no_module_is_over_500_lines(module):
 def test_the_reader_sees_the_edges_it_should():
     """The graph is not vacuous: it holds imports known to exist, of every kind the reader handles."""
     graph = import_graph()
-    assert graph.has_edge("sb3_deco.common.team", "sb3_deco.common.team_loop")  # from x.y import Name
+    assert graph.has_edge("sb3_deco.common.team.team", "sb3_deco.common.team.loop")  # from x.y import Name
     assert graph.has_edge("sb3_deco_envs.spread_vec", "sb3_deco_envs.spread")
     assert graph.has_edge("sb3_deco.baselines.central", "sb3_deco.qdeco.qdeco")
     assert graph.number_of_edges() > 80
+
+
+#: The folders of ``sb3_deco.common``, each importing only from those after it (and the shared modules directly in
+#: ``sb3_deco.common``, which import no folder): the order the architecture page draws.
+LAYERS = ("team", "agent", "estimation", "consensus", "vec_env")
+
+
+def _layer(module: str) -> str | None:
+    """:return: the folder of ``sb3_deco.common`` that ``module`` is in, ``"shared"`` for a module directly in it"""
+    parts = module.split(".")
+    if parts[:2] != ["sb3_deco", "common"] or len(parts) < 3:
+        return None
+    return parts[2] if parts[2] in LAYERS else "shared"
+
+
+def test_the_core_folders_import_only_downwards():
+    graph = import_graph()
+    inits = {m for m, p in module_files().items() if p.endswith("__init__.py")}
+    rank = {name: k for k, name in enumerate(LAYERS)} | {"shared": len(LAYERS)}
+    folders = {_layer(m) for m in graph} - {None}
+    assert folders == set(rank), f"sb3_deco.common's folders changed: {sorted(folders)}"
+    wrong = sorted(
+        (a, b)
+        for a, b in graph.edges
+        if a not in inits and _layer(a) and _layer(b) and _layer(a) != _layer(b) and rank[_layer(b)] < rank[_layer(a)]
+    )
+    assert not wrong, f"imports against the folders' order {LAYERS}: {wrong}"

@@ -13,7 +13,7 @@ import pytest
 import torch as th
 
 from sb3_deco import DecoTeam, QDeco, VDeco
-from sb3_deco.common.evaluation import evaluate_team, random_policy, run_episodes, stand_still_policy
+from sb3_deco.common.team.evaluation import evaluate_team, random_policy, run_episodes, stand_still_policy
 from sb3_deco_envs import spread
 from sb3_deco_envs.spread_vec import VectorSpread
 

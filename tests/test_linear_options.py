@@ -6,8 +6,8 @@ import pytest
 import torch as th
 
 from sb3_deco import DecoTeam, EstimatorConfig, QDeco, QIndependent, VDeco
-from sb3_deco.common.linear_features import FeatureTableRegressor
-from sb3_deco.common.reward_estimators import RewardEstimator, fit_regression
+from sb3_deco.common.estimation.linear_features import FeatureTableRegressor
+from sb3_deco.common.estimation.networks import RewardEstimator, fit_regression
 from sb3_deco.common.schedules import StepDecay
 from sb3_deco.contrib.linear.batched_team import online_linear_kwargs
 from sb3_deco_envs import random_mdp

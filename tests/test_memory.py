@@ -4,7 +4,7 @@ Each measurement runs in a fresh Python process that imports everything and take
 tiny network (torch loads its kernels and the autograd engine then: about 0.1 GiB, 0.15 GiB with a convolution,
 that any process training anything holds). Its peak resident memory there (Linux's ``VmHWM``, :func:`kib`) is the
 baseline; the team's figure is the peak after building and training it, less that baseline. The guard
-(:func:`~sb3_deco.common.memory.team_memory` of :func:`~sb3_deco.common.memory.planned_memory`, what
+(:func:`~sb3_deco.common.team.memory.team_memory` of :func:`~sb3_deco.common.team.memory.planned_memory`, what
 ``memory_limit`` is checked against) counts what the learners hold, so the two must agree.
 """
 
@@ -27,8 +27,8 @@ from stable_baselines3.common.torch_layers import NatureCNN
 from torch import nn
 
 from sb3_deco import DecoTeam, QDeco
-from sb3_deco.common.policies import DecoCnnPolicy
-from sb3_deco.common.torch_layers import PooledNatureCNN
+from sb3_deco.common.agent.policies import DecoCnnPolicy
+from sb3_deco.common.agent.torch_layers import PooledNatureCNN
 from sb3_deco_envs.spread_vec import VectorSpread
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -41,7 +41,7 @@ import torch
 torch.set_num_threads(1)
 import networkx as nx
 from sb3_deco import DecoTeam, QDeco
-from sb3_deco.common.memory import planned_memory, team_memory
+from sb3_deco.common.team.memory import planned_memory, team_memory
 from sb3_deco_envs.spread_vec import VectorSpread
 from tests.test_memory import kib, warm_up
 

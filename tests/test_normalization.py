@@ -7,7 +7,7 @@ import torch as th
 from gymnasium import spaces
 
 from sb3_deco import DecoTeam, QDeco, VDeco
-from sb3_deco.common.normalization import normalize_config
+from sb3_deco.common.agent.normalization import normalize_config
 from tests.conftest import TinyTeamEnv
 
 SMALL = dict(n_steps=16, batch_size=32, n_epochs=2, estimator_batch_size=32)

@@ -6,8 +6,8 @@ import pytest
 import torch as th
 
 from sb3_deco import ConsensusManager, DecoTeam, QDeco
-from sb3_deco.common.communicators import InProcessCommunicator
-from sb3_deco.common.consensus import wmsr_aggregate
+from sb3_deco.common.consensus.communicators import InProcessCommunicator
+from sb3_deco.common.consensus.manager import wmsr_aggregate
 from sb3_deco.contrib.linear.batched_team import BatchedLinearTeam
 from sb3_deco_envs import random_mdp
 from tests.conftest import TinyTeamEnv

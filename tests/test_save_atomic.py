@@ -17,7 +17,7 @@ import pytest
 import torch as th
 
 from sb3_deco import DecoTeam, QDeco, VDeco
-from sb3_deco.common.persistence import team_folder
+from sb3_deco.common.team.persistence import team_folder
 from tests.conftest import TinyTeamEnv
 from tests.test_checkpoints import Crash, crash_at, small_team, tree_digest
 

@@ -1,4 +1,4 @@
-"""Tests for :mod:`sb3_deco_envs.spread_vec` (equal to mpe2 step by step) and :mod:`sb3_deco.common.batched_env`."""
+"""Tests for :mod:`sb3_deco_envs.spread_vec` (equal to mpe2 step by step) and :mod:`sb3_deco.common.vec_env.batched`."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from sb3_deco.common.batched_env import BatchedJointEnv, is_batched_env
-from sb3_deco.common.vec_env import JointVecEnv
+from sb3_deco.common.vec_env.batched import BatchedJointEnv, is_batched_env
+from sb3_deco.common.vec_env.joint import JointVecEnv
 from sb3_deco_envs.spread import REWARD_MODES, PrivateSpread
 from sb3_deco_envs.spread_vec import VectorSpread, batched_env
 

@@ -12,8 +12,8 @@ import torch as th
 from torch.testing import assert_close
 
 from sb3_deco import VDeco, VIndependent
-from sb3_deco.common.reward_estimators import AgentPooledEstimator, RewardEstimator, fit_regression
-from sb3_deco.common.stacked_estimation import fit_obstacle, fit_regression_stacked, truncated_fit_obstacle
+from sb3_deco.common.estimation.networks import AgentPooledEstimator, RewardEstimator, fit_regression
+from sb3_deco.common.team.fits import fit_obstacle, fit_regression_stacked, truncated_fit_obstacle
 from tests import conftest
 from tests.conftest import SPREAD_3
 

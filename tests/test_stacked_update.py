@@ -8,11 +8,11 @@ import torch as th
 import torch.nn.functional as F
 from torch.testing import assert_close
 
-import sb3_deco.common.stacked_estimation as stacked_estimation
-import sb3_deco.common.team_loop as loop_module
+import sb3_deco.common.team.fits as stacked_estimation
+import sb3_deco.common.team.loop as loop_module
 from sb3_deco import DecoTeam, QCentral, QDecentral, QDeco, VDeco
-from sb3_deco.common.policies import DecoPolicy
-from sb3_deco.common.stacked_update import StackedActors, _linear, stacking_obstacle
+from sb3_deco.common.agent.policies import DecoPolicy
+from sb3_deco.common.agent.stacked_update import StackedActors, _linear, stacking_obstacle
 from tests import conftest
 from tests.conftest import SPREAD_3
 
@@ -121,7 +121,7 @@ def test_stacked_agents_equal_agent_by_agent_to_rounding(algo, kwargs, stacked_a
 
 def test_a_mutated_stacked_update_is_caught(monkeypatch):
     """The equality above is not vacuous: the same comparison fails once the stacked clip is skipped."""
-    import sb3_deco.common.stacked_update as stacked
+    import sb3_deco.common.agent.stacked_update as stacked
 
     reference = make_team(QDeco, config=AGENT_BY_AGENT, max_grad_norm=0.05)
     reference.learn(128)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from sb3_deco import DecoTeam, QDeco, VDeco
-from sb3_deco.common.subproc_vec_env import SubprocJointVecEnv
+from sb3_deco.common.vec_env.subproc import SubprocJointVecEnv
 from sb3_deco_envs import spread
 from tests.conftest import TinyTeamEnv
 

@@ -22,8 +22,8 @@ from sb3_deco import (
     VDeco,
     VIndependent,
 )
-from sb3_deco.common.losses import counterfactual_advantage
-from sb3_deco.common.vec_env import flat_state_part, state_part_dim
+from sb3_deco.common.agent.losses import counterfactual_advantage
+from sb3_deco.common.vec_env.joint import flat_state_part, state_part_dim
 from tests import conftest
 from tests.conftest import TinyTeamEnv
 
@@ -629,8 +629,8 @@ def test_memory_above_the_limit_is_refused_before_it_is_allocated(tmp_path):
     [(QDeco, {}, "MlpPolicy"), (VDeco, {"continuous": True}, "MlpPolicy"), (VDeco, {}, "CnnPolicy")],
 )
 def test_the_memory_estimate_counts_the_networks_before_they_are_built(algo, env_kwargs, policy):
-    from sb3_deco.common.agent_vec_env import AgentVecEnv
-    from sb3_deco.common.memory import learner_memory
+    from sb3_deco.common.team.memory import learner_memory
+    from sb3_deco.common.vec_env.agent_view import AgentVecEnv
 
     env = ImageObsEnv if policy == "CnnPolicy" else (lambda: TinyTeamEnv(**env_kwargs))
     team = DecoTeam(algo, env, nx.path_graph(len(env().possible_agents)), seed=0, policy=policy, **SMALL)

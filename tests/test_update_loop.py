@@ -5,7 +5,7 @@ from __future__ import annotations
 import networkx as nx
 import pytest
 
-import sb3_deco.common.update_loop as update_loop
+import sb3_deco.common.agent.update_loop as update_loop
 from sb3_deco import DecoTeam, QDeco
 
 #: 2 envs x 16 steps = 32 samples: two minibatches of 16 per epoch, two epochs, three agents.

@@ -8,7 +8,7 @@ from pettingzoo.test import parallel_api_test
 
 from sb3_deco import DecoTeam, QDeco, VDeco
 from sb3_deco.cli import main
-from sb3_deco.common.batched_env import BatchedJointEnv
+from sb3_deco.common.vec_env.batched import BatchedJointEnv
 from sb3_deco_envs.vmas_env import VmasEnv, VmasParallelEnv
 from tests.test_spread_vec import assert_final_observation_contract
 

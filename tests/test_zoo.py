@@ -26,9 +26,9 @@ import pytest
 from stable_baselines3.common.torch_layers import NatureCNN
 
 from sb3_deco import DecoTeam, QDeco, VDeco
-from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.batched_env import is_batched_env
-from sb3_deco.common.memory import planned_memory, team_memory
+from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.team.memory import planned_memory, team_memory
+from sb3_deco.common.vec_env.batched import is_batched_env
 from tests.test_memory import check_estimate, kib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -24,7 +24,7 @@ class QCentral(QDeco):
     (docs/algorithms.md, "Critics for Eq. 5").
 
     A centralised-training reference: it needs every agent's reward. Train it through
-    :class:`~sb3_deco.common.team.DecoTeam`; parameters as :class:`~sb3_deco.QDeco`.
+    :class:`~sb3_deco.common.team.team.DecoTeam`; parameters as :class:`~sb3_deco.QDeco`.
     """
 
     uses_reward_estimator = False
@@ -40,7 +40,7 @@ class VCentral(VDeco):
     advantages of ``r̄`` for every actor.
 
     A centralised-training reference: it needs every agent's reward. Train it through
-    :class:`~sb3_deco.common.team.DecoTeam`; parameters as :class:`~sb3_deco.VDeco`.
+    :class:`~sb3_deco.common.team.team.DecoTeam`; parameters as :class:`~sb3_deco.VDeco`.
     """
 
     uses_reward_estimator = False

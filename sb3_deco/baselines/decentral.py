@@ -21,7 +21,7 @@ class QDecentral(QDeco):
     of ``a``, as :class:`~sb3_deco.baselines.QCentral`'s does.
 
     The critic's local step is the previous ``train()``; it is mixed before the next rollout's values are
-    computed. Train it through :class:`~sb3_deco.common.team.DecoTeam`; parameters as :class:`~sb3_deco.QDeco`.
+    computed. Train it through :class:`~sb3_deco.common.team.team.DecoTeam`; parameters as :class:`~sb3_deco.QDeco`.
     """
 
     uses_reward_estimator = False
@@ -35,7 +35,7 @@ class VDecentral(VDeco):
     V-Decentral: each agent's critic ``V(s; ν^i)`` is trained on its own reward (``μ^i`` stays local);
     consensus mixes ``ν`` and the reward estimator ``λ``, and the actor uses ``R(s, a; λ^i) − μ^i + V(s') − V(s)``.
 
-    Train it through :class:`~sb3_deco.common.team.DecoTeam`; parameters as :class:`~sb3_deco.VDeco`.
+    Train it through :class:`~sb3_deco.common.team.team.DecoTeam`; parameters as :class:`~sb3_deco.VDeco`.
     """
 
     uses_truncated_estimator = False

@@ -94,3 +94,14 @@ def executed_box_action(space: spaces.Space, action: np.ndarray) -> np.ndarray:
     if isinstance(space, spaces.Box):
         return np.clip(action, space.low, space.high)
     return action
+
+
+def track_average(mu: float | th.Tensor, target: float | th.Tensor, rate: float) -> float | th.Tensor:
+    """
+    The average-reward estimate's step ``μ̃ = μ + α_μ (r − μ)`` (Alg. 1 and 2, line 7).
+
+    :param mu: the current estimate(s)
+    :param target: the reward (mean over the rollout)
+    :param rate: ``α_μ``
+    """
+    return mu + rate * (target - mu)

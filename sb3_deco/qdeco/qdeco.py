@@ -8,10 +8,10 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.critics import CompatibleQCritic
-from sb3_deco.common.losses import counterfactual_baseline
-from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
+from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.agent.critics import CompatibleQCritic
+from sb3_deco.common.agent.losses import counterfactual_baseline
+from sb3_deco.common.agent.policies import DecoCnnPolicy, DecoPolicy
 
 
 class QDeco(DecoOnPolicyAlgorithm):
@@ -25,7 +25,7 @@ class QDeco(DecoOnPolicyAlgorithm):
     from the truncation, which averages out the other agents' actions (Definition 1), not from a
     COMA-style joint critic. With Box actions the critic reads the action, and the baseline is a Monte-Carlo
     mean over ``n_baseline_samples`` actions drawn from ``π^i`` (the compatible critic's is its value head,
-    exactly; :mod:`sb3_deco.common.critics` has the critic architectures).
+    exactly; :mod:`sb3_deco.common.agent.critics` has the critic architectures).
 
     ``q_advantage`` chooses the first term of Eq. 5: ``"critic"`` uses ``Q̃^i(s, a^i)`` itself (the paper's
     form), ``"return"`` its TD(λ) target (the SARSA λ-return of ``r̂``), and ``"auto"`` (default) takes
@@ -36,12 +36,13 @@ class QDeco(DecoOnPolicyAlgorithm):
     ended below the random policy; on the credit bed the two were level (docs/decisions.md has the numbers).
 
     What is Q-Deco's own is :meth:`finish_rollout`: the critic's targets and Eq. 5's advantages. SB3's ``train()``
-    then reads them, the same for every variant: :meth:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm.train`,
-    whose loop is :func:`~sb3_deco.common.update_loop.run_update`.
+    then reads them, the same for every variant:
+    :meth:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm.train`, whose loop is
+    :func:`~sb3_deco.common.agent.update_loop.run_update`.
 
     Paper: Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms, Sec. 4, Alg. 1.
-    Train it through :class:`~sb3_deco.common.team.DecoTeam`; the parameters are those of
-    :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`.
+    Train it through :class:`~sb3_deco.common.team.team.DecoTeam`; the parameters are those of
+    :class:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm`.
     """
 
     policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy, "CnnPolicy": DecoCnnPolicy}

@@ -1,4 +1,4 @@
-from sb3_deco.common.policies import DecoPolicy
+from sb3_deco.common.agent.policies import DecoPolicy
 
 #: V-Deco's policy: an actor on the agent's observation and a state-value head.
 MlpPolicy = DecoPolicy

@@ -8,9 +8,9 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.estimation import Estimator, estimator_part
-from sb3_deco.common.policies import DecoCnnPolicy, DecoPolicy
+from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.agent.policies import DecoCnnPolicy, DecoPolicy
+from sb3_deco.common.estimation.estimator import Estimator, estimator_part
 from sb3_deco.common.utils import flatten_batch
 
 
@@ -26,12 +26,12 @@ class VDeco(DecoOnPolicyAlgorithm):
 
     What is V-Deco's own is :meth:`finish_rollout`: the fit of ``ζ``, the critic's targets and Eq. 8's advantages.
     SB3's ``train()`` then reads them, the same for every variant:
-    :meth:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm.train`, whose loop is
-    :func:`~sb3_deco.common.update_loop.run_update`.
+    :meth:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm.train`, whose loop is
+    :func:`~sb3_deco.common.agent.update_loop.run_update`.
 
     Paper: Decentralized Counterfactual Multi-Agent Actor-Critic Algorithms, Sec. 4, Alg. 2 and Eq. 8.
-    Train it through :class:`~sb3_deco.common.team.DecoTeam`; the parameters are those of
-    :class:`~sb3_deco.common.base_algorithm.DecoOnPolicyAlgorithm`.
+    Train it through :class:`~sb3_deco.common.team.team.DecoTeam`; the parameters are those of
+    :class:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm`.
     """
 
     policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy, "CnnPolicy": DecoCnnPolicy}
@@ -91,7 +91,7 @@ class VDeco(DecoOnPolicyAlgorithm):
 
         :meth:`finish_rollout` is this, the fit, :meth:`record_truncated_fit` and :meth:`finish_rollout_with`; a team
         of alike V-Deco agents runs the four steps itself, with one stacked fit for all of them
-        (:func:`~sb3_deco.common.stacked_estimation.finish_rollouts`). A subclass that overrides
+        (:func:`~sb3_deco.common.team.fits.finish_rollouts`). A subclass that overrides
         :meth:`finish_rollout` is run through it instead, agent by agent.
 
         :param r_hat: ``(n_steps, n_envs)`` the critic's reward

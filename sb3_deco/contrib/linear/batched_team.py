@@ -5,8 +5,8 @@ slow for 10 agents over 100k iterations. :class:`BatchedLinearTeam` runs the sam
 ``DecoTeam(algo_class, random_mdp_env, graph, n_steps=1, n_envs=1, policy=LinearFeaturePolicy, ...)``, for the
 same algorithm classes (it reads their flags: critic kind, reward source, consensus parts), with every agent's
 parameters stacked along a leading agent axis. It calls the same update maths
-(:mod:`sb3_deco.common.losses`, :func:`~sb3_deco.qdeco.qdeco.counterfactual_advantage`,
-:func:`~sb3_deco.common.linear_features.feature_logits`) and the same :class:`ConsensusManager` draws.
+(:mod:`sb3_deco.common.agent.losses`, :func:`~sb3_deco.qdeco.qdeco.counterfactual_advantage`,
+:func:`~sb3_deco.common.estimation.linear_features.feature_logits`) and the same :class:`ConsensusManager` draws.
 ``tests/test_batched_linear.py`` checks that both paths give the same parameters over 200 iterations.
 
 The iteration, as in :meth:`DecoTeam.learn` with ``n_steps=1``:
@@ -30,13 +30,15 @@ import networkx as nx
 import numpy as np
 import torch as th
 
-from sb3_deco.common.base_algorithm import DecoOnPolicyAlgorithm
-from sb3_deco.common.consensus import ConsensusManager, RoundSchedule, mix_stacked
-from sb3_deco.common.estimator_config import EstimatorConfig
-from sb3_deco.common.linear_features import LinearFeaturePolicy, feature_logits
-from sb3_deco.common.losses import counterfactual_advantage, critic_loss, policy_gradient_loss, track_average
-from sb3_deco.common.reward_estimators import ESTIMATOR_STEPS, squared_errors
+from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.agent.linear_policy import LinearFeaturePolicy
+from sb3_deco.common.agent.losses import counterfactual_advantage, critic_loss, policy_gradient_loss
+from sb3_deco.common.consensus.manager import ConsensusManager, RoundSchedule, mix_stacked
+from sb3_deco.common.estimation.config import EstimatorConfig
+from sb3_deco.common.estimation.linear_features import feature_logits
+from sb3_deco.common.estimation.networks import ESTIMATOR_STEPS, squared_errors
 from sb3_deco.common.schedules import StepDecay, Warmup, rate_at
+from sb3_deco.common.utils import track_average
 
 if TYPE_CHECKING:
     from sb3_deco_envs.random_mdp import RandomNetworkedMDP
@@ -123,7 +125,7 @@ def online_linear_kwargs(
 class BatchedLinearTeam:
     """
     All N agents of one Deco algorithm class on a :class:`~sb3_deco_envs.random_mdp.RandomNetworkedMDP`, online, with
-    the linear models of :mod:`sb3_deco.common.linear_features` (all parameters start at zero).
+    the linear models of :mod:`sb3_deco.common.estimation.linear_features` (all parameters start at zero).
 
     :param algo_class: QDeco, VDeco or one of the baselines
     :param env: the random networked MDP
