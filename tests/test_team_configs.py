@@ -14,7 +14,7 @@ from sb3_deco.cli_setup import nest_hyperparams
 from tests.conftest import TinyTeamEnv, make_team
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-SMALL = dict(n_steps=8, batch_size=16, n_epochs=1, estimator_batch_size=16, estimator_epochs=1)
+SMALL = dict(n_steps=8, batch_size=16, n_epochs=1, estimator={"batch_size": 16, "epochs": 1})
 
 
 def parameters(team: DecoTeam) -> list[th.Tensor]:

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_deco.common import MOVED_MODULES
 from sb3_deco.common.agent.buffers import DecoRolloutBuffer
 from sb3_deco.common.agent.policies import DecoPolicy
 from sb3_deco.common.vec_env.agent_view import AgentVecEnv
@@ -174,6 +175,15 @@ def _subclasses(base: type) -> dict[str, type]:
     return found
 
 
+def _moved_path(path: str) -> str:
+    """:return: ``module:name`` with a module of ``sb3_deco.common``'s former flat layout given its name now"""
+    module, _, name = path.partition(":")
+    package, _, last = module.rpartition(".")
+    if package == "sb3_deco.common" and last in MOVED_MODULES:
+        return f"{package}.{MOVED_MODULES[last]}:{name}"
+    return path
+
+
 def safe_custom_objects(file: str, view: AgentVecEnv) -> dict[str, Any]:
     """
     :param file: an agent's zip
@@ -196,8 +206,9 @@ def safe_custom_objects(file: str, view: AgentVecEnv) -> dict[str, Any]:
         **dict.fromkeys(REBUILT_ON_LOAD),
     }
     policies = _subclasses(DecoPolicy)
-    if data.get("policy_class_path") in policies:
-        rebuilt["policy_class"] = policies[data["policy_class_path"]]
+    path = _moved_path(str(data.get("policy_class_path", "")))
+    if path in policies:
+        rebuilt["policy_class"] = policies[path]
     refused = [k for k in pickled if k not in rebuilt]
     if refused:
         raise UnsafeModelFileError(
