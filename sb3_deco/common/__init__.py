@@ -18,7 +18,9 @@ import importlib
 import importlib.abc
 import importlib.machinery
 import sys
+from collections.abc import Callable
 from types import ModuleType
+from typing import Any
 
 #: Old flat module name -> its module now, under ``sb3_deco.common``.
 MOVED_MODULES = {
@@ -91,3 +93,21 @@ class _MovedModuleFinder(importlib.abc.MetaPathFinder):
 
 if not any(isinstance(finder, _MovedModuleFinder) for finder in sys.meta_path):
     sys.meta_path.append(_MovedModuleFinder())
+
+
+def names_from(package: str, module: str) -> Callable[[str], Any]:
+    """
+    :param package: a folder's package (``__name__`` of its ``__init__``)
+    :param module: the folder's module that was once the package's flat module of the same name
+    :return: the package's module-level ``__getattr__``: a name it does not hold is looked up in ``module``,
+        imported when first asked for, so ``from sb3_deco.common.team import DecoTeam`` keeps working
+    """
+
+    def __getattr__(name: str) -> Any:
+        found = importlib.import_module(f"{package}.{module}")
+        try:
+            return getattr(found, name)
+        except AttributeError:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}") from None
+
+    return __getattr__

@@ -1,19 +1,9 @@
 """The team-reward estimator: its networks, its fit (alone or stacked) and its consensus vector.
 
-Before the move into folders,
-``sb3_deco.common.estimation`` was one module, now :mod:`sb3_deco.common.estimation.estimator`; its
-names still resolve from here (``from sb3_deco.common.estimation import Estimator``), imported when first asked for.
+``sb3_deco.common.estimation`` was one module before the move into folders; it is :mod:`sb3_deco.common.estimation.estimator`
+now, and its names still resolve from here (``from sb3_deco.common.estimation import Estimator``).
 """
 
-from __future__ import annotations
+from sb3_deco.common import names_from
 
-import importlib
-from typing import Any
-
-
-def __getattr__(name: str) -> Any:
-    module = importlib.import_module(f"{__name__}.estimator")
-    try:
-        return getattr(module, name)
-    except AttributeError:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+__getattr__ = names_from(__name__, "estimator")

@@ -1,18 +1,9 @@
 """The joint env: ParallelEnv copies in process or in workers, batched envs, and the per-agent ``VecEnv`` views.
 
-Before the move into folders, ``sb3_deco.common.vec_env`` was one module, now :mod:`sb3_deco.common.vec_env.joint`; its
-names still resolve from here (``from sb3_deco.common.vec_env import JointVecEnv``), imported when first asked for.
+``sb3_deco.common.vec_env`` was one module before the move into folders; it is :mod:`sb3_deco.common.vec_env.joint`
+now, and its names still resolve from here (``from sb3_deco.common.vec_env import JointVecEnv``).
 """
 
-from __future__ import annotations
+from sb3_deco.common import names_from
 
-import importlib
-from typing import Any
-
-
-def __getattr__(name: str) -> Any:
-    module = importlib.import_module(f"{__name__}.joint")
-    try:
-        return getattr(module, name)
-    except AttributeError:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+__getattr__ = names_from(__name__, "joint")
