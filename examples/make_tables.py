@@ -76,7 +76,7 @@ CACC_COMPARISONS = [
     (f"{f}deco", f"{f}{other}")
     for f in "qv"
     for other in ("decentral", "central", "independent", "independent_nbr", "deco_k")
-] + [("qdeco", "qdeco_eq5"), ("qdeco_eq5", "qdecentral"), ("qdeco_k", "qdeco_k_eq5")]
+] + [("qdeco", "vindependent"), ("qdeco", "qdeco_eq5"), ("qdeco_eq5", "qdecentral"), ("qdeco_k", "qdeco_k_eq5")]
 
 
 def _cacc_runs(scenario: str) -> dict[tuple[str, int], dict]:
@@ -91,12 +91,13 @@ def cacc_results(scenario: str) -> str:
         seeds = sorted(s for v, s in runs if v == variant)
         if seeds:
             rows.append(
-                [label] + [fmt_mean_se([runs[variant, s]["evaluation"][m] for s in seeds]) for m in CACC_METRICS]
+                [label, str(len(seeds))]
+                + [fmt_mean_se([runs[variant, s]["evaluation"][m] for s in seeds]) for m in CACC_METRICS]
             )
     for key, label in CACC_REFERENCES.items():
         ref = data["summary"][scenario]["references"][key]
-        rows.append([label] + [fmt(ref[m]) for m in CACC_METRICS])
-    header = ["learner or reference", "team return", "collided", "headway error (m)", "speed error (m/s)", "R̄"]
+        rows.append([label, ""] + [fmt(ref[m]) for m in CACC_METRICS])
+    header = ["learner or reference", "seeds", "team return", "collided", "headway error (m)", "speed error (m/s)", "R̄"]
     return markdown(header, rows)
 
 
