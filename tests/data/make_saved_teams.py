@@ -19,7 +19,7 @@ import numpy as np
 import torch as th
 
 from sb3_deco import DecoTeam, QDeco, VDeco
-from sb3_deco.common.callbacks import TeamCheckpointCallback
+from sb3_deco.common.team.callbacks import TeamCheckpointCallback
 from sb3_deco_envs import spread
 
 HERE = os.path.dirname(os.path.abspath(__file__))
