@@ -1,6 +1,7 @@
 """The configs a user passes (``TeamConfig``, ``ConsensusConfig``), the flat keywords they replace, and the CLI's
 sections of them."""
 
+import dataclasses
 import warnings
 
 import networkx as nx
@@ -8,7 +9,7 @@ import pytest
 import torch as th
 import yaml
 
-from sb3_deco import ConsensusConfig, DecoTeam, QDeco, TeamConfig
+from sb3_deco import ConsensusConfig, DecoTeam, EstimatorConfig, QDeco, TeamConfig
 from sb3_deco.cli import main
 from sb3_deco.cli_setup import nest_hyperparams
 from tests.conftest import TinyTeamEnv, make_team
@@ -63,9 +64,14 @@ def test_the_default_configs_train():
         nx.path_graph(3),
         config=TeamConfig(),
         consensus=ConsensusConfig(),
-        **SMALL | {"batch_size": 8},
+        estimator=EstimatorConfig(),
+        n_steps=8,
+        batch_size=8,
     )
     assert team.learn(16).num_timesteps == 16
+    defaults = dataclasses.asdict(EstimatorConfig())
+    for model in team.models.values():  # the team draws each estimator's seed; every other field is the default
+        assert dataclasses.asdict(model.estimator.config) == defaults | {"seed": model.estimator.config.seed}
 
 
 @pytest.mark.parametrize(
