@@ -7,8 +7,10 @@ returns). A refactor of the learner must keep them all: a float read back from J
 
 What the equality assumes: the torch build the file was made with (``torch`` in the file; another build, or its
 MKL, may round differently), one thread, and the pinned environment of ``make_reference_runs.PINNED_ENV`` (MKL's
-reproducible mode, ATen's scalar kernels), which each rerun gets in a fresh interpreter. With it the runs do not
-depend on the x86 CPU's instruction set (checked with MKL held to AVX2 and SSE4.2 code).
+reproducible mode, ATen's scalar kernels), which each rerun gets in a fresh interpreter. With it, one CPU gives the
+same bits whatever code MKL is held to (AVX2, SSE4.2), but an AVX-512 CPU and an AVX2-only one still differ in
+the last bits of the trained policies (every logged value, estimate and return agrees): each CPU class has its own
+file (``make_reference_runs.REFERENCE_FILES``), made from one commit, and a CPU of a class without one skips.
 
 Each rerun costs an interpreter start and a few seconds of training: the whole set is ``slow``; two (stacked Q-Deco
 on Spread and the linear experiment) run by default, in one interpreter.
@@ -22,7 +24,7 @@ from typing import Any
 import pytest
 import torch as th
 
-from tests.data.make_reference_runs import CONFIGS, REFERENCE_FILE, run_pinned
+from tests.data.make_reference_runs import CONFIGS, REFERENCE_FILE, cpu_class, run_pinned
 
 #: Run by default: the stacked Q-Deco update on Spread and the batched linear team.
 FAST = ["spread_qdeco", "linear_qdeco"]
@@ -32,8 +34,12 @@ OPEN_KEYS = ("metrics",)
 
 @pytest.fixture(scope="module")
 def stored() -> dict[str, Any]:
+    if REFERENCE_FILE is None:
+        pytest.skip(f"no reference runs were made on this CPU class ({cpu_class()!r})")
     with open(REFERENCE_FILE) as f:
         record = json.load(f)
+    if record.get("cpu_class", "avx512") != cpu_class():
+        pytest.skip(f"{REFERENCE_FILE} was made on a {record.get('cpu_class')!r} CPU, this is {cpu_class()!r}")
     if record["torch"] != th.__version__:
         pytest.skip(f"reference runs were made with torch {record['torch']}, this is {th.__version__}")
     return record["runs"]

@@ -1,6 +1,6 @@
 """Short seeded training runs whose summaries must not change when the learner is refactored.
 
-    python tests/data/make_reference_runs.py            # all configurations, written to reference_runs.json
+    python tests/data/make_reference_runs.py            # all configurations, written to this CPU class's file
     python tests/data/make_reference_runs.py NAME...    # rewrite only these
     python tests/data/make_reference_runs.py --check    # rerun them and compare with the stored file
 
@@ -19,7 +19,10 @@ there to catch.
 The summaries are bit-exact under what they assume: the same torch build (and its MKL), one thread, and
 :data:`PINNED_ENV`, which the script sets by re-executing itself (:func:`run_pinned` does the same for the test).
 With it, the runs gave the same bits with MKL held to AVX2 or SSE4.2 code, numpy's AVX-512 kernels off, and
-OpenBLAS as Haswell, where MKL's own choice of kernels on this AVX-512 CPU changed every run's bits.
+OpenBLAS as Haswell, where MKL's own choice of kernels on this AVX-512 CPU changed every run's bits. Run on an
+AVX2-only CPU (an AMD Zen 3), 13 of the 15 gave other digests of the trained policies, and nothing else differed:
+each CPU class keeps its own file (:data:`REFERENCE_FILES`), and a new class's file is made from a commit whose
+summaries matched an existing file, so that both record the same code.
 """
 
 from __future__ import annotations
@@ -50,7 +53,29 @@ from sb3_deco_envs.credit_bed import CreditBed
 from sb3_deco_envs.spread_vec import VectorSpread
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-REFERENCE_FILE = os.path.join(HERE, "reference_runs.json")
+
+
+def cpu_class() -> str:
+    """
+    :return: ``"avx512"`` on an x86 CPU with AVX-512, ``"avx2"`` on one with AVX2 only, else ``"other"``. The runs'
+        policy bits differ between the first two even under :data:`PINNED_ENV` (the last bits of the actor-critic
+        update's parameters; every logged value, estimate and return is the same), so each class has its own file
+    """
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        flags = []
+    return "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
+
+
+#: The file of the CPU class the file was made on (the first record came from an AVX-512 CPU).
+REFERENCE_FILES = {
+    "avx512": os.path.join(HERE, "reference_runs.json"),
+    "avx2": os.path.join(HERE, "reference_runs.avx2.json"),
+}
+#: This CPU's file (None: no record was made on its class).
+REFERENCE_FILE = REFERENCE_FILES.get(cpu_class())
 #: Episode ``k`` of the evaluation is reset with ``EVAL_SEED + k``.
 EVAL_SEED, EVAL_EPISODES = 1000, 2
 #: Logged values that depend on the wall clock.
@@ -297,7 +322,7 @@ def main() -> None:
     parser.add_argument("names", nargs="*", help="configurations to run (default: all); only these are rewritten")
     parser.add_argument("--check", action="store_true", help="compare with the file instead of writing it")
     parser.add_argument("--json", action="store_true", help="print the summaries instead of writing them")
-    parser.add_argument("--file", default=REFERENCE_FILE, help="the summaries' file")
+    parser.add_argument("--file", default=REFERENCE_FILE, help="the summaries' file (default: this CPU class's)")
     args = parser.parse_args()
     if not _pinned():
         os.execve(
@@ -306,6 +331,8 @@ def main() -> None:
     unknown = sorted(set(args.names) - set(CONFIGS))
     if unknown:
         parser.error(f"unknown configurations {unknown}; choose from {list(CONFIGS)}")
+    if args.file is None:
+        parser.error(f"no reference file for this CPU class ({cpu_class()!r}): name one with --file")
     names = args.names or list(CONFIGS)
     summaries, seconds = {}, {}
     for name in names:
@@ -327,7 +354,7 @@ def main() -> None:
         differ = [n for n in names if summaries[n] != record["runs"].get(n)]
         print("differ: " + (", ".join(differ) if differ else "none"))
         sys.exit(1 if differ else 0)
-    record.update(library_version=sb3_deco.__version__, torch=th.__version__)
+    record.update(library_version=sb3_deco.__version__, torch=th.__version__, cpu_class=cpu_class())
     commit = _commit()
     for name in names:
         record["runs"][name], record["made_at"][name] = summaries[name], commit
