@@ -37,6 +37,7 @@ Writes ``credit_<action>_<coupling>_h<horizon>.json`` and ``.png`` to ``--out`` 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import time
@@ -52,11 +53,12 @@ import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-from sb3_deco import DecoTeam, QDeco  # noqa: E402
+from sb3_deco import DecoTeam, QDeco, VDeco  # noqa: E402
 from sb3_deco.common.team.callback import TeamCallback  # noqa: E402
+from sb3_deco.common.utils import flat_dim, flatten_batch  # noqa: E402
 from sb3_deco_envs.credit_bed import CreditBed  # noqa: E402
 
-MODES = ("exact", "critic", "critic_team", "return", "return_exact")
+MODES = ("exact", "critic", "critic_team", "return", "return_exact", "vdeco")
 #: The library's defaults but for a shorter rollout (a bandit's episodes are one step).
 PRESET: dict[str, Any] = dict(n_steps=64, batch_size=256, n_epochs=4)
 BOX_DRAWS = 64  # Monte-Carlo draws per state for Box baselines and scores
@@ -69,6 +71,7 @@ class BedQDeco(QDeco):
     bed: CreditBed
     index: int
     mode: str = "critic"
+    own_r2: float | None = None
     statistics: list[dict[str, float]]
     team_models: list[BedQDeco]
 
@@ -95,21 +98,73 @@ class BedQDeco(QDeco):
         buf.advantages = found[self.mode].astype(np.float32)
         if self.index == 0:
             self.statistics.append(gradient_statistics(self, obs, actions, found))
+        if self.reward_source == "estimate":
+            self.own_r2 = own_direction_r2(self, self.bed, self.index)
 
     def exact_advantages(self, states: np.ndarray, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """:return: ``(n,)`` Eq. 5's advantage with the exact ``Q̃^i`` (the other agents' terms cancel)"""
-        with th.no_grad():
-            distribution = self.policy.get_distribution(self.policy.obs_to_tensor(obs)[0])
-            if isinstance(self.action_space, spaces.Discrete):
-                k = int(self.action_space.n)
-                g = np.stack([self.bed.own_terms(self.index, states, np.full(len(obs), b)) for b in range(k)], 1)
-                probs = distribution.distribution.probs.cpu().numpy()  # type: ignore[union-attr]
-                taken = g[np.arange(len(obs)), actions.reshape(-1).astype(np.int64)]
-                return (taken - (probs * g).sum(axis=1)) / self.bed.n_agents
-            taken = self.bed.own_terms(self.index, states, self.executed_actions(actions))
-            draws = [self.policy.env_action(distribution.sample()).cpu().numpy() for _ in range(BOX_DRAWS)]
-            baseline = np.mean([self.bed.own_terms(self.index, states, d) for d in draws], axis=0)
-            return (taken - baseline) / self.bed.n_agents
+        return own_effects(self, self.index, lambda b: self.bed.own_terms(self.index, states, b), obs, actions)
+
+
+def own_effects(model: Any, index: int, value: Any, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """
+    ``value(a^i) − E_{b ~ π^i}[value(b)]`` on the rollout's samples, divided by N: with the bed's own terms for
+    ``value``, agent ``index``'s exact own-action effect on ``r̄``, ``E[r̄ | s, a^i] − E[r̄ | s]`` (Eq. 5's exact
+    advantage); with the agent's estimate ``N · r̂^i``, the same effect as its estimate sees it.
+
+    :param value: ``(n,)`` executed actions of agent ``index`` (Discrete: indices) -> ``(n,)`` values
+    :return: ``(n,)`` the effects, at the current policy
+    """
+    n_agents = len(model.joint_action_spaces)
+    with th.no_grad():
+        distribution = model.policy.get_distribution(model.policy.obs_to_tensor(obs)[0])
+        if isinstance(model.action_space, spaces.Discrete):
+            k = int(model.action_space.n)
+            g = np.stack([value(np.full(len(obs), b)) for b in range(k)], 1)
+            probs = distribution.distribution.probs.cpu().numpy()
+            taken = g[np.arange(len(obs)), actions.reshape(-1).astype(np.int64)]
+            return (taken - (probs * g).sum(axis=1)) / n_agents
+        taken = value(model.executed_actions(actions))
+        draws = [model.policy.env_action(distribution.sample()).cpu().numpy() for _ in range(BOX_DRAWS)]
+        baseline = np.mean([value(d) for d in draws], axis=0)
+        return (taken - baseline) / n_agents
+
+
+def own_direction_r2(model: Any, bed: CreditBed, index: int) -> float:
+    """
+    :return: the share of the variance of agent ``index``'s exact own-action effect on ``r̄`` that its estimate
+        ``r̂^i`` explains, ``1 − E[(d̂ − d)²] / Var(d)``, on its last rollout and at the current policy (the other
+        agents' actions as they were drawn)
+    """
+    buf = model.rollout_buffer
+    states_in, joint = buf.flat("states"), buf.flat("joint_actions")
+    local = states_in.reshape(-1, bed.n_agents, bed.n_states).argmax(axis=2)
+    obs, actions = buf.flat("observations").reshape(-1), buf.flat("actions")
+    spaces_ = model.joint_action_spaces
+    start = sum(flat_dim(sp) for sp in spaces_[:index])
+    columns = slice(start, start + flat_dim(spaces_[index]))
+
+    def estimate(b: np.ndarray) -> np.ndarray:
+        substituted = joint.copy()
+        substituted[:, columns] = flatten_batch(spaces_[index], b)
+        return bed.n_agents * model._estimate_team_reward(states_in, substituted)
+
+    truth = own_effects(model, index, lambda b: bed.own_terms(index, local, b), obs, actions)
+    seen = own_effects(model, index, estimate, obs, actions)
+    variance = float(np.var(truth))
+    return 1.0 - float(np.mean((seen - truth) ** 2)) / variance if variance > 0 else float("nan")
+
+
+class BedVDeco(VDeco):
+    """V-Deco as the library trains it, which records its estimate's own-direction R² after every rollout."""
+
+    bed: CreditBed
+    index: int
+    own_r2: float | None = None
+
+    def finish_rollout_with(self, r_hat: np.ndarray) -> None:
+        super().finish_rollout_with(r_hat)
+        self.own_r2 = own_direction_r2(self, self.bed, self.index)
 
 
 class BedQDecoOnTeamReward(BedQDeco):
@@ -192,9 +247,15 @@ class ScoreCallback(TeamCallback):
         self.bed = bed
         self.best, self.random = bed.best_team_reward(), bed.random_team_reward()
         self.curve: list[tuple[int, float]] = []
+        #: (joint steps, median over the agents of the estimate's own-direction R²), after every rollout
+        self.own_r2: list[tuple[int, float]] = []
 
     def _on_update(self) -> bool:
         self.curve.append((self.num_timesteps, score(self.team, self.bed, self.best, self.random)))
+        r2 = [m.own_r2 for m in self.team.models.values() if getattr(m, "own_r2", None) is not None]
+        if r2:
+            self.own_r2.append((self.num_timesteps, float(np.median(r2))))
+            self.team.logger.record("deco/own_direction_r2", self.own_r2[-1][1])
         return True
 
 
@@ -223,10 +284,11 @@ def run(
     :return: its score curve, gradient statistics and CPU time
     """
     bed = CreditBed(**bed_kwargs)
-    algo = BedQDecoOnTeamReward if mode == "critic_team" else BedQDeco
-    policy_kwargs = {"critic_architecture": options["critic_architecture"]}
+    algo: Any = {"critic_team": BedQDecoOnTeamReward, "vdeco": BedVDeco}.get(mode, BedQDeco)
+    policy_kwargs = {"critic_architecture": options["critic_architecture"]} if mode != "vdeco" else None
     team = DecoTeam(algo, lambda: CreditBed(**bed_kwargs), nx.cycle_graph(bed.n_agents), n_envs=n_envs,
                     seed=seed, consensus={"rounds": rounds}, config={"estimator_kappa": options["estimator_kappa"]},
+                    estimator={"form": options["estimator_form"], **options["estimator"]},
                     critic_epochs=options["critic_epochs"], policy_kwargs=policy_kwargs, **PRESET)  # fmt: skip
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
@@ -240,7 +302,8 @@ def run(
         "mode": mode, "seed": seed, "n_agents": bed.n_agents, "budget": budget, "curve": callback.curve,
         "steps_to_90": steps[0] if steps else None, "final_score": callback.curve[-1][1],
         "statistics": team.models["agent_0"].statistics, "cpu_s": time.process_time() - start,
-        "estimator_r2": float(np.median(list(r2.values()))),
+        "estimator_r2": float(np.median(list(r2.values()))), "own_r2_curve": callback.own_r2,
+        "own_r2": callback.own_r2[-1][1] if callback.own_r2 else None,
     }  # fmt: skip
 
 
@@ -265,6 +328,9 @@ def summarise(runs: list[dict[str, Any]], budget: int) -> list[dict[str, Any]]:
             row[f"corr_{mode}"] = float(np.median(corr)) if corr else float("nan")
         r2 = [r["estimator_r2"] for r in mine if r.get("estimator_r2") is not None]
         row["estimator_r2"] = float(np.median(r2)) if r2 else float("nan")
+        for mode in ("critic", "vdeco"):  # the estimate's own-direction R² at the end, median over runs
+            own = [r["own_r2"] for r in mine if r["mode"] == mode and r.get("own_r2") is not None]
+            row[f"own_r2_{mode}"] = float(np.median(own)) if own else float("nan")
         early = [s["relvar_exact"] for s in stats if s["timesteps"] <= EARLY]
         row["relvar_exact"] = float(np.median(early)) if early else float("nan")
         for mode in MODES:
@@ -296,6 +362,9 @@ def print_table(rows: list[dict[str, Any]], title: str) -> None:
         cells = "".join(f"{r[f'ratio_{m}']:>15.3g}" if r[f"ratio_{m}"] is not None else f"{'-':>15}" for m in others)
         corr = f"{r['corr_critic']:>9.2f} | {r['corr_critic_team']:<9.2f}"
         print(f"{r['n_agents']:>3}{r['relvar_exact']:>10.3g} {cells}  {corr}{r['estimator_r2']:>11.3f}")
+    print("the estimate's own-direction R² at the end (median over runs): Q-Deco (critic) | V-Deco")
+    for r in rows:
+        print(f"{r['n_agents']:>3}  {r['own_r2_critic']:>8.3f} | {r['own_r2_vdeco']:<8.3f}")
     print(f"the same multiples over the first {EARLY} joint steps only")
     for r in rows:
         cells = "".join(f"{r[f'early_{m}']:>15.3g}" if r[f"early_{m}"] is not None else f"{'-':>15}" for m in others)
@@ -313,7 +382,7 @@ def print_table(rows: list[dict[str, Any]], title: str) -> None:
 def plot(runs: list[dict[str, Any]], rows: list[dict[str, Any]], path: str, title: str) -> None:
     agents = [r["n_agents"] for r in rows]
     fig, axes = plt.subplots(1, 1 + len(agents), figsize=(4 * (1 + len(agents)), 3.4))
-    for mode, colour in zip(MODES, ("C2", "C0", "C4", "C3", "C1"), strict=True):
+    for mode, colour in zip(MODES, ("C2", "C0", "C4", "C3", "C1", "C5"), strict=True):
         values = [np.nan if r[f"ratio_{mode}"] is None else r[f"ratio_{mode}"] for r in rows]
         axes[0].plot(agents, values, "o-", color=colour, label=mode)
         for ax, n in zip(axes[1:], agents, strict=True):
@@ -349,12 +418,18 @@ def main() -> None:
     parser.add_argument("--critic-architecture", choices=["mlp", "decomposed", "compatible"], default="mlp")
     parser.add_argument("--critic-epochs", type=int, default=0, help="critic-only epochs per rollout")
     parser.add_argument("--estimator-kappa", type=int, help="estimators read the actions within κ hops (default: all)")
+    parser.add_argument("--estimator-form", choices=["joint", "terms"], default="joint",
+                        help="the reward estimator: one joint network (the paper's) or per-agent terms")  # fmt: skip
+    parser.add_argument("--estimator", type=json.loads, default={}, metavar="JSON",
+                        help='more EstimatorConfig fields, e.g. \'{"epochs": 16}\' (suffix "_e<hash>")')  # fmt: skip
     parser.add_argument("--out", default="results/credit")
     args = parser.parse_args()
     options = {
         "critic_architecture": args.critic_architecture,
         "critic_epochs": args.critic_epochs,
         "estimator_kappa": args.estimator_kappa,
+        "estimator_form": args.estimator_form,
+        "estimator": args.estimator,
     }
     if args.horizon > 1 and "return_exact" in args.modes:
         args.modes.remove("return_exact")  # the exact return is written for bandits only
@@ -366,6 +441,12 @@ def main() -> None:
         + ("" if args.critic_architecture == "mlp" else f"_{args.critic_architecture}")
         + (f"_cep{args.critic_epochs}" if args.critic_epochs else "")
         + ("" if args.estimator_kappa is None else f"_k{args.estimator_kappa}")
+        + ("" if args.estimator_form == "joint" else f"_{args.estimator_form}")
+        + (
+            ""
+            if not args.estimator
+            else "_e" + hashlib.sha1(json.dumps(args.estimator, sort_keys=True).encode()).hexdigest()[:6]
+        )
     )
     path = os.path.join(args.out, f"{name}.json")
     done: list[dict[str, Any]] = json.load(open(path))["runs"] if os.path.exists(path) else []

@@ -102,7 +102,7 @@ class VDeco(DecoOnPolicyAlgorithm):
             return None
         self.truncated.set_rate(self._step)
         targets = self._tensor(r_hat.reshape(-1).astype(np.float32))
-        return self._truncated_inputs(), targets, self.truncated.config.epochs * len(targets)
+        return self._truncated_inputs(), targets, self.truncated.epochs * len(targets)
 
     def _truncated_inputs(self) -> th.Tensor:
         """:return: ``(n_steps * n_envs, state_dim + own action size)`` the inputs ``[s, a^i]`` of ``R(s, a^i; ζ)``"""

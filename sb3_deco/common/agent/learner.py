@@ -24,6 +24,7 @@ if TYPE_CHECKING:
 
     from sb3_deco.common.agent.buffers import DecoRolloutBuffer
     from sb3_deco.common.agent.policies import DecoPolicy
+    from sb3_deco.common.estimation.estimator import Estimator
 
 
 class Learner(Protocol):
@@ -58,6 +59,8 @@ class Learner(Protocol):
     mu: float
     #: False where the critic is another agent's (shared critic)
     trains_critic: bool
+    #: the team-reward estimator ``R(s, a; λ)`` (None for learners without one)
+    estimator: Estimator | None
 
     # ------------------------------------------------------------------ update settings
     n_epochs: int

@@ -46,8 +46,8 @@ def training_rewards(model: Learner) -> np.ndarray:
         return buf.team_rewards.copy()
     if model.reward_source == "private":
         return buf.private_rewards.copy()
-    with th.no_grad():
-        r_hat = model.reward_estimator(model._estimator_inputs()).cpu().numpy()
+    assert model.estimator is not None  # every learner whose critic learns from r̂ has one
+    r_hat = model.estimator.team_estimate(buf.flat("states"), buf.flat("joint_actions"), model.mu)
     return r_hat.reshape(model.n_steps, model.n_envs)
 
 

@@ -40,6 +40,17 @@ FLAT_KEYWORDS = {
 }
 #: What ``μ`` can track.
 MU_SOURCES = ("reward", "estimate")
+#: The shapes a team-reward estimator can take (:attr:`EstimatorConfig.form`).
+ESTIMATOR_FORMS = ("joint", "terms")
+#: The fit's settings that default by form. A joint estimator is averaged by consensus, whose fixed point is the fit
+#: of ``r̄`` only while each rollout's local steps are few and plain (no optimiser moments to mix): SGD, small.
+#: A term is fitted to the agent's own reward alone and is not averaged, so it may be fitted fast: on the credit
+#: bed, Adam at 0.003 over 16 passes explains 98 % of each agent's own-action effect by 2,560 steps, where SGD at
+#: 0.05 over 16 passes explains 38 %.
+FORM_DEFAULTS: dict[str, dict[str, Any]] = {
+    "joint": {"learning_rate": 0.05, "epochs": 4, "optimizer_class": th.optim.SGD},
+    "terms": {"learning_rate": 0.003, "epochs": 16, "optimizer_class": th.optim.Adam},
+}
 #: The fields that hold classes.
 CLASS_FIELDS = ("activation_fn", "optimizer_class")
 #: The keys of the former ``estimator_kwargs`` that are fields; the others go to ``architecture_kwargs``.
@@ -54,9 +65,11 @@ class EstimatorConfig:
     How a Deco learner builds and fits its reward estimators (the team's ``R(s, a; λ)`` and V-Deco's
     ``R(s, a^i; ζ)``) and the average-reward estimate ``μ``.
 
-    :param learning_rate: SGD step size of the local fit (constant or ``StepDecay``); the fit minimises the squared
-        error, so the step on ``λ`` is ``2 · rate · (r − R) ∇R``
-    :param epochs: size of the fit per rollout, in passes over one rollout's worth of samples
+    :param learning_rate: step size of the local fit (constant or ``StepDecay``); the fit minimises the squared
+        error, so an SGD step on ``λ`` is ``2 · rate · (r − R) ∇R``. None: the form's default (:data:`FORM_DEFAULTS`:
+        0.05 for ``"joint"``, 0.003 for ``"terms"``)
+    :param epochs: size of the fit per rollout, in passes over one rollout's worth of samples (None: the form's
+        default, 4 for ``"joint"``, 16 for ``"terms"``)
     :param batch_size: the fit's minibatch size
     :param buffer_size: how many recent ``(s, a, r^i)`` samples the fit of ``λ`` draws from. The reward function
         does not change with the policy, so older samples remain valid targets and keep the estimator from
@@ -75,7 +88,8 @@ class EstimatorConfig:
         (:class:`~sb3_deco.common.estimation.linear_features.FeatureTableRegressor`, linear on feature tables)
     :param architecture_kwargs: what the architecture reads besides: for ``"features"``, ``joint_features``
         ``(S, A^N, K)`` for ``λ`` and ``own_features`` ``(N, S, A, L)`` for ``ζ``
-    :param optimizer_class: the fit's optimiser (plain SGD by default, so that no moments need mixing)
+    :param optimizer_class: the fit's optimiser (None: the form's default, plain SGD for ``"joint"``, so that no
+        moments need mixing, and Adam for ``"terms"``)
     :param optimizer_kwargs: its keywords besides the learning rate
     :param mu_learning_rate: step size ``α_μ`` of the average-reward estimate ``μ`` (constant or ``StepDecay``)
     :param mu_source: what ``μ`` tracks: ``"reward"`` (the agent's own ``r^i``, Alg. 1 line 7 as written; ``r̄``
@@ -85,14 +99,25 @@ class EstimatorConfig:
     :param seed: seed of the shared initial ``λ`` (the same for every agent, so that averaging is meaningful);
         None: a team draws one from its seed, a learner built alone uses 0
     :param neighbours: the agents (indices in ``possible_agents``) whose actions ``R`` reads besides this agent's
-        own: ``R(s, a^i, mean_j a^j; λ)``, of a size that does not grow with ``N`` and of one layout for every agent.
-        ``DecoTeam(estimator_kappa=κ)`` sets the ``κ``-hop neighbourhood. None (default) reads the whole joint
-        action, as the paper does. Needs equal action spaces and the ``"mlp"`` architecture
+        own. With ``form="joint"``: ``R(s, a^i, mean_j a^j; λ)``, of a size that does not grow with ``N`` and of one
+        layout for every agent (needs equal action spaces). With ``form="terms"``: the agent's term reads the
+        neighbourhood's actions side by side, and its estimate of ``r̄`` adds these neighbours' terms.
+        ``TeamConfig(estimator_kappa=κ)`` sets the ``κ``-hop neighbourhood. None (default) reads the whole joint
+        action, as the paper does. Needs the ``"mlp"`` architecture
+    :param form: what the team-reward estimator is. ``"joint"`` (default, the paper's Eq. 3): one network
+        ``R(s, a; λ^i)`` per agent, fitted to its own reward and averaged with its neighbours' by consensus, so that
+        every ``λ^i`` tends to the fit of ``r̄``. ``"terms"``: ``r̄`` as the mean of per-agent terms,
+        ``R(s, a) = (1/N) Σ_j R_j(s, a^{N_j})``; agent ``j`` fits its own term ``R_j`` to its own reward (which it
+        observes exactly, so no consensus is needed for it), its term reads the actions of its ``κ``-hop
+        neighbourhood ``N_j``, and agent ``i`` estimates ``r̄`` from the terms that its own action enters, those
+        of its neighbourhood, which its neighbours send it (parameters only), the others' replaced by the mean
+        reward ``μ``. A team sets ``κ = 1`` unless ``TeamConfig.estimator_kappa`` says otherwise
+        (:ref:`algorithms-reward-terms`)
     :raises ValueError: naming the first field out of its range
     """
 
-    learning_rate: float | StepDecay = 0.05
-    epochs: int = 4
+    learning_rate: float | StepDecay | None = None
+    epochs: int | None = None
     batch_size: int = 256
     buffer_size: int = 100_000
     max_grad_norm: float | None = 10.0
@@ -101,14 +126,20 @@ class EstimatorConfig:
     activation_fn: type[nn.Module] = nn.ReLU
     architecture: str = "mlp"
     architecture_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
-    optimizer_class: type[th.optim.Optimizer] = th.optim.SGD
+    optimizer_class: type[th.optim.Optimizer] | None = None
     optimizer_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
     mu_learning_rate: float | StepDecay = 0.1
     mu_source: str = "reward"
     seed: int | None = None
     neighbours: Sequence[int] | None = None
+    form: str = "joint"
 
     def __post_init__(self) -> None:
+        if self.form not in ESTIMATOR_FORMS:
+            raise ValueError(f"EstimatorConfig.form must be one of {ESTIMATOR_FORMS}, got {self.form!r}")
+        for name, default in FORM_DEFAULTS[self.form].items():
+            if getattr(self, name) is None:
+                setattr(self, name, default)
         check_rate("EstimatorConfig.learning_rate", self.learning_rate)
         check_rate("EstimatorConfig.mu_learning_rate", self.mu_learning_rate)
         check_int("EstimatorConfig.epochs", self.epochs, 0)
@@ -120,6 +151,8 @@ class EstimatorConfig:
             raise ValueError(f"EstimatorConfig.step must be one of {ESTIMATOR_STEPS}, got {self.step!r}")
         if self.mu_source not in MU_SOURCES:
             raise ValueError(f"EstimatorConfig.mu_source must be one of {MU_SOURCES}, got {self.mu_source!r}")
+        if self.form == "terms" and self.architecture != "mlp":
+            raise ValueError(f"EstimatorConfig.form='terms' needs the 'mlp' architecture, got {self.architecture!r}")
         if self.architecture not in ESTIMATOR_ARCHITECTURES:
             raise ValueError(
                 f"EstimatorConfig.architecture (the estimator architecture) must be one of {ESTIMATOR_ARCHITECTURES}, "

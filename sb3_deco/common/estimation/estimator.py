@@ -57,6 +57,11 @@ def estimator_columns(
     :raises ValueError: for neighbours on unequal action spaces, or indices that are not other agents'
     """
     sizes = [flat_dim(sp) for sp in action_spaces]
+    if config.form == "terms":  # the neighbourhood's blocks side by side, in agent order
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        members = term_members(config, sizes, agent_index)
+        columns = np.concatenate([np.arange(offsets[j], offsets[j + 1]) for j in members])
+        return columns, np.zeros((0, 0), dtype=np.int64), len(columns)
     if config.neighbours is None:
         return None, np.zeros((0, 0), dtype=np.int64), sum(sizes)
     if len(set(sizes)) != 1:
@@ -68,6 +73,22 @@ def estimator_columns(
     block = np.arange(sizes[0])
     neighbours = np.stack([offsets[j] + block for j in config.neighbours] or [block[:0]])
     return offsets[agent_index] + block, neighbours, 2 * sizes[0]
+
+
+def term_members(config: EstimatorConfig, sizes: Sequence[int], agent_index: int) -> list[int]:
+    """
+    :param config: the settings of a ``form="terms"`` estimator
+    :param sizes: every agent's flat action size
+    :param agent_index: this agent's index
+    :return: the agents whose actions its term reads, itself included, in agent order (all without ``neighbours``)
+    :raises ValueError: for indices that are not other agents'
+    """
+    if config.neighbours is None:
+        return list(range(len(sizes)))
+    bad = [j for j in config.neighbours if not 0 <= j < len(sizes) or j == agent_index]
+    if bad:
+        raise ValueError(f"estimator neighbours must be other agents' indices in 0..{len(sizes) - 1}, got {bad}")
+    return sorted({agent_index, *config.neighbours})
 
 
 # ------------------------------------------------------------------ the networks an estimator can be
@@ -158,10 +179,14 @@ class Estimator:
             network.sample_gradient_sq_norm(th.zeros(1, self.input_dim))  # refuses a model without a closed form
         #: The reward model.
         self.network = network.to(device)
+        # The config resolved its form's defaults when it was made.
+        assert config.learning_rate is not None and config.epochs is not None
+        #: The fit's step size (constant or ``StepDecay``) and passes per rollout.
+        self.learning_rate, self.epochs = config.learning_rate, config.epochs
         #: Its optimiser.
         optimizer_class: Any = config.optimizer_class  # every torch optimiser takes lr, which Optimizer does not
         self.optimizer: th.optim.Optimizer = optimizer_class(
-            self.network.parameters(), lr=rate_at(config.learning_rate, 1), **config.optimizer_kwargs
+            self.network.parameters(), lr=rate_at(self.learning_rate, 1), **config.optimizer_kwargs
         )
         #: The reward replay (``{"inputs", "targets", "pos", "size"}``; None until written, and without one).
         self.replay: dict[str, Any] | None = None
@@ -169,6 +194,10 @@ class Estimator:
         self.replay_reserve = 0
         #: The inputs and targets of this rollout's fit.
         self.fit_data: tuple[th.Tensor, th.Tensor] | None = None
+        #: ``form="terms"``: the neighbours' estimators, whose terms this agent's estimate of ``r̄`` adds
+        #: (:func:`~sb3_deco.common.team.builder.link_reward_terms` sets them; their parameters are what crosses an
+        #: edge)
+        self.peers: list[Estimator] = []
 
     # ------------------------------------------------------------------ inputs and estimates
     def actions(self, joint_actions: np.ndarray) -> np.ndarray:
@@ -179,6 +208,8 @@ class Estimator:
         if self.own_columns is None:
             return joint_actions
         own = joint_actions[:, self.own_columns]
+        if self.joint and self.config.form == "terms":
+            return own
         if not self.config.neighbours:
             return np.concatenate([own, np.zeros_like(own)], axis=1)
         return np.concatenate([own, joint_actions[:, self.neighbour_columns].mean(axis=1)], axis=1)
@@ -199,11 +230,30 @@ class Estimator:
         with th.no_grad():
             return self.network(x).cpu().numpy()
 
+    def team_estimate(self, states: np.ndarray, joint_actions: np.ndarray, mean_reward: float) -> np.ndarray:
+        """
+        This agent's estimate ``r̂^i`` of the team reward ``r̄``. For ``form="joint"``: ``R(s, a; λ^i)``. For
+        ``form="terms"``: ``(1/N) (Σ_{j ∈ N_i} R_j(s, a^{N_j}) + (N − |N_i|) μ)``, its own term and its
+        neighbours' (:attr:`peers`), the terms its action does not enter replaced by the mean reward.
+
+        :param states: ``(n, state_dim)`` global states as the networks read them
+        :param joint_actions: ``(n, joint_action_dim)`` joint actions
+        :param mean_reward: ``μ``, what stands for each term outside the neighbourhood (``form="terms"`` only)
+        :return: ``(n,)`` the estimates
+        """
+        estimate = self.predict(self.inputs(states, joint_actions))
+        if not self.joint or self.config.form == "joint":
+            return estimate
+        for peer in self.peers:
+            estimate = estimate + peer.predict(peer.inputs(states, joint_actions))
+        n = len(self.action_spaces)
+        return (estimate + (n - 1 - len(self.peers)) * mean_reward) / n
+
     # ------------------------------------------------------------------ the local fit
     def set_rate(self, step: int) -> None:
         """:param step: the step count that a ``StepDecay`` learning rate reads"""
         for group in self.optimizer.param_groups:
-            group["lr"] = rate_at(self.config.learning_rate, step)
+            group["lr"] = rate_at(self.learning_rate, step)
 
     @property
     def fit_settings(self) -> tuple[int, float | None, bool]:
@@ -276,12 +326,18 @@ class Estimator:
 
     # ------------------------------------------------------------------ consensus (line 14)
     def consensus_vector(self) -> th.Tensor:
-        """:return: this estimator's part of the agent's consensus vector: its parameters (``λ``)"""
+        """
+        :return: this estimator's part of the agent's consensus vector: its parameters (``λ``); nothing for
+            ``form="terms"``, whose term each agent fits to its own reward alone
+        """
+        if self.joint and self.config.form == "terms":
+            return th.zeros(0, device=self.device)
         return self.network.parameters_vector()
 
     def load_consensus_vector(self, vector: th.Tensor) -> None:
         """:param vector: the mixed part, in :meth:`consensus_vector` layout"""
-        self.network.load_parameters_vector(vector)
+        if vector.numel() > 0 or self.network.parameters_vector().numel() == 0:
+            self.network.load_parameters_vector(vector)
 
 
 # ------------------------------------------------------------------ the learner's hooks
@@ -344,8 +400,11 @@ def estimate_team_reward(model: Learner, states: np.ndarray, joint_actions: np.n
     :param joint_actions: ``(n, joint_action_dim)`` joint actions
     :return: ``R(s, a; λ^i)`` in training reward units
     """
-    x = np.concatenate([states, model.estimator.actions(joint_actions)], axis=1).astype(np.float32)
-    return model.estimator.predict(th.as_tensor(x, device=model.device))
+    estimator = model.estimator
+    if estimator.config.form == "terms":
+        return estimator.team_estimate(states.astype(np.float32), joint_actions.astype(np.float32), model.mu)
+    x = np.concatenate([states, estimator.actions(joint_actions)], axis=1).astype(np.float32)
+    return estimator.predict(th.as_tensor(x, device=model.device))
 
 
 def local_update(model: Learner, block: int = 0, n_blocks: int = 1) -> None:
@@ -381,7 +440,7 @@ def local_fit_data(model: Learner, block: int, n_blocks: int) -> tuple[th.Tensor
         # Only the Central baselines see the team reward; everyone else tracks its own.
         source = buf.flat("team_rewards") if model.reward_source == "team" else rewards
         if estimator is not None and estimator.config.mu_source == "estimate":
-            source = estimator.predict(model._estimator_inputs())
+            source = estimator.team_estimate(buf.flat("states"), buf.flat("joint_actions"), model.mu)
         rate = rate_at(model.estimator_config.mu_learning_rate, model._step)
         model.mu = float(track_average(model.mu, float(source.mean()), rate))
         if estimator is not None:
@@ -390,7 +449,7 @@ def local_fit_data(model: Learner, block: int, n_blocks: int) -> tuple[th.Tensor
     if estimator is None:
         return None
     inputs, targets = estimator.fit_data
-    return inputs, targets, max(1, round(estimator.config.epochs * len(rewards) / n_blocks))
+    return inputs, targets, max(1, round(estimator.epochs * len(rewards) / n_blocks))
 
 
 def record_local_fit(model: Learner, loss: float) -> None:

@@ -18,6 +18,7 @@ from pettingzoo import ParallelEnv
 
 from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
 from sb3_deco.common.estimation.config import FLAT_KEYWORDS, resolve_estimator_config
+from sb3_deco.common.estimation.estimator import term_members
 from sb3_deco.common.team.config import TeamConfig
 from sb3_deco.common.team.memory import GIB, check_team_memory, release_memory
 from sb3_deco.common.vec_env.agent_view import AgentVecEnv
@@ -154,8 +155,9 @@ def build_models(
     for agent in local:
         i = team.index(agent)
         kwargs: dict[str, Any] = dict(algo_kwargs, estimator=estimator)
-        if estimator_kappa is not None:
-            hops = nx.single_source_shortest_path_length(graph, i, cutoff=int(estimator_kappa))
+        kappa = 1 if estimator_kappa is None and estimator.form == "terms" else estimator_kappa
+        if kappa is not None:
+            hops = nx.single_source_shortest_path_length(graph, i, cutoff=int(kappa))
             neighbours = sorted(env_index[team[j]] for j in hops if j != i)
             kwargs["estimator"] = dataclasses.replace(estimator, neighbours=neighbours)
         per_agent[agent] = kwargs
@@ -245,3 +247,29 @@ def tie_critics(algo_class: type[DecoOnPolicyAlgorithm], models: dict[str, DecoO
     for model in others:
         model.policy.critic = owner.policy.critic
         model.trains_critic = False
+
+
+def link_reward_terms(models: dict[str, DecoOnPolicyAlgorithm]) -> None:
+    """
+    Hand each ``form="terms"`` estimator its neighbours' estimators, whose terms its estimate of ``r̄`` adds: the
+    in-process form of the neighbours sending their terms' parameters after each local fit (a term's parameters are
+    read where they are, as fitted, instead of copied).
+
+    :param models: the learners this process holds
+    :raises ValueError: where a neighbour's learner is not among them (another process's, or a fixed agent)
+    """
+    by_index = {model.agent_index: model for model in models.values()}
+    for agent, model in models.items():
+        estimator = model.estimator
+        if estimator is None or estimator.config.form != "terms":
+            continue
+        sizes = [1] * len(estimator.action_spaces)
+        peers = [j for j in term_members(estimator.config, sizes, model.agent_index) if j != model.agent_index]
+        missing = [j for j in peers if j not in by_index]
+        if missing:
+            raise ValueError(
+                f"{agent}'s reward estimator (form='terms') adds the terms of agents {missing}, which have no learner "
+                "in this process: the 'terms' estimator needs its whole neighbourhood in one DecoTeam (a split team "
+                "exchanges parameter vectors only), and no fixed-policy agent inside the neighbourhood"
+            )
+        estimator.peers = [e for e in (by_index[j].estimator for j in peers) if e is not None]

@@ -178,7 +178,10 @@ class TeamMonitor:
             r2s.append(r2)
         self.logger.record("team/estimator_mse", float(np.mean(mses)))
         self.logger.record("team/estimator_r2", float(np.mean(r2s)))
-        self._warn_if_estimators_fail(float(np.mean(r2s)))
+        # A sum of neighbourhood terms stands μ in for the rest of the team, so its R² against r̄ is low by design
+        # (about κ-hop neighbourhood / N): only the joint estimator is expected to explain r̄.
+        if all(m.estimator is None or m.estimator.config.form == "joint" for m in models.values()):
+            self._warn_if_estimators_fail(float(np.mean(r2s)))
 
     def _warn_if_estimators_fail(self, r2: float) -> None:
         if np.isnan(r2):  # a constant team reward on this rollout: nothing to explain

@@ -29,6 +29,7 @@ from sb3_deco.common.team.builder import (
     build_models,
     check_action_spaces,
     close_team,
+    link_reward_terms,
     team_agents,
     tie_critics,
 )
@@ -192,6 +193,7 @@ class DecoTeam(ClosableTeam):
             algo_kwargs,
         )
         tie_critics(self.algo_class, models)
+        link_reward_terms(models)
         return models
 
     # ------------------------------------------------------------------ accessors
@@ -484,4 +486,5 @@ class DecoTeam(ClosableTeam):
             for agent in team.agents
         }
         tie_critics(saved.algo_class, team.models)
+        link_reward_terms(team.models)
         return team

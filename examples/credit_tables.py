@@ -1,0 +1,142 @@
+"""The credit bed's tables of the reward estimator's two forms, from the runs kept in ``docs/studies/data``.
+
+``examples/make_tables.py`` renders them into ``docs/studies/credit.md``. Each run of ``credit_assignment.py`` keeps
+its score curve, its final score, the joint steps to its first score of 0.9 and its estimate's R² (against ``r̄``,
+and in the agent's own direction: the share of the variance of ``E[r̄ | s, a^i] − E[r̄ | s]`` it explains).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from scipy import stats
+from study_stats import fmt, fmt_mean_se, mean_se
+
+FOLDER = "credit_terms"
+#: Reads a record under ``docs/studies/data`` by name (``make_tables.load_record``).
+Load = Callable[[str], dict[str, Any]]
+#: Renders a Markdown table from a header and rows (``make_tables.markdown``).
+Markdown = Callable[[list[str], list[list[str]]], str]
+#: (record file's suffix, mode) -> the row's label; "" is the paper's joint estimator.
+LEARNERS = {
+    ("", "exact"): "Eq. 5, exact advantage",
+    ("", "critic"): "Q-Deco, joint estimator (the paper's)",
+    ("_terms", "critic"): "Q-Deco, per-agent terms",
+    ("", "vdeco"): "V-Deco, joint estimator (the paper's)",
+    ("_terms", "vdeco"): "V-Deco, per-agent terms",
+}
+#: The bed's variants besides the main one: (file stem, description).
+VARIANTS = {
+    "credit_discrete_neighbour_h1": 'neighbour terms (`coupling="neighbour"`)',
+    "credit_discrete_own_h4": "own terms over 4 steps (`horizon=4`)",
+    "credit_box_own_h1": 'Box bandit (`action_type="box"`)',
+}
+
+
+def _runs(stem: str, load: Load) -> dict[tuple[str, str], list[dict]]:
+    """:return: (suffix, mode) -> that learner's runs in the records ``stem`` and ``stem_terms``"""
+    out: dict[tuple[str, str], list[dict]] = {}
+    for suffix in ("", "_terms"):
+        try:
+            record = load(os.path.join(FOLDER, stem + suffix))
+        except FileNotFoundError:
+            continue
+        for run in record["runs"]:
+            out.setdefault((suffix, run["mode"]), []).append(run)
+    return out
+
+
+def _steps(runs: Sequence[dict], budget: int) -> str:
+    """:return: the median joint steps to 0.9 (a run that never got there counts as the budget) and how many did"""
+    reached = [r["steps_to_90"] for r in runs if r["steps_to_90"] is not None]
+    median = float(np.median([budget if r["steps_to_90"] is None else r["steps_to_90"] for r in runs]))
+    text = f"{median:,.0f}" if len(reached) * 2 > len(runs) else f"> {budget:,}"
+    return f"{text} ({len(reached)}/{len(runs)})"
+
+
+def _own_r2(runs: Sequence[dict]) -> str:
+    values = [r["own_r2"] for r in runs if r.get("own_r2") is not None]
+    return fmt_mean_se(values) if values else ""
+
+
+def unpaired(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
+    """
+    :return: the difference of the means of ``a`` and ``b`` (separate teams: nothing pairs their seeds), its
+        standard error and its 95 % interval, with Student's t at the fewer seeds less one degrees of freedom (a
+        conservative Welch interval)
+    """
+    (ma, sa), (mb, sb) = mean_se(a), mean_se(b)
+    se = math.sqrt(sa**2 + sb**2)
+    half = float(stats.t.ppf(0.975, min(len(a), len(b)) - 1)) * se
+    return ma - mb, se, ma - mb - half, ma - mb + half
+
+
+def _difference(a: Sequence[float], b: Sequence[float]) -> str:
+    diff, se, low, high = unpaired(a, b)
+    word = "ahead" if low > 0 else "behind" if high < 0 else "not resolved"
+    return f"{fmt(diff, signed=True)} ± {fmt(se)} [{fmt(low, signed=True)}, {fmt(high, signed=True)}], {word}"
+
+
+def credit_forms(load: Load, markdown: Markdown) -> str:
+    """The main bed (Discrete, own terms, bandit, ring): each learner's steps to 0.9, final score and own R²."""
+    runs = _runs("credit_discrete_own_h1", load)
+    agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
+    rows = []
+    for n in agents:
+        for key, label in LEARNERS.items():
+            mine = [r for r in runs.get(key, []) if r["n_agents"] == n]
+            if not mine:
+                continue
+            budget = int(mine[0]["budget"])
+            finals = [r["final_score"] for r in mine]
+            r2 = [r["estimator_r2"] for r in mine if key[1] != "exact"]
+            # The exact advantage's team fits an estimator too, which its actor never reads: no R² for it.
+            own = _own_r2(mine) if key[1] != "exact" else ""
+            rows.append([str(n), label, str(len(mine)), _steps(mine, budget), fmt_mean_se(finals), own,
+                         fmt_mean_se(r2) if r2 else ""])  # fmt: skip
+    header = ["N", "learner", "seeds", "joint steps to 0.9 (reached)", "final score", "own-direction R²",
+              "R² against r̄"]  # fmt: skip
+    return markdown(header, rows)
+
+
+def credit_forms_differences(load: Load, markdown: Markdown) -> str:
+    """Final scores of the terms estimator against the paper's and against the exact advantage, per N."""
+    runs = _runs("credit_discrete_own_h1", load)
+    agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
+    pairs = [
+        (("_terms", "critic"), ("", "critic")),
+        (("_terms", "critic"), ("", "exact")),
+        (("_terms", "vdeco"), ("", "vdeco")),
+    ]
+    rows = []
+    for n in agents:
+        for a, b in pairs:
+            sa = [r["final_score"] for r in runs.get(a, []) if r["n_agents"] == n]
+            sb = [r["final_score"] for r in runs.get(b, []) if r["n_agents"] == n]
+            if len(sa) > 1 and len(sb) > 1:
+                rows.append([str(n), f"{LEARNERS[a]} − {LEARNERS[b]}", f"{len(sa)}, {len(sb)}", _difference(sa, sb)])
+    header = ["N", "A − B", "seeds", "final score, difference of means ± SE [95 % interval]"]
+    return markdown(header, rows)
+
+
+def credit_variants(load: Load, markdown: Markdown) -> str:
+    """The bed's other variants: the exact advantage and Q-Deco on either estimator."""
+    rows = []
+    for stem, description in VARIANTS.items():
+        runs = _runs(stem, load)
+        agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
+        for n in agents:
+            for key in (("", "exact"), ("", "critic"), ("_terms", "critic")):
+                mine = [r for r in runs.get(key, []) if r["n_agents"] == n]
+                if not mine:
+                    continue
+                finals = [r["final_score"] for r in mine]
+                own = _own_r2(mine) if key[1] != "exact" else ""
+                rows.append([description, str(n), LEARNERS[key], str(len(mine)),
+                             _steps(mine, int(mine[0]["budget"])), fmt_mean_se(finals), own])  # fmt: skip
+    header = ["variant", "N", "learner", "seeds", "joint steps to 0.9 (reached)", "final score", "own-direction R²"]
+    return markdown(header, rows)
