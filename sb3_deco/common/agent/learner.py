@@ -1,35 +1,49 @@
-"""What the actor-critic update reads and calls on a learner, as a typed protocol.
+"""What the learner's functions outside its class read and call on it, as typed protocols.
 
-The update's functions (:mod:`~sb3_deco.common.agent.update`, :mod:`~sb3_deco.common.agent.update_loop`,
-:mod:`~sb3_deco.common.agent.stacked_update`, and the random streams and divergence check they use) are bound as
-methods of :class:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm`, which imports them: they cannot import
-the class back without a cycle. They take a :class:`Learner` instead, the part of that class they use, and mypy checks
-that the class has it wherever one of them is called as a method. Its imports are for the type checker only, so
-any module may import it.
+:class:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm` binds functions of other modules as its
+methods: the update's (:mod:`~sb3_deco.common.agent.update`, :mod:`~sb3_deco.common.agent.update_loop`,
+:mod:`~sb3_deco.common.agent.stacked_update`, and the random streams and divergence check they use), the settings'
+checks and building (:mod:`~sb3_deco.common.agent.setup`) and the reward estimator's hooks
+(:mod:`~sb3_deco.common.estimation.estimator`). It imports them, so they cannot import the class back without a
+cycle. They take a protocol instead, the part of that class they use, and mypy checks that the class has it
+wherever one of them is called as a method:
+
+- :class:`Learner`, for the update: it extends the estimator's
+  :class:`~sb3_deco.common.estimation.protocol.EstimatingLearner` (the estimation folder may not import this one,
+  so its protocol is defined there and this one is compatible with it by extending it);
+- :class:`BuildingLearner`, for the checks and ``_setup_model``: a :class:`Learner` with what building reads and
+  sets besides.
+
+At run time they import only the estimation folder's protocol and ``Estimator`` class (a generic base needs
+its argument), which import nothing of this folder; the rest is for the type checker.
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
+from sb3_deco.common.estimation.estimator import Estimator
+from sb3_deco.common.estimation.protocol import EstimatingLearner
+
 if TYPE_CHECKING:
     from contextlib import AbstractContextManager
 
-    import numpy as np
     import torch as th
     from gymnasium import spaces
-    from stable_baselines3.common.logger import Logger
+    from stable_baselines3.common.buffers import RolloutBuffer
+    from stable_baselines3.common.policies import BasePolicy
     from stable_baselines3.common.type_aliases import Schedule
-    from torch import nn
 
     from sb3_deco.common.agent.buffers import DecoRolloutBuffer
+    from sb3_deco.common.agent.normalization import AgentNormalizer
     from sb3_deco.common.agent.policies import DecoPolicy
 
 
-class Learner(Protocol):
+class Learner(EstimatingLearner[Estimator], Protocol):
     """
     One agent's learner as the update sees it: its networks and buffer, its update settings, and the hooks that a
-    subclass may override (the update calls them as methods, so that an override applies).
+    subclass may override (the update calls them as methods, so that an override applies). What the estimator's
+    hooks use too (``μ``, the device, the logger, ``check_finite``, ...) is declared by the protocol it extends.
     """
 
     # ------------------------------------------------------------------ the algorithm's flags
@@ -37,25 +51,18 @@ class Learner(Protocol):
     critic_kind: ClassVar[str]
     #: whether the critic reads the joint action ``Q(s, a)``
     joint_critic: ClassVar[bool]
-    #: ``"estimate"``, ``"team"`` or ``"private"``: the reward the critic learns from
-    reward_source: ClassVar[str]
 
     # ------------------------------------------------------------------ spaces, networks and data
     observation_space: spaces.Space
     action_space: spaces.Space
-    joint_action_spaces: list[spaces.Space] | None
-    agent_index: int
     #: environment steps so far (all copies)
     num_timesteps: int
-    device: th.device
     policy: DecoPolicy
     rollout_buffer: DecoRolloutBuffer
     n_steps: int
     n_envs: int
     critic_input: str
     objective: str
-    #: the average-reward estimate ``μ``
-    mu: float
     #: False where the critic is another agent's (shared critic)
     trains_critic: bool
 
@@ -81,13 +88,7 @@ class Learner(Protocol):
     def agent_name(self) -> str: ...
 
     @property
-    def logger(self) -> Logger: ...
-
-    @property
     def random_state(self) -> tuple[th.Tensor, dict[str, Any]] | None: ...
-
-    @property
-    def _step(self) -> int: ...
 
     @property
     def _q_takes_action(self) -> bool: ...
@@ -98,14 +99,7 @@ class Learner(Protocol):
     @property
     def _own_block(self) -> slice: ...
 
-    @property
-    def reward_estimator(self) -> nn.Module: ...
-
     # ------------------------------------------------------------------ hooks (methods a subclass may override)
-    def _tensor(self, array: np.ndarray) -> th.Tensor: ...
-
-    def _estimator_inputs(self) -> th.Tensor: ...
-
     def encode_own_actions(self, actions: th.Tensor) -> th.Tensor: ...
 
     def q_values(self, x: th.Tensor, actions: th.Tensor, own: th.Tensor | None = None) -> th.Tensor: ...
@@ -127,4 +121,47 @@ class Learner(Protocol):
 
     def random_streams(self) -> AbstractContextManager[None]: ...
 
-    def check_finite(self, module: nn.Module, kind: str, where: str) -> None: ...
+
+class BuildingLearner(Learner, Protocol):
+    """
+    One agent's learner as its settings' checks and ``_setup_model`` see it (:mod:`~sb3_deco.common.agent.setup`):
+    a :class:`Learner`, with the capability flags, the constructor's settings and what building sets.
+    """
+
+    # ------------------------------------------------------------------ the algorithm's flags
+    shares_critic: ClassVar[bool]
+    supported_action_spaces_: ClassVar[tuple[type[spaces.Space], ...]]
+
+    # ------------------------------------------------------------------ the constructor's settings
+    seed: int | None
+    gamma: float
+    gae_lambda: float
+    clip_range: float | Schedule | None
+    policy_kwargs: dict[str, Any]
+    normalize: dict[str, Any] | None
+
+    # ------------------------------------------------------------------ set by building
+    rollout_buffer_class: type[RolloutBuffer] | None
+    policy_class_path: str
+    algorithm_class_path: str
+    normalizer: AgentNormalizer | None
+
+    @property
+    def policy_class(self) -> type[BasePolicy]: ...
+
+    @property
+    def joint_action_dim(self) -> int: ...
+
+    @property
+    def _gae_gamma(self) -> float: ...
+
+    # ------------------------------------------------------------------ methods building calls
+    def set_random_seed(self, seed: int | None = None) -> None: ...
+
+    def _setup_lr_schedule(self) -> None: ...
+
+    def _setup_estimators(self) -> None: ...
+
+    def _critic_input_dim(self) -> int: ...
+
+    def _critic_output_dim(self) -> int: ...

@@ -5,14 +5,17 @@ public API) and calls here the checks of the arguments that have a fixed set of 
 made them. It binds the other functions as its methods of the same name with a leading underscore
 (``setup_model`` is SB3's ``_setup_model``): the learning-rate schedules, the rollout buffer, the policy with its
 critic's shape, the reward estimators (:mod:`~sb3_deco.common.estimation.estimator`) and the normaliser. Each function
-takes the learner first (``model``, not described again below).
+takes the learner first (``model``, a :class:`~sb3_deco.common.agent.learner.BuildingLearner`, not described again
+below).
 
 It is apart because building happens once per learner (or once per load), while the rest of the class runs
 every rollout; the values the checks accept are defined here and importable from ``base_algorithm`` as before.
 """
 
+from __future__ import annotations
+
 import inspect
-from typing import Any
+from typing import TYPE_CHECKING
 
 from gymnasium import spaces
 from stable_baselines3.common.utils import FloatSchedule
@@ -24,9 +27,8 @@ from sb3_deco.common.estimation.config import restore_estimator_config
 from sb3_deco.common.schedules import Warmup
 from sb3_deco.common.utils import flat_dim
 
-#: The learner these functions take: a :class:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm`, whose
-#: methods they are. Annotated loosely, because base_algorithm imports this module (a typed import would be a cycle).
-Learner = Any
+if TYPE_CHECKING:
+    from sb3_deco.common.agent.learner import BuildingLearner
 
 OBJECTIVES = ("discounted", "average")
 #: The mixed critics' shared initial value is drawn from the estimator config's ``seed + CRITIC_SEED_OFFSET``.
@@ -36,7 +38,7 @@ Q_ADVANTAGES = ("auto", "critic", "return")
 
 
 # ------------------------------------------------------------------ the constructor's checks
-def check_settings(model: Learner, objective: str, critic_input: str) -> None:
+def check_settings(model: BuildingLearner, objective: str, critic_input: str) -> None:
     """
     :param objective: the ``objective`` argument
     :param critic_input: the ``critic_input`` argument
@@ -53,7 +55,7 @@ def check_settings(model: Learner, objective: str, critic_input: str) -> None:
         )
 
 
-def check_reward_settings(model: Learner, q_advantage: str) -> None:
+def check_reward_settings(model: BuildingLearner, q_advantage: str) -> None:
     """
     :param q_advantage: the ``q_advantage`` argument
     :raises ValueError: for a value outside its choices, or ``mu_source="estimate"`` without a critic on ``r̂``
@@ -67,7 +69,7 @@ def check_reward_settings(model: Learner, q_advantage: str) -> None:
         raise ValueError(f"q_advantage must be one of {Q_ADVANTAGES}, got {q_advantage!r}")
 
 
-def check_spaces(model: Learner) -> None:
+def check_spaces(model: BuildingLearner) -> None:
     """
     :raises ValueError: for an action space the algorithm does not support, or advantages normalised over one sample
     """
@@ -81,7 +83,7 @@ def check_spaces(model: Learner) -> None:
 
 
 # ------------------------------------------------------------------ building (SB3's _setup_model)
-def critic_input_dim(model: Learner) -> int:
+def critic_input_dim(model: BuildingLearner) -> int:
     """
     :return: the critic's input size: ``s`` (or the flat observation), the own action where the critic reads it,
         or ``[s, a]`` for joint critics
@@ -93,7 +95,7 @@ def critic_input_dim(model: Learner) -> int:
     return base + (flat_dim(model.action_space) if model._q_takes_action else 0)
 
 
-def critic_output_dim(model: Learner) -> int:
+def critic_output_dim(model: BuildingLearner) -> int:
     """
     :return: the critic's output size: one per own action for a truncated Q critic on Discrete actions, else 1
     """
@@ -102,7 +104,7 @@ def critic_output_dim(model: Learner) -> int:
     return 1
 
 
-def setup_model(model: Learner) -> None:
+def setup_model(model: BuildingLearner) -> None:
     """
     SB3's ``_setup_model``: the schedules, the seeds, the rollout buffer, the policy and its optimiser, the reward
     estimators and the normaliser.
@@ -111,7 +113,8 @@ def setup_model(model: Learner) -> None:
     model.estimator_config = restore_estimator_config(model.__dict__)
     warmup = model.__dict__.pop("actor_warmup_steps", 0)  # a file saved before the warm-up became a schedule
     if warmup:
-        model.learning_rate = Warmup(model.learning_rate, warmup)
+        # Such a file's rate is a constant or a StepDecay (Warmup refuses any other schedule, by name).
+        model.learning_rate = Warmup(model.learning_rate, warmup)  # type: ignore[arg-type]
     model._setup_lr_schedule()
     model.critic_lr_schedule = FloatSchedule(
         model.learning_rate if model.critic_learning_rate is None else model.critic_learning_rate
@@ -144,6 +147,7 @@ def setup_model(model: Learner) -> None:
         # The joint compatible critic reads every agent's standardised action where the others read the joint one.
         policy_kwargs["critic_action_dim"] = model.joint_action_dim
     if "critic" in model.consensus_on and "critic_seed" in policy_params:
+        assert model.estimator_config.seed is not None  # the constructor, or the team, gives it one
         # Critics that consensus averages start equal (one shared seed), as the estimators do.
         policy_kwargs.setdefault("critic_seed", model.estimator_config.seed + CRITIC_SEED_OFFSET)
     model.policy = model.policy_class(  # type: ignore[assignment]

@@ -14,13 +14,14 @@ to :data:`ARCHITECTURES`; to change what consensus mixes of it, override :meth:`
 The functions after the class are the learner's hooks (bound in
 :class:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm` under the same names, the private ones with a
 leading underscore): they read the rollout buffer and the average reward ``μ``, which are the learner's, and hand the
-estimator its data (lines 7–8 of Alg. 1 and 2, and line 14's consensus vector).
+estimator its data (lines 7–8 of Alg. 1 and 2, and line 14's consensus vector). They take the learner as an
+:class:`~sb3_deco.common.estimation.protocol.EstimatingLearner`, the part of it they use.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 import numpy as np
 import torch as th
@@ -33,9 +34,12 @@ from sb3_deco.common.estimation.networks import AgentPooledEstimator, RewardEsti
 from sb3_deco.common.schedules import rate_at
 from sb3_deco.common.utils import flat_dim, track_average
 
-#: The learner these functions take: a :class:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm`, whose
-#: methods they are. Annotated loosely, because base_algorithm imports this module (a typed import would be a cycle).
-Learner = Any
+if TYPE_CHECKING:
+    from sb3_deco.common.estimation.protocol import EstimatingLearner
+
+    #: The learner these functions take: a :class:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm`,
+    #: whose methods they are, as the part of it they use (a protocol: base_algorithm imports this module).
+    Learner: TypeAlias = "EstimatingLearner[Estimator]"
 
 #: What this module keeps on the learner that its saved zip leaves out: the estimators are rebuilt from the saved
 #: config, their networks and optimisers are saved as state dicts, and the reward replay is training data.
@@ -309,7 +313,8 @@ def setup_estimators(model: Learner) -> None:
     """Build the team-reward estimator ``R(s, a; λ)`` (``model.estimator``), for learners that use one."""
     model.estimator = None
     if model.uses_reward_estimator:
-        assert model.joint_action_spaces is not None
+        # The learner's constructor, or the team, gives the config its seed.
+        assert model.joint_action_spaces is not None and model.estimator_config.seed is not None
         model.estimator = model.estimator_class(
             model.estimator_config,
             model.state_dim,
@@ -323,6 +328,7 @@ def setup_estimators(model: Learner) -> None:
 def estimator_inputs(model: Learner) -> th.Tensor:
     """:return: ``(n_steps * n_envs, input_dim)`` the estimator's inputs ``[s, a]`` on the rollout"""
     buf = model.rollout_buffer
+    assert model.estimator is not None
     return model.estimator.inputs(buf.flat("states"), buf.flat("joint_actions"))
 
 
@@ -344,6 +350,7 @@ def estimate_team_reward(model: Learner, states: np.ndarray, joint_actions: np.n
     :param joint_actions: ``(n, joint_action_dim)`` joint actions
     :return: ``R(s, a; λ^i)`` in training reward units
     """
+    assert model.estimator is not None
     x = np.concatenate([states, model.estimator.actions(joint_actions)], axis=1).astype(np.float32)
     return model.estimator.predict(th.as_tensor(x, device=model.device))
 
@@ -363,6 +370,7 @@ def local_update(model: Learner, block: int = 0, n_blocks: int = 1) -> None:
     """
     fit = model._local_fit_data(block, n_blocks)
     if fit is not None:
+        assert model.estimator is not None
         model._record_local_fit(model.estimator.fit(*fit))
 
 
@@ -389,6 +397,7 @@ def local_fit_data(model: Learner, block: int, n_blocks: int) -> tuple[th.Tensor
             estimator.set_rate(model._step)
     if estimator is None:
         return None
+    assert estimator.fit_data is not None
     inputs, targets = estimator.fit_data
     return inputs, targets, max(1, round(estimator.config.epochs * len(rewards) / n_blocks))
 
@@ -410,6 +419,7 @@ def consensus_parts(model: Learner) -> list[th.Tensor]:
     parts = []
     for part in model.consensus_on:
         if part == "estimator":
+            assert model.estimator is not None
             parts.append(model.estimator.consensus_vector())
         elif part == "mu":
             parts.append(th.tensor([model.mu], device=model.device))
@@ -432,6 +442,7 @@ def load_consensus_vector(model: Learner, vector: th.Tensor) -> None:
         chunk = vector[offset : offset + current.numel()]
         offset += current.numel()
         if part == "estimator":
+            assert model.estimator is not None
             model.estimator.load_consensus_vector(chunk)
         elif part == "mu":
             model.mu = float(chunk[0])
