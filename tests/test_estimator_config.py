@@ -101,6 +101,14 @@ def test_the_learner_takes_at_most_thirty_parameters():
     assert len(inspect.signature(DecoOnPolicyAlgorithm.__init__).parameters) <= 30
 
 
+def test_the_learners_own_tensorboard_log_is_deprecated_for_the_teams():
+    # A team points every learner's logger, so the learner's keyword left its signature (kept, with a warning).
+    with pytest.warns(DeprecationWarning, match=r"tensorboard_log= is deprecated.*DecoTeam\(\.\.\., tensorboard_log="):
+        model = QDeco("MlpPolicy", None, tensorboard_log="runs", _init_setup_model=False)
+    assert model.tensorboard_log == "runs"
+    assert "tensorboard_log" not in inspect.signature(DecoOnPolicyAlgorithm.__init__).parameters
+
+
 def test_a_save_records_the_config_as_plain_data_and_a_safe_load_reads_it(tmp_path, one_torch_thread):
     team = make_team(VDeco, estimator=CONFIG)
     team.learn(16)

@@ -97,6 +97,8 @@ def check_learner_numbers(params: dict[str, Any]) -> None:
             check_rate(name, params[name], optional=name == "critic_learning_rate")
     if params.get("clip_range") is not None:
         check_rate("clip_range", params["clip_range"], low_open=True)
+    if params.get("target_kl") is not None:  # None: no KL early stop
+        check_number("target_kl", params["target_kl"], 0.0, low_open=True)
     ranges: dict[str, tuple[float, float, bool]] = {
         "gamma": (0.0, 1.0, True),
         "gae_lambda": (0.0, 1.0, False),

@@ -106,14 +106,18 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         written), ``"return"`` (its TD(λ) target) or ``"auto"`` (the library's choice: ``"return"`` for every
         action type and critic, from the studies in docs/decisions.md; see :class:`~sb3_deco.QDeco`)
     :param stats_window_size: window of the episode statistics
-    :param tensorboard_log: TensorBoard folder (set by the team)
+    :param target_kl: SB3 PPO's KL early stop: the update's epochs end for an agent at the first minibatch whose
+        approximate KL to the rollout's policy exceeds ``1.5 * target_kl`` (that minibatch takes no step). None
+        (default): no limit. (In the place of the learner's former ``tensorboard_log``, so that the arguments
+        after it keep their positions.)
     :param policy_kwargs: keyword arguments of the policy
     :param verbose: verbosity
     :param seed: seed of this agent's networks (the team gives ``seed + i``)
     :param device: torch device
     :param _init_setup_model: build the networks at construction
-    :param deprecated: the former flat keywords of ``estimator`` (see there), and ``actor_warmup_steps=T0``, now
-        ``learning_rate=Warmup(rate, T0)`` (:class:`~sb3_deco.common.schedules.Warmup`)
+    :param deprecated: the former flat keywords of ``estimator`` (see there); ``actor_warmup_steps=T0``, now
+        ``learning_rate=Warmup(rate, T0)`` (:class:`~sb3_deco.common.schedules.Warmup`); and ``tensorboard_log``,
+        which has no effect: the team points every learner's logger (``DecoTeam(tensorboard_log=...)``)
     """
 
     policy_aliases: ClassVar[dict[str, type[DecoPolicy]]] = {"MlpPolicy": DecoPolicy, "CnnPolicy": DecoCnnPolicy}  # type: ignore[assignment]
@@ -170,7 +174,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         critic_epochs: int = 0,
         q_advantage: str = "auto",
         stats_window_size: int = 100,
-        tensorboard_log: str | None = None,
+        target_kl: float | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
         seed: int | None = None,
@@ -180,6 +184,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
     ):
         # Out-of-range numbers fail here, by name, not in the middle of a rollout.
         learning_rate = deprecated_warmup(learning_rate, deprecated, type(self).__name__)
+        tensorboard_log = agent_setup.deprecated_tensorboard_log(deprecated, type(self).__name__)
         param_checks.check_learner_numbers(locals())
         super().__init__(
             policy,  # type: ignore[arg-type]
@@ -207,6 +212,7 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         self.batch_size = batch_size
         self.n_epochs = n_epochs
         self.clip_range = clip_range
+        self.target_kl = target_kl
         self.normalize_advantage = normalize_advantage
         self.objective = objective
         self.critic_input = critic_input

@@ -74,6 +74,9 @@ class Learner(EstimatingLearner[Estimator], Protocol):
     ent_coef: float
     vf_coef: float
     max_grad_norm: float
+    #: SB3's KL early stop: an agent stops its update past ``1.5 * target_kl``; None: never
+    target_kl: float | None
+    verbose: int
     clip_range_schedule: Schedule | None
     learning_rate: float | Schedule
     lr_schedule: Schedule
@@ -117,6 +120,8 @@ class Learner(EstimatingLearner[Estimator], Protocol):
         entropy_losses: list[float],
         clip_fractions: list[float],
         clip_range: float | None,
+        approx_kl: list[float],
+        n_epochs: int,
     ) -> None: ...
 
     def random_streams(self) -> AbstractContextManager[None]: ...
@@ -130,7 +135,10 @@ class BuildingLearner(Learner, Protocol):
 
     # ------------------------------------------------------------------ the algorithm's flags
     shares_critic: ClassVar[bool]
-    supported_action_spaces_: ClassVar[tuple[type[spaces.Space], ...]]
+
+    @property
+    def supported_action_spaces_(self) -> tuple[type[spaces.Space], ...]:
+        """A class attribute; read-only here, so that a subclass's unannotated tuple (a narrower type) fits."""
 
     # ------------------------------------------------------------------ the constructor's settings
     seed: int | None

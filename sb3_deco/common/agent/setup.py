@@ -15,7 +15,8 @@ every rollout; the values the checks accept are defined here and importable from
 from __future__ import annotations
 
 import inspect
-from typing import TYPE_CHECKING
+import warnings
+from typing import TYPE_CHECKING, Any
 
 from gymnasium import spaces
 from stable_baselines3.common.utils import FloatSchedule
@@ -38,6 +39,23 @@ Q_ADVANTAGES = ("auto", "critic", "return")
 
 
 # ------------------------------------------------------------------ the constructor's checks
+def deprecated_tensorboard_log(options: dict[str, Any], owner: str) -> str | None:
+    """
+    :param options: a learner's deprecated keywords; ``tensorboard_log`` is taken out of it
+    :param owner: the learner's class name, for the warning
+    :return: the folder given (kept as SB3's attribute), or None
+    """
+    if "tensorboard_log" not in options:
+        return None
+    warnings.warn(
+        f"{owner}: tensorboard_log= is deprecated: a learner writes where its team points it; pass "
+        "DecoTeam(..., tensorboard_log=folder)",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    return options.pop("tensorboard_log")
+
+
 def check_settings(model: BuildingLearner, objective: str, critic_input: str) -> None:
     """
     :param objective: the ``objective`` argument

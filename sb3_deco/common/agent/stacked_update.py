@@ -18,8 +18,9 @@ with the shapes of the agents' own calls, so the random streams advance as they 
 squashed Gaussian's entropy draws its noise before the update, one tensor per agent and minibatch.
 
 The agents stay separate SB3 learners: their parameters and optimiser states are stacked at the start of the
-update and written back at its end, so ``save``, ``load``, callbacks and loggers see them as before. Each
-agent's minibatch order is drawn from its random stream as its own ``train()`` draws it.
+update and written back at its end (an agent's at its KL early stop, ``target_kl``, if one comes), so ``save``,
+``load``, callbacks and loggers see them as before. Each agent's minibatch order is drawn from its random stream as
+its own ``train()`` draws it, every epoch's in advance: after an early stop the streams are past epochs not run.
 
 Per agent the same operations run in the same order, except that each layer's matrix product is one batched
 product over the agents. A batched product and ``F.linear`` on separately allocated tensors may choose different
@@ -75,6 +76,7 @@ UPDATE_SETTINGS = (
     "ent_coef",
     "vf_coef",
     "max_grad_norm",
+    "target_kl",
     "critic_kind",
     "joint_critic",
     "critic_input",
@@ -293,6 +295,7 @@ class _StackedParameters(_Stack):
             for group in groups:
                 group["foreach"] = True
         self.optimizer = type(reference)(groups, **reference.defaults)
+        self.written: set[int] = set()  # the agents written back (write_back)
         for k, p0 in enumerate(self.per_agent[0]):
             states = [o.state.get(params[k], {}) for o, params in zip(optimizers, self.per_agent, strict=True)]
             if states[0]:
@@ -311,16 +314,19 @@ class _StackedParameters(_Stack):
         for g in grads:
             g.mul_(coef.view(-1, *([1] * (g.dim() - 1))))
 
-    def write_back(self) -> None:
-        """Copy the stacked parameters and optimiser state back into every agent's own tensors."""
+    def write_back(self, agents: Sequence[int] | None = None) -> None:
+        """Copy the stacked parameters and optimiser state back into the agents' own tensors, once per agent: into
+        ``agents`` (that stop early, while the stack goes on moving their rows), or all that are not yet."""
+        todo = [i for i in (range(len(self.optimizers)) if agents is None else agents) if i not in self.written]
+        self.written.update(todo)
         with th.no_grad():
             for k, p0 in enumerate(self.per_agent[0]):
                 leaf = self.stacked[p0]
                 state = self.optimizer.state.get(leaf, {})
-                for i, (optimizer, params) in enumerate(zip(self.optimizers, self.per_agent, strict=True)):
-                    params[k].copy_(leaf[i])
+                for i in todo:
+                    self.per_agent[i][k].copy_(leaf[i])
                     if state:
-                        optimizer.state[params[k]] = {
+                        self.optimizers[i].state[self.per_agent[i][k]] = {
                             key: value[i].clone() if _per_element(value, leaf.shape) else _copy(value)
                             for key, value in state.items()
                         }
@@ -478,9 +484,9 @@ class StackedMinibatches:
     def clip_gradients(self, max_norm: float, critic_only: bool) -> None:
         self.stack.clip_gradients(max_norm)
 
-    def finish(self) -> None:
-        """Write the stepped parameters and optimiser states back into every agent's own tensors."""
-        self.stack.write_back()
+    def finish(self, agents: Sequence[int] | None = None) -> None:
+        """Write the stepped parameters and optimiser states back into every agent's own tensors (or those given)."""
+        self.stack.write_back(agents)
 
 
 def train_stacked(models: Sequence[Learner]) -> None:

@@ -20,7 +20,7 @@ agents at once.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -246,7 +246,7 @@ class AgentMinibatches:
     def clip_gradients(self, max_norm: float, critic_only: bool) -> None:
         th.nn.utils.clip_grad_norm_(self.critic_parameters if critic_only else self.parameters, max_norm)
 
-    def finish(self) -> None:
+    def finish(self, agents: Sequence[int] | None = None) -> None:
         """Nothing to write back: the agent's own tensors were stepped."""
 
 
@@ -257,18 +257,22 @@ def record_train(
     entropy_losses: list[float],
     clip_fractions: list[float],
     clip_range: float | None,
+    approx_kl: list[float],
+    n_epochs: int,
 ) -> None:
     """
     The end of an update (:func:`~sb3_deco.common.agent.update_loop.run_update`): counters, SB3's ``train/`` records,
     the checks.
 
-    :param pg_losses: the policy-gradient losses of the minibatches
+    :param pg_losses: the policy-gradient losses of the minibatches the agent took part in
     :param value_losses: the critic losses (empty when the agent does not train its critic)
     :param entropy_losses: the entropy losses
     :param clip_fractions: the PPO clip fractions (empty without clipping)
     :param clip_range: the clip range used (None without clipping)
+    :param approx_kl: the approximate KLs of the minibatches of the last epoch it ran
+    :param n_epochs: the epochs it began (``n_epochs``, or fewer after a KL early stop), counted as SB3 counts them
     """
-    model._n_updates += model.n_epochs
+    model._n_updates += n_epochs
     buf = model.rollout_buffer
     if pg_losses:
         model.logger.record("train/policy_gradient_loss", float(np.mean(pg_losses)))
@@ -278,6 +282,8 @@ def record_train(
     if clip_fractions:
         model.logger.record("train/clip_fraction", float(np.mean(clip_fractions)))
         model.logger.record("train/clip_range", clip_range)
+    if approx_kl:
+        model.logger.record("train/approx_kl", float(np.mean(approx_kl)))
     model.logger.record("train/explained_variance", explained_variance(buf.values.flatten(), buf.returns.flatten()))
     model.logger.record("train/n_updates", model._n_updates, exclude="tensorboard")
     model.logger.record("deco/mu", model.mu)
