@@ -28,6 +28,7 @@ import torch as th
 from gymnasium import spaces
 from torch import nn
 
+from sb3_deco.common.estimation.columns import estimator_columns
 from sb3_deco.common.estimation.config import EstimatorConfig
 from sb3_deco.common.estimation.linear_features import FeatureTableRegressor
 from sb3_deco.common.estimation.networks import AgentPooledEstimator, RewardEstimator, fit_regression
@@ -44,55 +45,6 @@ if TYPE_CHECKING:
 #: What this module keeps on the learner that its saved zip leaves out: the estimators are rebuilt from the saved
 #: config, their networks and optimisers are saved as state dicts, and the reward replay is training data.
 UNSAVED_ATTRIBUTES = ("estimator",)
-
-
-def estimator_columns(
-    config: EstimatorConfig, action_spaces: Sequence[spaces.Space], agent_index: int
-) -> tuple[np.ndarray | None, np.ndarray, int]:
-    """
-    The columns of the joint action that a team-reward estimator reads (``config.neighbours``): all of them by
-    default, else the own action's block and the mean of the neighbours' blocks.
-
-    :param config: the estimator's settings
-    :param action_spaces: every agent's action space, in agent order
-    :param agent_index: this agent's index
-    :return: the own action's columns (None: the whole joint action), the neighbours' ``(k, block)`` columns, and
-        the size of what the estimator reads of the joint action
-    :raises ValueError: for neighbours on unequal action spaces, or indices that are not other agents'
-    """
-    sizes = [flat_dim(sp) for sp in action_spaces]
-    if config.form == "terms":  # the neighbourhood's blocks side by side, in agent order
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
-        members = term_members(config, sizes, agent_index)
-        columns = np.concatenate([np.arange(offsets[j], offsets[j + 1]) for j in members])
-        return columns, np.zeros((0, 0), dtype=np.int64), len(columns)
-    if config.neighbours is None:
-        return None, np.zeros((0, 0), dtype=np.int64), sum(sizes)
-    if len(set(sizes)) != 1:
-        raise ValueError(f"estimator neighbours need equal action spaces, got action sizes {sizes}")
-    bad = [j for j in config.neighbours if not 0 <= j < len(sizes) or j == agent_index]
-    if bad:
-        raise ValueError(f"estimator neighbours must be other agents' indices in 0..{len(sizes) - 1}, got {bad}")
-    offsets = np.concatenate([[0], np.cumsum(sizes)])
-    block = np.arange(sizes[0])
-    neighbours = np.stack([offsets[j] + block for j in config.neighbours] or [block[:0]])
-    return offsets[agent_index] + block, neighbours, 2 * sizes[0]
-
-
-def term_members(config: EstimatorConfig, sizes: Sequence[int], agent_index: int) -> list[int]:
-    """
-    :param config: the settings of a ``form="terms"`` estimator
-    :param sizes: every agent's flat action size
-    :param agent_index: this agent's index
-    :return: the agents whose actions its term reads, itself included, in agent order (all without ``neighbours``)
-    :raises ValueError: for indices that are not other agents'
-    """
-    if config.neighbours is None:
-        return list(range(len(sizes)))
-    bad = [j for j in config.neighbours if not 0 <= j < len(sizes) or j == agent_index]
-    if bad:
-        raise ValueError(f"estimator neighbours must be other agents' indices in 0..{len(sizes) - 1}, got {bad}")
-    return sorted({agent_index, *config.neighbours})
 
 
 # ------------------------------------------------------------------ the networks an estimator can be

@@ -17,8 +17,8 @@ import torch as th
 from pettingzoo import ParallelEnv
 
 from sb3_deco.common.agent.base_algorithm import DecoOnPolicyAlgorithm
+from sb3_deco.common.estimation.columns import term_members
 from sb3_deco.common.estimation.config import FLAT_KEYWORDS, resolve_estimator_config
-from sb3_deco.common.estimation.estimator import term_members
 from sb3_deco.common.team.config import TeamConfig
 from sb3_deco.common.team.memory import GIB, check_team_memory, release_memory
 from sb3_deco.common.vec_env.agent_view import AgentVecEnv

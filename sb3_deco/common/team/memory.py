@@ -31,7 +31,7 @@ from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
 
 from sb3_deco.common.agent.policies import DecoPolicy
-from sb3_deco.common.estimation.estimator import estimator_columns
+from sb3_deco.common.estimation.columns import estimator_columns
 from sb3_deco.common.utils import flat_dim
 
 #: A gibibyte, the unit of the team's memory bound (``DecoTeam(memory_limit=...)``).
