@@ -30,8 +30,9 @@ For every agent count N the script trains one Q-Deco team per advantage and seed
     python examples/credit_assignment.py --agents 2 4 --seeds 0 --budget 2048 --out /tmp/credit   # a smoke run
 
 Writes ``credit_<action>_<coupling>_h<horizon>.json`` and ``.png`` to ``--out`` (with ``_r<rounds>``,
-``_<architecture>``, ``_cep<k>`` or ``_k<κ>`` when ``--rounds``, ``--critic-architecture``,
-``--critic-epochs`` or ``--estimator-kappa`` are set), and prints the table.
+``_<architecture>``, ``_cep<k>``, ``_obs``, ``_k<κ>``, ``_terms`` or ``_e<hash>`` when ``--rounds``,
+``--critic-architecture``, ``--critic-epochs``, ``--critic-input``, ``--estimator-kappa``, ``--estimator-form`` or
+``--estimator`` are set), and prints the table.
 """
 
 from __future__ import annotations
@@ -289,7 +290,8 @@ def run(
     team = DecoTeam(algo, lambda: CreditBed(**bed_kwargs), nx.cycle_graph(bed.n_agents), n_envs=n_envs,
                     seed=seed, consensus={"rounds": rounds}, config={"estimator_kappa": options["estimator_kappa"]},
                     estimator={"form": options["estimator_form"], **options["estimator"]},
-                    critic_epochs=options["critic_epochs"], policy_kwargs=policy_kwargs, **PRESET)  # fmt: skip
+                    critic_epochs=options["critic_epochs"], critic_input=options.get("critic_input", "state"),
+                    policy_kwargs=policy_kwargs, **PRESET)  # fmt: skip
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
         model.team_models = list(team.models.values())
@@ -417,6 +419,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=1, help="consensus rounds per rollout (the default: 1)")
     parser.add_argument("--critic-architecture", choices=["mlp", "decomposed", "compatible"], default="mlp")
     parser.add_argument("--critic-epochs", type=int, default=0, help="critic-only epochs per rollout")
+    parser.add_argument("--critic-input", choices=["state", "obs"], default="state", help="what the critic reads")
     parser.add_argument("--estimator-kappa", type=int, help="estimators read the actions within κ hops (default: all)")
     parser.add_argument("--estimator-form", choices=["joint", "terms"], default="joint",
                         help="the reward estimator: one joint network (the paper's) or per-agent terms")  # fmt: skip
@@ -430,6 +433,7 @@ def main() -> None:
         "estimator_kappa": args.estimator_kappa,
         "estimator_form": args.estimator_form,
         "estimator": args.estimator,
+        "critic_input": args.critic_input,
     }
     if args.horizon > 1 and "return_exact" in args.modes:
         args.modes.remove("return_exact")  # the exact return is written for bandits only
@@ -440,6 +444,7 @@ def main() -> None:
         + (f"_r{args.rounds}" if args.rounds != 1 else "")
         + ("" if args.critic_architecture == "mlp" else f"_{args.critic_architecture}")
         + (f"_cep{args.critic_epochs}" if args.critic_epochs else "")
+        + ("" if args.critic_input == "state" else f"_{args.critic_input}")
         + ("" if args.estimator_kappa is None else f"_k{args.estimator_kappa}")
         + ("" if args.estimator_form == "joint" else f"_{args.estimator_form}")
         + (

@@ -26,6 +26,7 @@ LEARNERS = {
     ("", "exact"): "Eq. 5, exact advantage",
     ("", "critic"): "Q-Deco, joint estimator (the paper's)",
     ("_terms", "critic"): "Q-Deco, per-agent terms",
+    ("_obs_terms", "critic"): "Q-Deco, per-agent terms, critic on the own observation",
     ("", "vdeco"): "V-Deco, joint estimator (the paper's)",
     ("_terms", "vdeco"): "V-Deco, per-agent terms",
 }
@@ -40,7 +41,7 @@ VARIANTS = {
 def _runs(stem: str, load: Load) -> dict[tuple[str, str], list[dict]]:
     """:return: (suffix, mode) -> that learner's runs in the records ``stem`` and ``stem_terms``"""
     out: dict[tuple[str, str], list[dict]] = {}
-    for suffix in ("", "_terms"):
+    for suffix in sorted({suffix for suffix, _ in LEARNERS}):
         try:
             record = load(os.path.join(FOLDER, stem + suffix))
         except FileNotFoundError:
@@ -59,8 +60,12 @@ def _steps(runs: Sequence[dict], budget: int) -> str:
 
 
 def _own_r2(runs: Sequence[dict]) -> str:
+    """:return: the own-direction R² at the end, mean ± SE over the runs, to three decimals (it ends near 1)"""
     values = [r["own_r2"] for r in runs if r.get("own_r2") is not None]
-    return fmt_mean_se(values) if values else ""
+    if not values:
+        return ""
+    mean, se = mean_se(values)
+    return (f"{mean:.3f}" + ("" if math.isnan(se) else f" ± {se:.3f}")).replace("-", "\u2212")
 
 
 def unpaired(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
@@ -110,6 +115,7 @@ def credit_forms_differences(load: Load, markdown: Markdown) -> str:
     pairs = [
         (("_terms", "critic"), ("", "critic")),
         (("_terms", "critic"), ("", "exact")),
+        (("_obs_terms", "critic"), ("_terms", "critic")),
         (("_terms", "vdeco"), ("", "vdeco")),
     ]
     rows = []
@@ -130,7 +136,7 @@ def credit_variants(load: Load, markdown: Markdown) -> str:
         runs = _runs(stem, load)
         agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
         for n in agents:
-            for key in (("", "exact"), ("", "critic"), ("_terms", "critic")):
+            for key in (("", "exact"), ("", "critic"), ("_terms", "critic"), ("_obs_terms", "critic")):
                 mine = [r for r in runs.get(key, []) if r["n_agents"] == n]
                 if not mine:
                     continue
@@ -140,3 +146,58 @@ def credit_variants(load: Load, markdown: Markdown) -> str:
                              _steps(mine, int(mine[0]["budget"])), fmt_mean_se(finals), own])  # fmt: skip
     header = ["variant", "N", "learner", "seeds", "joint steps to 0.9 (reached)", "final score", "own-direction R²"]
     return markdown(header, rows)
+
+
+def estimator_cost(load: Load, markdown: Markdown) -> str:
+    """Messages, floats and CPU per rollout of the two forms (``examples/estimator_cost.py``), and their ratios."""
+    record = load(os.path.join("estimator_cost", "estimator_cost"))
+    rows = []
+    for r in record["rows"]:
+        rows.append([str(r["n_agents"]), r["form"], str(r["repeats"]),
+                     f"{r['cpu_per_rollout']:.2f} (×{r['cpu_per_rollout_ratio']:.2f})",
+                     f"{r['end_cpu_per_rollout']:.2f} (×{r['end_cpu_per_rollout_ratio']:.2f})",
+                     f"{r['messages']:,.0f} (×{r['messages_ratio']:.2f})",
+                     f"{r['floats']:,.0f} (×{r['floats_ratio']:.2f})"])  # fmt: skip
+    header = ["N", "form", "teams", "CPU s per rollout", "rollout end, CPU s", "messages on edges", "floats on edges"]
+    return markdown(header, rows)
+
+
+def plot_forms(load: Load, path: str) -> None:
+    """Every learner's mean score curve on the main bed, one panel per N, with the own-direction R² below."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = _runs("credit_discrete_own_h1", load)
+    agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
+    fig, axes = plt.subplots(2, len(agents), figsize=(3.6 * len(agents), 5.6), sharex=True, squeeze=False)
+    colours = dict(zip(LEARNERS, ("C2", "C0", "C1", "C3", "C4", "C5"), strict=True))
+    for col, n in enumerate(agents):
+        for key, label in LEARNERS.items():
+            mine = [r for r in runs.get(key, []) if r["n_agents"] == n]
+            if not mine:
+                continue
+            steps = np.array(mine[0]["curve"])[:, 0]
+            score = np.mean([np.array(r["curve"])[:, 1] for r in mine], axis=0)
+            axes[0, col].plot(steps, score, color=colours[key], label=label)
+            if key[1] != "exact":
+                own = np.mean([np.array(r["own_r2_curve"])[:, 1] for r in mine], axis=0)
+                axes[1, col].plot(np.array(mine[0]["own_r2_curve"])[:, 0], own, color=colours[key])
+        axes[0, col].axhline(0.9, color="grey", ls=":", lw=1)
+        axes[0, col].set_title(f"N = {n}")
+        axes[1, col].set(ylim=(-0.5, 1.05), xlabel="joint steps")
+    axes[0, 0].set_ylabel("normalised score (mean of seeds)")
+    axes[1, 0].set_ylabel("own-direction R² (mean of seeds)")
+    handles, labels = axes[0, -1].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8)
+    fig.suptitle("credit bed, Discrete, ring: the paper's estimator against per-agent terms (R² clipped at −0.5)")
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    from make_tables import ROOT, load_record
+
+    plot_forms(load_record, os.path.join(ROOT, "docs", "credit_terms.png"))

@@ -21,7 +21,7 @@ import re
 import sys
 from collections.abc import Callable
 
-from credit_tables import credit_forms, credit_forms_differences, credit_variants
+from credit_tables import credit_forms, credit_forms_differences, credit_variants, estimator_cost
 from study_stats import difference_cells, fmt, fmt_mean_se, mean_se, t_interval
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -403,6 +403,7 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "credit-forms": ("docs/studies/credit.md", lambda: credit_forms(load_record, markdown)),
     "credit-forms-differences": ("docs/studies/credit.md", lambda: credit_forms_differences(load_record, markdown)),
     "credit-variants": ("docs/studies/credit.md", lambda: credit_variants(load_record, markdown)),
+    "estimator-cost": ("docs/studies/credit.md", lambda: estimator_cost(load_record, markdown)),
 }
 
 

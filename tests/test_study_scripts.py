@@ -224,3 +224,51 @@ def test_energy_study_trains_evaluates_on_the_held_out_period_and_resumes(tmp_pa
     job = {**settings, "budget": 512, "out": out, "reward": "coupled", "variant": "qdeco", "seed": 0}
     with pytest.raises(ValueError, match="pass another --out"):
         energy.one_run(job)
+
+
+def test_the_credit_beds_own_direction_r2_is_one_for_the_true_reward_and_not_for_a_flat_one(one_torch_thread):
+    import networkx as nx
+
+    from sb3_deco import DecoTeam, EstimatorConfig
+    from sb3_deco_envs.credit_bed import CreditBed
+
+    credit = load_example("credit_assignment")
+    bed = CreditBed(n_agents=4, coupling="neighbour")
+
+    def true_mean_reward(states: np.ndarray, joint: np.ndarray) -> np.ndarray:
+        local = states.reshape(-1, 4, bed.n_states).argmax(axis=2)
+        actions = joint.reshape(-1, 4, 4).argmax(axis=2)  # one-hot Discrete(4) blocks
+        return np.array([bed.rewards(s, a).mean() for s, a in zip(local, actions, strict=True)])
+
+    class Probe(credit.BedVDeco):
+        """Measures, at the rollout's end, the R² of the true r̄ and of a flat estimate in place of its own."""
+
+        def finish_rollout_with(self, r_hat: np.ndarray) -> None:
+            super().finish_rollout_with(r_hat)
+            own = self._estimate_team_reward
+            self.probes = []
+            for estimate in (true_mean_reward, lambda states, joint: np.full(len(states), 0.3)):
+                self._estimate_team_reward = estimate
+                self.probes.append(credit.own_direction_r2(self, self.bed, self.index))
+            self._estimate_team_reward = own
+
+    team = DecoTeam(Probe, lambda: CreditBed(n_agents=4, coupling="neighbour"), nx.cycle_graph(4), n_envs=2, seed=0,
+                    n_steps=32, batch_size=64, estimator=EstimatorConfig(form="terms"))  # fmt: skip
+    for i, model in enumerate(team.models.values()):
+        model.bed, model.index = bed, i
+    team.learn(64)
+    for model in team.models.values():
+        assert -1.0 < model.own_r2 < 1.0  # recorded after each rollout, from a barely fitted estimate
+        assert model.probes[0] == pytest.approx(1.0, abs=1e-9)
+        assert model.probes[1] <= 0.0  # a flat estimate explains none of it
+
+
+def test_credit_study_writes_its_record_table_and_figure(tmp_path):
+    args = ["--agents", "2", "--seeds", "0", "--modes", "critic", "vdeco", "--budget", "512", "--n-envs", "2"]
+    out = run_script("credit_assignment.py", *args, "--estimator-form", "terms", "--out", str(tmp_path))
+    assert "own-direction R²" in out
+    with open(tmp_path / "credit_discrete_own_h1_terms.json") as f:
+        record = json.load(f)
+    assert {r["mode"] for r in record["runs"]} == {"critic", "vdeco"}
+    assert all(r["own_r2"] is not None and len(r["own_r2_curve"]) == len(r["curve"]) for r in record["runs"])
+    assert (tmp_path / "credit_discrete_own_h1_terms.png").stat().st_size > 0
