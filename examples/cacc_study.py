@@ -11,10 +11,11 @@ headway, speed and acceleration, a collision penalty, 60 s episodes of 0.1 s ste
 Learners: Q-Deco and V-Deco, their Decentral, Central and Independent counterparts, independent learners on
 spatially discounted neighbourhood rewards ``r^i + alpha * sum_{j in N(i)} r^j`` (Chu et al.'s cooperation factor;
 ``--alpha``, :mod:`sb3_deco_envs.neighbourhood_reward`), Deco with a kappa-hop reward estimator (``estimator_kappa``,
-``--kappa``), and Q-Deco with Eq. 5 as the paper writes it (``q_advantage="critic"``: the critic's own
-``Q(s, a^i)`` as its first term, where the default takes its TD(lambda) target). Non-learning references on the
-same evaluation episodes: each constant OVM setting (``ovm(0.5, 0.5)`` is the full optimal-velocity model) and the
-uniform random policy.
+``--kappa``), Deco on the reward estimate as a sum of per-agent terms (``EstimatorConfig(form="terms")``, the
+terms reading the vehicles within ``--kappa`` hops), and Q-Deco with Eq. 5 as the paper writes it
+(``q_advantage="critic"``: the critic's own ``Q(s, a^i)`` as its first term, where the default takes its
+TD(lambda) target). Non-learning references on the same evaluation episodes: each constant OVM setting
+(``ovm(0.5, 0.5)`` is the full optimal-velocity model) and the uniform random policy.
 
 Every learner trains with one preset (below) on the batched :class:`sb3_deco_envs.cacc_vec.VectorCACC` (equal to the
 ``ParallelEnv`` step by step; ``--backend parallel`` steps ``CACCEnv`` copies), rewards scaled by
@@ -74,15 +75,21 @@ VARIANTS: dict[str, tuple[str, str, bool, bool]] = {
     "vdeco_k": ("V-Deco, kappa-hop", "VDeco", False, True),
     "qdeco_eq5": ("Q-Deco, Eq. 5 as written", "QDeco", False, False),
     "qdeco_k_eq5": ("Q-Deco, kappa-hop, Eq. 5 as written", "QDeco", False, True),
+    "qdeco_terms": ("Q-Deco, per-agent terms", "QDeco", False, False),
+    "vdeco_terms": ("V-Deco, per-agent terms", "VDeco", False, False),
 }
 #: Each variant's learner options beyond the presets: Eq. 5 with the critic's own Q(s, a^i) as its first term.
 OPTIONS: dict[str, dict[str, Any]] = {"qdeco_eq5": {"q_advantage": "critic"}, "qdeco_k_eq5": {"q_advantage": "critic"}}
+#: The variants whose reward estimate is a sum of per-agent terms (``EstimatorConfig(form="terms")``, the terms
+#: reading the vehicles within ``--kappa`` hops): their fit is the form's own (Adam), not the joint preset's SGD.
+TERMS = ("qdeco_terms", "vdeco_terms")
 #: Deco against its counterparts, paired per seed on the evaluation episodes.
 COMPARISONS = [
     (f"{f}deco", f"{f}{other}")
     for f in "qv"
     for other in ("decentral", "central", "independent", "independent_nbr", "deco_k")
 ] + [("qdeco", "qdeco_eq5"), ("qdeco_eq5", "qdecentral"), ("qdeco_k", "qdeco_k_eq5")]
+COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco")]
 #: One preset for every learner (the library's Spread preset; 128 steps x 8 copies per rollout).
 PRESET: dict[str, Any] = dict(
     n_steps=128, batch_size=256, n_epochs=4, learning_rate=3e-4, critic_learning_rate=1e-3,
@@ -221,7 +228,9 @@ def one_run(job: dict) -> dict:
         )
     algo = getattr(sb3_deco, algo_name)
     params = dict(PRESET, **(ESTIMATOR_PRESET if algo.uses_reward_estimator else {}))
-    config = {"monitor_dir": out, **({"estimator_kappa": job["kappa"]} if kappa else {})}
+    if job["variant"] in TERMS:
+        params = dict(PRESET, consensus=ESTIMATOR_PRESET["consensus"], estimator={"form": "terms"})
+    config = {"monitor_dir": out, **({"estimator_kappa": job["kappa"]} if kappa or job["variant"] in TERMS else {})}
     extra = OPTIONS.get(job["variant"], {})
     cpu, wall = time.process_time(), time.time()
     team = sb3_deco.DecoTeam(algo, env, graph, n_envs=job["n_envs"], seed=job["seed"], config=config, **extra, **params)

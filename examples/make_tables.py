@@ -63,6 +63,8 @@ CACC_LABELS = {
     "vdeco_k": "V-Deco, κ-hop estimator (κ = 1)",
     "qdeco_eq5": "Q-Deco, Eq. 5 as written",
     "qdeco_k_eq5": "Q-Deco, κ-hop, Eq. 5 as written",
+    "qdeco_terms": "Q-Deco, per-agent terms (κ = 1)",
+    "vdeco_terms": "V-Deco, per-agent terms (κ = 1)",
 }
 CACC_METRICS = ("team_return", "collided", "headway_error", "speed_error", "rbar")
 CACC_REFERENCES = {
@@ -78,6 +80,8 @@ CACC_COMPARISONS = [
     for f in "qv"
     for other in ("decentral", "central", "independent", "independent_nbr", "deco_k")
 ] + [("qdeco", "vindependent"), ("qdeco", "qdeco_eq5"), ("qdeco_eq5", "qdecentral"), ("qdeco_k", "qdeco_k_eq5")]
+CACC_COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco"), ("qdeco_terms", "vindependent"),
+                     ("vdeco_terms", "vindependent")]  # fmt: skip
 
 
 def _cacc_runs(scenario: str) -> dict[tuple[str, int], dict]:
