@@ -197,7 +197,7 @@ def resolve_options(
     :param owner: the call, for the messages (``DecoTeam``, ``DecoTeam.load`` ...)
     :param config: the ``config`` keyword (a :class:`TeamConfig`, a dict or None)
     :param consensus: the ``consensus`` keyword (a :class:`ConsensusConfig`, a dict or None)
-    :param flat: the flat team keywords given (:data:`FLAT_FIELDS`, those not None)
+    :param flat: the flat team keywords (:data:`FLAT_FIELDS`); None stands for one not given
     :param algo_kwargs: the call's remaining keywords: the old flat ones (:data:`DEPRECATED_KEYWORDS` and
         ``consensus_kwargs``) are taken out of it
     :return: the team options and the consensus options given, each ``name -> value``
@@ -210,7 +210,8 @@ def resolve_options(
     old_consensus = given_options(algo_kwargs.pop(OLD_CONSENSUS_KEYWORD, None), ConsensusConfig, OLD_CONSENSUS_KEYWORD)
     if old or has_old_consensus:
         _warn_flat(owner, old, old_consensus if has_old_consensus else None)
-    for name, value in {**flat, **old}.items():
+    given = {name: value for name, value in flat.items() if value is not None}
+    for name, value in {**given, **old}.items():
         if name in team:
             raise ValueError(
                 f"{owner}: {name}={value!r} and config's {name}={team[name]!r} both set {name}; pass it once"

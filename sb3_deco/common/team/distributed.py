@@ -157,8 +157,7 @@ class DistributedDecoTeam(DecoTeam):
         **algo_kwargs: Any,
     ):
         flat = {"n_envs": n_envs, "seed": seed, "verbose": verbose, "tensorboard_log": tensorboard_log}
-        given = {name: value for name, value in flat.items() if value is not None}
-        team, mixing = resolve_options(type(self).__name__, config, consensus, given, algo_kwargs)
+        team, mixing = resolve_options(type(self).__name__, config, consensus, flat, algo_kwargs)
         if not dist.is_initialized():
             raise RuntimeError("torch.distributed is not initialised: call init_process_group first (or use torchrun)")
         if team.get("seed") is None:

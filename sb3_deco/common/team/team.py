@@ -129,8 +129,7 @@ class DecoTeam(ClosableTeam):
         **algo_kwargs: Any,
     ):
         flat = {"n_envs": n_envs, "seed": seed, "verbose": verbose, "tensorboard_log": tensorboard_log}
-        given = {name: value for name, value in flat.items() if value is not None}
-        team, mixing = resolve_options(type(self).__name__, config, consensus, given, algo_kwargs)
+        team, mixing = resolve_options(type(self).__name__, config, consensus, flat, algo_kwargs)
         self._setup(algo_class, env, graph, TeamConfig(**team), ConsensusConfig(**mixing), fixed_policies)
         self.models = self._build_models(self._local_agents(), device, algo_kwargs)
 
@@ -455,9 +454,7 @@ class DecoTeam(ClosableTeam):
         :raises ValueError: on a corrupted or mismatched save
         """
         flat = {"n_envs": n_envs, "verbose": verbose, "tensorboard_log": tensorboard_log}
-        options, mixing = resolve_options(
-            f"{cls.__name__}.load", config, consensus, {k: v for k, v in flat.items() if v is not None}, kwargs
-        )
+        options, mixing = resolve_options(f"{cls.__name__}.load", config, consensus, flat, kwargs)
         if kwargs:
             raise TypeError(f"{cls.__name__}.load() got unexpected keyword argument(s) {sorted(kwargs)}")
         saved = read_team_file(path, algo_class)
