@@ -427,7 +427,8 @@ def main() -> None:
         )
     }
     jobs = [{**common, "name": r, "seed": 0} for r in args.references]
-    jobs += [{**common, "name": v, "seed": s} for v in args.variants for s in args.seeds]
+    # seed by seed, so that a study cut short leaves whole seeds of every variant to pair
+    jobs += [{**common, "name": v, "seed": s} for s in args.seeds for v in args.variants]
     included = included_runs(
         args.include,
         {(job["name"], job["seed"]): job_settings(job) for job in jobs},
