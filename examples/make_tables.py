@@ -24,6 +24,7 @@ from collections.abc import Callable
 from credit_tables import credit_forms, credit_forms_differences, credit_variants, estimator_cost
 from spread_tables import readme_spread, spread_search_effect, spread_searched, spread_searched_paired
 from study_stats import difference_cells, fmt, fmt_mean_se, mean_se, t_interval
+from traffic_tables import traffic_kept, traffic_queue, traffic_references, traffic_reward_fit
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join("docs", "studies", "data")
@@ -200,95 +201,6 @@ def threads() -> str:
     return markdown(header, rows)
 
 
-# --- traffic signals (examples/traffic_study.py) -------------------------------------------------------------------
-
-TRAFFIC_LABELS = {
-    "qdeco_kappa": "Q-Deco, κ-hop estimator (κ = 1)",
-    "qcentral": "Q-Central",
-    "qindependent_nbr": "Q-Independent, neighbourhood reward (α = 0.9)",
-    "vdeco": "V-Deco",
-    "vdeco_kappa": "V-Deco, κ-hop estimator (κ = 1)",
-    "vcentral": "V-Central",
-    "vindependent": "V-Independent (IPPO)",
-    "qdecentral": "Q-Decentral",
-}
-TRAFFIC_REFERENCES = {"fixed_time": "fixed time, ours", "max_pressure": "max pressure, ours"}
-#: RESCO's "final" figure: the mean of a run's last 10 training episodes (stochastic policies).
-FINAL_EPISODES = 10
-
-
-def _seconds(values: list[float]) -> str:
-    mean, se = mean_se(values)
-    return f"{mean:.2f} ± {se:.2f}"
-
-
-def _training_mean(run: dict, metric: str, first: bool = False) -> float:
-    episodes = run["training"][:5] if first else run["training"][-FINAL_EPISODES:]
-    return sum(e[metric] for e in episodes) / len(episodes)
-
-
-def _traffic_runs(name: str) -> tuple[dict[str, list[dict]], dict[str, dict]]:
-    learners: dict[str, list[dict]] = {}
-    references = {}
-    for run in load_record(name)["runs"]:
-        if run["name"] in TRAFFIC_REFERENCES:
-            references[run["name"]] = run
-        else:
-            learners.setdefault(run["name"], []).append(run)
-    return learners, references
-
-
-def traffic_kept() -> str:
-    """The learners on sumo-rl's default reward whose runs are kept, with the references of the same invocation."""
-    learners, references = _traffic_runs("traffic_grid4x4")
-    rows = []
-    for name, label in TRAFFIC_LABELS.items():
-        runs = sorted(learners.get(name, []), key=lambda r: r["seed"])
-        if not runs:
-            continue
-        greedy = [
-            _seconds([sum(r["evaluation"][m]) / len(r["evaluation"][m]) for r in runs]) for m in ("delay", "trip_time")
-        ]
-        final = [_seconds([_training_mean(r, m) for r in runs]) for m in ("delay", "trip_time")]
-        cpu = sum(r["cpu_seconds"] for r in runs) / len(runs) / 60
-        rows.append([label, str(len(runs)), *greedy, *final, f"{cpu:.1f} min"])
-    for name, label in TRAFFIC_REFERENCES.items():
-        evaluation = references[name]["evaluation"]
-        rows.append([label, "", _seconds(evaluation["delay"]), _seconds(evaluation["trip_time"]), "", "", ""])
-    header = [
-        "learner (kept runs)", "seeds", "greedy delay (s)", "greedy trip time (s)",
-        "last 10 training episodes: delay (s)", "trip time (s)", "CPU per run",
-    ]  # fmt: skip
-    return markdown(header, rows)
-
-
-def traffic_queue() -> str:
-    """The learners on the normalised ``queue`` reward: first and last training episodes, and greedy policies."""
-    learners, references = _traffic_runs("traffic_grid4x4_queue_normalize")
-    rows = []
-    for name, label in TRAFFIC_LABELS.items():
-        runs = sorted(learners.get(name, []), key=lambda r: r["seed"])
-        if not runs:
-            continue
-        first = mean_se([_training_mean(r, "delay", first=True) for r in runs])
-        last = [_training_mean(r, "delay") for r in runs]
-        greedy = [
-            _seconds([sum(r["evaluation"][m]) / len(r["evaluation"][m]) for r in runs]) for m in ("delay", "trip_time")
-        ]
-        per_seed = ", ".join(f"{x:.1f}" for x in last)
-        rows.append(
-            [label, str(len(runs)), f"{first[0]:.1f} ± {first[1]:.1f}", f"{_seconds(last)} ({per_seed})", *greedy]
-        )
-    for name, label in TRAFFIC_REFERENCES.items():
-        evaluation = references[name]["evaluation"]
-        rows.append([label, "", "", "", _seconds(evaluation["delay"]), _seconds(evaluation["trip_time"])])
-    header = [
-        "learner (`queue`, normalised)", "seeds", "first 5 training episodes' delay (s)", "last 10 (s)",
-        "greedy delay (s)", "greedy trip time (s)",
-    ]  # fmt: skip
-    return markdown(header, rows)
-
-
 # --- the equal tuning of the Spread learners (examples/tune_spread.py) --------------------------------------------
 
 TUNE_KEYS = ("learning_rate", "critic_learning_rate", "n_epochs", "ent_coef", "gae_lambda",
@@ -399,8 +311,10 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "cacc-slowdown-paired": ("docs/studies/control.md", lambda: cacc_paired("slowdown")),
     "bench": ("docs/benchmarks.md", bench),
     "threads": ("docs/benchmarks.md", threads),
-    "traffic-kept": ("docs/studies/control.md", traffic_kept),
-    "traffic-queue": ("docs/studies/control.md", traffic_queue),
+    "traffic-kept": ("docs/studies/control.md", lambda: traffic_kept(load_record, markdown)),
+    "traffic-queue": ("docs/studies/control.md", lambda: traffic_queue(load_record, markdown)),
+    "traffic-references": ("docs/studies/control.md", lambda: traffic_references(load_record, markdown)),
+    "traffic-reward-fit": ("docs/studies/control.md", lambda: traffic_reward_fit(load_record, markdown)),
     "tune-spread": ("docs/studies/spread.md", tune_spread),
     "energy-coupled": ("docs/guide/energy.md", lambda: energy_results("coupled")),
     "energy-private": ("docs/guide/energy.md", lambda: energy_results("private")),

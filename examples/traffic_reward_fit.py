@@ -32,6 +32,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from gymnasium.spaces import Discrete  # noqa: E402
+from tune_spread import code_version  # noqa: E402
 
 REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")
 
@@ -171,7 +172,7 @@ def main() -> None:
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, f"reward_fit_{args.net}")
     with open(stem + ".json", "w") as f:
-        json.dump({"args": vars(args), "cpu_seconds": cpu, "results": results}, f, indent=2)
+        json.dump({"args": vars(args), "code": code_version(), "cpu_seconds": cpu, "results": results}, f, indent=2)
     plot(results, args.net, stem + ".png")
     print(
         f"\n{args.net}, uniformly random actions, {args.episodes} episodes of {args.num_seconds} s, the last held out"

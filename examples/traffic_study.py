@@ -46,6 +46,7 @@ import numpy as np  # noqa: E402
 from matplotlib.ticker import ScalarFormatter  # noqa: E402
 from pettingzoo.utils.wrappers import BaseParallelWrapper  # noqa: E402
 from study_records import included_runs  # noqa: E402
+from tune_spread import code_version  # noqa: E402
 
 #: name -> (label, algorithm class name in sb3_deco, options): "nbr" trains on neighbourhood rewards,
 #: "kappa" uses κ-hop estimators
@@ -443,6 +444,7 @@ def main() -> None:
     rows, comparisons = aggregate(records), compare(records)
     result = {
         "args": vars(args),
+        "code": code_version(),
         "wall_seconds_this_invocation": wall,
         "variants": rows,
         "comparisons": comparisons,

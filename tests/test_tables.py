@@ -80,3 +80,53 @@ def test_probability_of_improvement_counts_pairs_of_seeds_with_ties_as_half():
 )
 def test_values_are_written_with_the_decimals_their_size_allows(value, se, text):
     assert f"{study_stats.fmt(value)} ± {study_stats.fmt_se(se, value)}" == text
+
+
+#: The header rows of the tables that are not results (definitions, options, support lists): the only tables
+#: allowed outside a generated block.
+NOT_RESULTS = {
+    "README.md": ["| class | critic | trained on | consensus on | from |"],
+    "docs/index.md": ["| | |"],
+    "docs/algorithms.md": [
+        "| symbol | meaning |",
+        "| class | critic | trained on | consensus on | actor's advantage |",
+        "| to change | open |",
+    ],
+    "docs/studies/credit.md": ["| advantage | what agent *i*'s actor follows |"],
+    "docs/guide/training.md": ["| option | meaning |"],
+    "docs/guide/energy.md": ["| Keyword | Default | |", "| Info key | Definition (over the episode) |"],
+    "docs/guide/custom_env.md": ["| | supported |"],
+}
+
+
+def hand_written_tables(root: str = ROOT) -> dict[str, list[str]]:
+    """:return: per page, the header rows of the Markdown tables that stand outside every generated block"""
+    pages = ["README.md"] + sorted(
+        os.path.relpath(os.path.join(d, f), root)
+        for d, _, files in os.walk(os.path.join(root, "docs"))
+        if "_build" not in d
+        for f in files
+        if f.endswith(".md")
+    )
+    found: dict[str, list[str]] = {}
+    for page in pages:
+        with open(os.path.join(root, page)) as f:
+            lines = tables.MARKER.sub("", f.read()).splitlines()
+        headers = [
+            line
+            for line, below in zip(lines, lines[1:])
+            if line.startswith("|") and re.fullmatch(r"\|(\s*:?-+:?\s*\|)+", below)
+        ]
+        if headers:
+            found[page] = headers
+    return found
+
+
+def test_every_results_table_is_generated_from_records():
+    """A table outside a generated block must be one of the known non-results tables, so none drifts from data."""
+    stray = {
+        page: [h for h in headers if h not in NOT_RESULTS.get(page, [])]
+        for page, headers in hand_written_tables().items()
+    }
+    assert {page: headers for page, headers in stray.items() if headers} == {}
+    assert hand_written_tables() == {page: headers for page, headers in NOT_RESULTS.items()}
