@@ -32,7 +32,9 @@ For every agent count N the script trains one Q-Deco team per advantage and seed
 Writes ``credit_<action>_<coupling>_h<horizon>.json`` and ``.png`` to ``--out`` (with ``_r<rounds>``,
 ``_<architecture>``, ``_cep<k>``, ``_obs``, ``_k<κ>``, ``_terms`` or ``_e<hash>`` when ``--rounds``,
 ``--critic-architecture``, ``--critic-epochs``, ``--critic-input``, ``--estimator-kappa``, ``--estimator-form`` or
-``--estimator`` are set), and prints the table.
+``--estimator`` are set), and prints the table. A run already in that file (same N, seed and mode) is not run
+again. Each run's record holds its settings, seed, code version (the git commit), score curve (the bed's score is
+exact: no episodes are sampled), gradient statistics after every rollout, and CPU time.
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ import networkx as nx  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from gymnasium import spaces  # noqa: E402
+from study_records import write_json  # noqa: E402
+from tune_spread import code_version  # noqa: E402
 
 from sb3_deco import DecoTeam, QDeco, VDeco  # noqa: E402
 from sb3_deco.common.team.callback import TeamCallback  # noqa: E402
@@ -454,26 +458,30 @@ def main() -> None:
         )
     )
     path = os.path.join(args.out, f"{name}.json")
-    done: list[dict[str, Any]] = json.load(open(path))["runs"] if os.path.exists(path) else []
-    runs = list(done)
+    done: list[dict[str, Any]] = []
+    if os.path.exists(path):
+        with open(path) as f:
+            done = json.load(f)["runs"]
+    runs, code = list(done), code_version()
+    bed = dict(action_type=args.action_type, coupling=args.coupling, horizon=args.horizon)
+    common = {"budget": args.budget, "bed": bed, "n_envs": args.n_envs, "rounds": args.rounds, "preset": PRESET}
     for n in args.agents:
-        bed_kwargs = dict(n_agents=n, action_type=args.action_type, coupling=args.coupling, horizon=args.horizon)
+        bed_kwargs = dict(n_agents=n, **bed)
         for seed in args.seeds:
             for mode in args.modes:
                 if any(r["n_agents"] == n and r["seed"] == seed and r["mode"] == mode for r in done):
                     continue
                 record = run(bed_kwargs, mode, seed, args.budget, args.n_envs, args.rounds, options)
+                record.update(settings={**common, "bed": bed_kwargs, **options}, code=code)
                 runs.append(record)
                 print(f"N={n} seed={seed} {mode}: final score {record['final_score']:.3f}, steps to 0.9 "
                       f"{record['steps_to_90']}, {record['cpu_s']:.0f} s CPU", flush=True)  # fmt: skip
-                with open(path, "w") as f:
-                    json.dump({"runs": runs, "budget": args.budget, "bed": bed_kwargs, "preset": PRESET, **options}, f)
+                write_json(path, {"runs": runs, **common, **options}, indent=None)
     rows = summarise([r for r in runs if r["n_agents"] in args.agents], args.budget)
     title = f"credit bed: {args.action_type} actions, {args.coupling} terms, horizon {args.horizon}"
     print_table(rows, title)
     cpu = sum(r["cpu_s"] for r in runs)
-    with open(path, "w") as f:
-        json.dump({"runs": runs, "rows": rows, "budget": args.budget, "preset": PRESET, "cpu_s": cpu, **options}, f)
+    write_json(path, {"runs": runs, "rows": rows, "cpu_s": cpu, **common, **options}, indent=None)
     plot(runs, rows, os.path.join(args.out, f"{name}.png"), title)
     print(f"\nCPU time of all runs {cpu / 60:.1f} min; wrote {path} and {name}.png")
 

@@ -1,8 +1,10 @@
-"""The credit bed's tables of the reward estimator's two forms, from the runs kept in ``docs/studies/data``.
+"""The credit bed's tables, from the runs kept in ``docs/studies/data``.
 
-``examples/make_tables.py`` renders them into ``docs/studies/credit.md``. Each run of ``credit_assignment.py`` keeps
-its score curve, its final score, the joint steps to its first score of 0.9 and its estimate's R² (against ``r̄``,
-and in the agent's own direction: the share of the variance of ``E[r̄ | s, a^i] − E[r̄ | s]`` it explains).
+``examples/make_tables.py`` renders them into ``docs/studies/credit.md``: the advantages Q-Deco's actor can follow
+(:func:`credit_noise`, :func:`credit_advantages`, :func:`credit_advantage_variants`) and the reward estimator's two
+forms. Each run of ``credit_assignment.py`` keeps its score curve, its final score, the joint steps to its first
+score of 0.9, the gradient statistics of every rollout and its estimate's R² (against ``r̄``, and in the agent's own
+direction: the share of the variance of ``E[r̄ | s, a^i] − E[r̄ | s]`` it explains).
 """
 
 from __future__ import annotations
@@ -30,6 +32,22 @@ LEARNERS = {
     ("", "vdeco"): "V-Deco, joint estimator (the paper's)",
     ("_terms", "vdeco"): "V-Deco, per-agent terms",
 }
+#: The advantage a Q-Deco team's actor follows (``credit_assignment.py --modes``) -> its row's label.
+ADVANTAGES = {
+    "exact": "Eq. 5, exact advantage",
+    "critic": "Eq. 5, critic on r̂",
+    "critic_team": "Eq. 5, critic on r̄",
+    "return": "TD(λ) return on r̂",
+    "return_exact": "return, exact baseline",
+}
+#: Where the runs of the advantages that the estimator study did not train (critic_team, return, return_exact) are kept.
+RERUN = "credit_advantages"
+#: The settings (with their defaults) that the runs of one table must share, whichever record holds them.
+SETTINGS: dict[str, Any] = {"budget": None, "preset": None, "rounds": 1, "critic_architecture": "mlp",
+                            "critic_epochs": 0, "critic_input": "state", "estimator_kappa": None,
+                            "estimator_form": "joint", "estimator": {}}  # fmt: skip
+MAIN = "credit_discrete_own_h1"  # the main bed: Discrete, own terms, bandit
+EARLY = 5120  # joint steps: the first ten rollouts (``credit_assignment.EARLY``)
 #: The bed's variants besides the main one: (file stem, description).
 VARIANTS = {
     "credit_discrete_neighbour_h1": 'neighbour terms (`coupling="neighbour"`)',
@@ -82,7 +100,7 @@ def unpaired(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, floa
 
 def _difference(a: Sequence[float], b: Sequence[float]) -> str:
     diff, se, low, high = unpaired(a, b)
-    word = "ahead" if low > 0 else "behind" if high < 0 else "not resolved"
+    word = "ahead" if low > 0 else "behind" if high < 0 else f"not resolved at {min(len(a), len(b))} seeds"
     return f"{fmt(diff, signed=True)} ± {fmt(se)} [{fmt(low, signed=True)}, {fmt(high, signed=True)}], {word}"
 
 
@@ -146,6 +164,130 @@ def credit_variants(load: Load, markdown: Markdown) -> str:
                              _steps(mine, int(mine[0]["budget"])), fmt_mean_se(finals), own])  # fmt: skip
     header = ["variant", "N", "learner", "seeds", "joint steps to 0.9 (reached)", "final score", "own-direction R²"]
     return markdown(header, rows)
+
+
+def _advantage_runs(stem: str, load: Load) -> dict[str, list[dict]]:
+    """
+    :return: advantage -> its runs in the joint-estimator record ``stem`` of :data:`FOLDER` and of :data:`RERUN`
+        (a run in :data:`RERUN` replaces one of the same N, seed and advantage), by N and seed
+    """
+    found: dict[tuple[str, int, int], dict] = {}
+    settings: dict[str, Any] = {}
+    for folder in (FOLDER, RERUN):
+        try:
+            record = load(os.path.join(folder, stem))
+        except FileNotFoundError:
+            continue
+        mine = {key: record.get(key, default) for key, default in SETTINGS.items()}
+        if settings and mine != settings:
+            raise ValueError(f"{folder}/{stem} was run with {mine}, not the {settings} of the runs it joins")
+        settings = mine
+        for run in record["runs"]:
+            if run["mode"] in ADVANTAGES:
+                found[run["mode"], run["n_agents"], run["seed"]] = run
+    out: dict[str, list[dict]] = {mode: [] for mode in ADVANTAGES}
+    for key in sorted(found, key=lambda k: (k[1], k[2])):
+        out[key[0]].append(found[key])
+    return {mode: runs for mode, runs in out.items() if runs}
+
+
+def _sig(x: float | None) -> str:
+    """:return: ``x`` to three significant digits, with thousands separators; ∞ where no signal was found"""
+    if x is None:
+        return ""
+    if math.isinf(x):
+        return "∞"
+    digits = max(0, 2 - math.floor(math.log10(abs(x)))) if x else 0
+    return f"{round(x, digits):,.{digits}f}"
+
+
+def _multiple(stats: Sequence[dict], mode: str, limit: float) -> float | None:
+    """
+    :return: the median over the rollouts in ``stats`` up to ``limit`` joint steps of ``mode``'s gradient noise
+        as a multiple of the exact advantage's on the same rollout (None where no rollout measured ``mode``)
+    """
+    ratios = [s[f"relvar_{mode}"] / s["relvar_exact"] for s in stats
+              if f"relvar_{mode}" in s and np.isfinite(s["relvar_exact"]) and s["timesteps"] <= limit]  # fmt: skip
+    return float(np.median(ratios)) if ratios else None
+
+
+def credit_noise(load: Load, markdown: Markdown) -> str:
+    """
+    The gradient noise of every advantage on the main bed, on every team's rollouts (agent 0's actor): the exact
+    advantage's over the first ten rollouts, and the others' as multiples of it, over those and over whole runs.
+    An advantage no team measured gets no column.
+    """
+    runs = _advantage_runs(MAIN, load)
+    others = list(ADVANTAGES)[1:]
+    rows, measured = [], set()
+    for n in sorted({r["n_agents"] for rs in runs.values() for r in rs}):
+        teams = [r for rs in runs.values() for r in rs if r["n_agents"] == n and r["statistics"]]
+        stats = [s for r in teams for s in r["statistics"]]
+        cells = {}
+        for mode in others:
+            whole = _multiple(stats, mode, math.inf)
+            cells[mode] = "" if whole is None else f"{_sig(_multiple(stats, mode, EARLY))} / {_sig(whole)}"
+            if whole is not None:
+                measured.add(mode)
+        early = float(np.median([s["relvar_exact"] for s in stats if s["timesteps"] <= EARLY]))
+        rows.append((str(n), str(len(teams)), _sig(early), cells))
+    shown = [m for m in others if m in measured]
+    header = ["N", "teams", "exact Eq. 5", *(f"× `{m}`" for m in shown)]
+    return markdown(header, [[*row[:3], *(row[3][m] for m in shown)] for row in rows])
+
+
+def _advantage_rows(runs: dict[str, list[dict]], n: int, first: list[str]) -> list[list[str]]:
+    """:return: one row per advantage trained at ``n`` agents, each starting with the cells ``first``"""
+    rows = []
+    for mode, label in ADVANTAGES.items():
+        mine = [r for r in runs.get(mode, []) if r["n_agents"] == n]
+        if not mine:
+            continue
+        # The learned advantage this team's actor follows, against the exact one on the same samples.
+        corr = [s[f"corr_{mode}"] for r in mine for s in r["statistics"] if np.isfinite(s.get(f"corr_{mode}", np.nan))]
+        rows.append([*first, label, str(len(mine)), _steps(mine, int(mine[0]["budget"])),
+                     fmt_mean_se([r["final_score"] for r in mine]),
+                     fmt(float(np.median(corr))) if corr else ""])  # fmt: skip
+    return rows
+
+
+ADVANTAGE_HEADER = ["learner", "seeds", "joint steps to 0.9 (reached)", "final score", "corr. with exact"]
+
+
+def credit_advantages(load: Load, markdown: Markdown) -> str:
+    """The main bed: each advantage's steps to 0.9, final score and its learned critic's correlation with exact."""
+    runs = _advantage_runs(MAIN, load)
+    rows = []
+    for n in sorted({r["n_agents"] for rs in runs.values() for r in rs}):
+        rows += _advantage_rows(runs, n, [str(n)])
+    return markdown(["N", *ADVANTAGE_HEADER], rows)
+
+
+def credit_advantages_differences(load: Load, markdown: Markdown) -> str:
+    """Final scores of the advantages against each other on the main bed, per N, where both have 2 seeds or more."""
+    runs = _advantage_runs(MAIN, load)
+    pairs = [("critic", "exact"), ("critic_team", "exact"), ("return_exact", "exact"), ("critic_team", "critic"),
+             ("return", "critic")]  # fmt: skip
+    rows = []
+    for n in sorted({r["n_agents"] for rs in runs.values() for r in rs}):
+        for a, b in pairs:
+            sa = [r["final_score"] for r in runs.get(a, []) if r["n_agents"] == n]
+            sb = [r["final_score"] for r in runs.get(b, []) if r["n_agents"] == n]
+            if len(sa) > 1 and len(sb) > 1:
+                rows.append([str(n), f"{ADVANTAGES[a]} − {ADVANTAGES[b]}", f"{len(sa)}, {len(sb)}",
+                             _difference(sa, sb)])  # fmt: skip
+    header = ["N", "A − B", "seeds", "final score, difference of means ± SE [95 % interval]"]
+    return markdown(header, rows)
+
+
+def credit_advantage_variants(load: Load, markdown: Markdown) -> str:
+    """The bed's other variants: each advantage's steps to 0.9, final score and critic correlation."""
+    rows = []
+    for stem, description in VARIANTS.items():
+        runs = _advantage_runs(stem, load)
+        for n in sorted({r["n_agents"] for rs in runs.values() for r in rs}):
+            rows += _advantage_rows(runs, n, [description, str(n)])
+    return markdown(["variant", "N", *ADVANTAGE_HEADER], rows)
 
 
 def estimator_cost(load: Load, markdown: Markdown) -> str:

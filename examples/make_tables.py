@@ -21,7 +21,7 @@ import re
 import sys
 from collections.abc import Callable
 
-from credit_tables import credit_forms, credit_forms_differences, credit_variants, estimator_cost
+import credit_tables
 from spread_tables import readme_spread, spread_search_effect, spread_searched, spread_searched_paired
 from study_stats import difference_cells, fmt, fmt_mean_se, mean_se, t_interval
 
@@ -405,10 +405,23 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "energy-coupled": ("docs/guide/energy.md", lambda: energy_results("coupled")),
     "energy-private": ("docs/guide/energy.md", lambda: energy_results("private")),
     "energy-paired": ("docs/guide/energy.md", energy_paired),
-    "credit-forms": ("docs/studies/credit.md", lambda: credit_forms(load_record, markdown)),
-    "credit-forms-differences": ("docs/studies/credit.md", lambda: credit_forms_differences(load_record, markdown)),
-    "credit-variants": ("docs/studies/credit.md", lambda: credit_variants(load_record, markdown)),
-    "estimator-cost": ("docs/studies/credit.md", lambda: estimator_cost(load_record, markdown)),
+    "credit-noise": ("docs/studies/credit.md", lambda: credit_tables.credit_noise(load_record, markdown)),
+    "credit-advantages": ("docs/studies/credit.md", lambda: credit_tables.credit_advantages(load_record, markdown)),
+    "credit-advantages-differences": (
+        "docs/studies/credit.md",
+        lambda: credit_tables.credit_advantages_differences(load_record, markdown),
+    ),
+    "credit-advantage-variants": (
+        "docs/studies/credit.md",
+        lambda: credit_tables.credit_advantage_variants(load_record, markdown),
+    ),
+    "credit-forms": ("docs/studies/credit.md", lambda: credit_tables.credit_forms(load_record, markdown)),
+    "credit-forms-differences": (
+        "docs/studies/credit.md",
+        lambda: credit_tables.credit_forms_differences(load_record, markdown),
+    ),
+    "credit-variants": ("docs/studies/credit.md", lambda: credit_tables.credit_variants(load_record, markdown)),
+    "estimator-cost": ("docs/studies/credit.md", lambda: credit_tables.estimator_cost(load_record, markdown)),
     "spread-searched": ("docs/studies/spread.md", lambda: spread_searched(load_record, markdown)),
     "spread-searched-paired": ("docs/studies/spread.md", lambda: spread_searched_paired(load_record, markdown)),
     "spread-search-effect": ("docs/studies/spread.md", lambda: spread_search_effect(load_record, markdown)),
