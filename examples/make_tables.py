@@ -22,7 +22,14 @@ import sys
 from collections.abc import Callable
 
 from credit_tables import credit_forms, credit_forms_differences, credit_variants, estimator_cost
-from spread_tables import readme_spread, spread_search_effect, spread_searched, spread_searched_paired
+from spread_tables import (
+    PRESET_COMPARISONS,
+    PRESET_RECORD,
+    readme_spread,
+    spread_search_effect,
+    spread_searched,
+    spread_searched_paired,
+)
 from study_stats import difference_cells, fmt, fmt_mean_se, mean_se, t_interval
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -412,6 +419,11 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "spread-searched": ("docs/studies/spread.md", lambda: spread_searched(load_record, markdown)),
     "spread-searched-paired": ("docs/studies/spread.md", lambda: spread_searched_paired(load_record, markdown)),
     "spread-search-effect": ("docs/studies/spread.md", lambda: spread_search_effect(load_record, markdown)),
+    "spread-preset": ("docs/studies/spread.md", lambda: spread_searched(load_record, markdown, PRESET_RECORD)),
+    "spread-preset-paired": (
+        "docs/studies/spread.md",
+        lambda: spread_searched_paired(load_record, markdown, PRESET_RECORD, PRESET_COMPARISONS),
+    ),
     "readme-spread": ("README.md", lambda: readme_spread(load_record, markdown)),
 }
 

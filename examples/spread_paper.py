@@ -11,7 +11,8 @@ distance to its closest landmark, −1 per collision). ``--presets`` picks ``tun
 critic lr 2e-4, 2x64 ReLU), ``defaults`` (the library's defaults) and/or ``searched`` (each learner's best trial of
 ``tune_spread.py``, the file ``--hyperparams-dir/<learner>.yml``). The ``*_terms`` variants are Q-Deco and V-Deco with
 the reward estimate as a sum of per-agent terms (``EstimatorConfig(form="terms")`` at that form's defaults), on
-Q-Deco's and V-Deco's other hyperparameters::
+Q-Deco's and V-Deco's other hyperparameters; ``qdeco_eq5`` is Q-Deco with Eq. 5 as written (``q_advantage="critic"``),
+to pair with Q-Deco's default in one study::
 
     python examples/spread_paper.py --budget 150000 --seeds 0 1 2 3 4 5 6 7 8 9 --presets searched \
         --variants qdeco vdeco qdeco_terms vdeco_terms qindependent vindependent qcentral qdecentral \
@@ -64,11 +65,15 @@ VARIANTS = {
     "qdeco_oracle": "Q-Deco (oracle: critic on r̄)",
     "qdeco_terms": "Q-Deco, per-agent terms",
     "vdeco_terms": "V-Deco, per-agent terms",
+    "qdeco_eq5": "Q-Deco, Eq. 5 as written",
 }
-#: The eight variants of the paper's comparison (the default); others are ablations to ask for by name.
-PAPER_VARIANTS = [v for v in VARIANTS if v not in ("qcentral_peragent", "qdeco_oracle", "qdeco_terms", "vdeco_terms")]
+#: The eight variants of the paper's comparison, the first eight above (the default); the others are ablations to ask
+#: for by name.
+PAPER_VARIANTS = list(VARIANTS)[:8]
 PRESETS = ("tuned", "paper", "defaults", "searched")
 TERMS = "_terms"
+#: A variant with this suffix runs Eq. 5 as written, whatever ``--q-advantage`` says.
+EQ5 = "_eq5"
 #: Deco against its counterparts (and the shared Q-Central critic against per-agent ones), paired on the same
 #: training and evaluation seeds.
 COMPARISONS = [
@@ -77,6 +82,7 @@ COMPARISONS = [
     ("qcentral", "qcentral_peragent"),
     *((f"{deco}{TERMS}", deco) for deco in ("qdeco", "vdeco")),
     *((deco, "vindependent") for deco in ("qdeco", "qdeco_terms", "vdeco_terms")),
+    ("qdeco", f"qdeco{EQ5}"),
 ]
 N_BINS = 20
 
@@ -131,7 +137,7 @@ def deterministic_returns(args: train_spread.Args) -> list[float]:
 def spread_args(job: dict) -> train_spread.Args:
     """:return: the settings of ``train_spread.main`` for ``job``, writing into the run's own folder"""
     out = run_dir(job["out"], job["algo"], job["preset"], job["seed"], job["continuous"], job["reward_mode"])
-    algo = job["algo"].removesuffix(TERMS)
+    algo = job["algo"].removesuffix(TERMS).removesuffix(EQ5)
     searched = job["preset"] == "searched"
     args = train_spread.Args(
         algo=algo,
@@ -142,7 +148,7 @@ def spread_args(job: dict) -> train_spread.Args:
         seed=job["seed"],
         continuous=job["continuous"],
         reward_mode=job["reward_mode"],
-        q_advantage=job["q_advantage"],
+        q_advantage="critic" if job["algo"].endswith(EQ5) else job["q_advantage"],
         critic_architecture=job["critic_architecture"],
         critic_epochs=job["critic_epochs"],
         eval_episodes=job["eval_episodes"],
@@ -152,7 +158,11 @@ def spread_args(job: dict) -> train_spread.Args:
 
 
 def train_run(job: dict, args: train_spread.Args) -> dict:
-    """Train, save, reload and evaluate ``job`` (:func:`train_spread.main`); returns its record, also written"""
+    """
+    Train, save, reload and evaluate ``job`` (:func:`train_spread.main`); returns its record, also written. Episode
+    ``k`` of every evaluation (the team's, and the uniform random and, for Box actions, stand-still policies' it is
+    paired with) is reset with seed ``eval_reset_seeds[k]``.
+    """
     out = args.out
     cpu, wall = time.process_time(), time.time()
     summary = train_spread.main(args)
@@ -165,12 +175,13 @@ def train_run(job: dict, args: train_spread.Args) -> dict:
         "budget": job["budget"],
         "continuous": job["continuous"],
         "reward_mode": job["reward_mode"],
-        "q_advantage": job["q_advantage"],
+        "q_advantage": args.q_advantage,
         "critic_architecture": job["critic_architecture"],
         "critic_epochs": job["critic_epochs"],
         "estimator_form": args.estimator_form,
         "hyperparameters": summary["hyperparameters"],
         "eval_seed": args.eval_seed,
+        "eval_reset_seeds": list(range(args.eval_seed, args.eval_seed + args.eval_episodes)),
         "code": code_version(),
         "cpu_seconds": time.process_time() - cpu,
         "wall_seconds": time.time() - wall,
@@ -179,9 +190,10 @@ def train_run(job: dict, args: train_spread.Args) -> dict:
         "estimator_r2": float(np.mean(list(summary["estimator_r2"].values()))) if summary["estimator_r2"] else None,
         "evaluation": summary["evaluation"],
         "episode_returns": summary["episodes"]["returns"],
+        "random_returns": summary["random_returns"],
         **{
             k: summary[k]
-            for k in ("stand_still_mean", "mean_diff_vs_stand_still", "se_diff_vs_stand_still")
+            for k in ("stand_still_mean", "stand_still_returns", "mean_diff_vs_stand_still", "se_diff_vs_stand_still")
             if k in summary
         },
     }

@@ -1,8 +1,11 @@
-"""The Spread tables of every learner at its own searched hyperparameters, from the runs kept in ``docs/studies/data``.
+"""The Spread tables, from the runs of ``examples/spread_paper.py`` kept in ``docs/studies/data``.
 
 ``examples/make_tables.py`` renders them into ``docs/studies/spread.md`` and the README. The runs are those of
-``spread_paper.py --presets searched`` (``spread_searched.json.gz``): each keeps its 100 evaluation returns, on the
-reset seeds every run shares, so two learners are compared per training seed on the same episodes.
+``spread_paper.py --presets searched`` (``spread_searched.json.gz``: every learner at its own searched
+hyperparameters), of ``--presets tuned`` (``spread_preset.json.gz``, Q-Deco's advantage study
+``spread_q_advantage.json.gz``) and of ``--continuous --presets defaults`` (``spread_defaults_<budget>.json.gz``).
+Each run keeps its 100 evaluation returns, on the reset seeds every run shares, so two learners are compared per
+training seed on the same episodes.
 """
 
 from __future__ import annotations
@@ -25,6 +28,10 @@ from study_stats import (
 RECORD = "spread_searched"
 #: The same study at the shipped preset, for the learners it was rerun for.
 PRESET_RECORD = "spread_preset"
+#: Q-Deco's default advantage (the TD(λ) target) against Eq. 5 as written, at the shipped preset.
+Q_ADVANTAGE_RECORD = "spread_q_advantage"
+#: Q-Deco and V-Deco at the library's defaults with Box actions, one record per budget.
+DEFAULTS_RECORDS = ("spread_defaults_150k", "spread_defaults_300k")
 #: Reads a record under ``docs/studies/data`` by name (``make_tables.load_record``).
 Load = Callable[[str], dict[str, Any]]
 #: Renders a Markdown table from a header and rows (``make_tables.markdown``).
@@ -39,6 +46,7 @@ LABELS = {
     "qindependent": "Q-Independent",
     "qcentral": "Q-Central (the true team reward)",
     "qdecentral": "Q-Decentral (Zhang et al. 2018)",
+    "qdeco_eq5": "Q-Deco, Eq. 5 as written",
 }
 #: The paired comparisons (A, B): Deco against the others, and the terms estimator against the paper's.
 COMPARISONS = [
@@ -54,6 +62,9 @@ COMPARISONS = [
     ("qdeco_terms", "qcentral"),
     ("vdeco_terms", "vindependent"),
 ]
+#: The pairs of the preset study, and of Q-Deco's advantage study.
+PRESET_COMPARISONS = [("qdeco", "qindependent"), ("qdeco", "vindependent"), ("qindependent", "vindependent")]
+Q_ADVANTAGE_COMPARISONS = [("qdeco", "qdeco_eq5")]
 BASELINE = "vindependent"
 
 
@@ -87,9 +98,10 @@ def _interval(values: list[float]) -> str:
     return f"[{fmt(low)}, {fmt(high)}]"
 
 
-def spread_searched(load: Load, markdown: Markdown) -> str:
-    """Every learner: its final return over seeds, its gain over uniform random, its estimator's R², its CPU time."""
-    by_variant = runs(load)
+def spread_searched(load: Load, markdown: Markdown, record: str = RECORD) -> str:
+    """Every learner of ``record``: its final return over seeds, its gain over uniform random, its return acting
+    with the policies' modes, its estimator's R², its CPU time."""
+    by_variant = runs(load, record)
     rows = []
     for variant, label in LABELS.items():
         if variant not in by_variant:
@@ -107,11 +119,14 @@ def spread_searched(load: Load, markdown: Markdown) -> str:
     return markdown(header, rows)
 
 
-def spread_searched_paired(load: Load, markdown: Markdown) -> str:
-    """:data:`COMPARISONS`, paired per training seed on the shared evaluation episodes."""
-    by_variant = runs(load)
+def spread_searched_paired(
+    load: Load, markdown: Markdown, record: str = RECORD, comparisons: list[tuple[str, str]] = COMPARISONS
+) -> str:
+    """``comparisons`` (:data:`COMPARISONS`) in ``record``, paired per training seed on the shared evaluation
+    episodes."""
+    by_variant = runs(load, record)
     rows = []
-    for a, b in COMPARISONS:
+    for a, b in comparisons:
         if a in by_variant and b in by_variant:
             diffs, sa, sb = paired(by_variant[a], by_variant[b])
             rows.append([f"{LABELS[a]} − {LABELS[b]}", str(len(diffs)), *difference_cells(diffs, sa, sb)])
@@ -157,4 +172,34 @@ def spread_search_effect(load: Load, markdown: Markdown) -> str:
             rows.append([label, str(len(diffs)), fmt_mean_se(sb), fmt_mean_se(sa), *cells])
     header = ["learner", "seeds", "preset, mean ± SE", "searched, mean ± SE", "searched − preset, mean ± SE",
               "95 % interval", "P(searched > preset)"]  # fmt: skip
+    return markdown(header, rows)
+
+
+def _rank(variant: str) -> int:
+    """:return: ``variant``'s place in the tables' order (:data:`LABELS`), the unlabelled last"""
+    return list(LABELS).index(variant) if variant in LABELS else len(LABELS)
+
+
+def spread_defaults(load: Load, markdown: Markdown, records: tuple[str, ...] = DEFAULTS_RECORDS) -> str:
+    """
+    Each run of ``records`` (Box actions, the library's defaults): its team return, the stand-still policy's on the
+    same episodes, and the paired gains over stand-still and over uniform random (± SE over the episodes).
+    """
+    rows = []
+    for record in records:
+        for run in sorted(load(record)["runs"], key=lambda r: (_rank(r["algo"]), r["seed"])):
+            still, gain = run["mean_diff_vs_stand_still"], run["mean_diff"]
+            rows.append([
+                LABELS.get(run["algo"], run["variant"]),
+                f"{run['budget'] // 1000}k",
+                str(run["seed"]),
+                fmt(run["trained_mean"]),
+                fmt(run["stand_still_mean"]),
+                f"{fmt(still, signed=True)} ± {fmt_se(run['se_diff_vs_stand_still'], still)}",
+                f"{fmt(gain, signed=True)} ± {fmt_se(run['se_diff'], gain)}",
+                "" if run["estimator_r2"] is None else f"{run['estimator_r2']:.2f}",
+                f"{run['cpu_seconds'] / 60:.1f}",
+            ])  # fmt: skip
+    header = ["variant", "budget", "training seed", "team return", "stand-still", "over stand-still (± SE, paired)",
+              "over uniform random (± SE, paired)", "estimator R²", "CPU-minutes"]  # fmt: skip
     return markdown(header, rows)
