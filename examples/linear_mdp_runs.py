@@ -233,7 +233,7 @@ def one_run(run: Run) -> dict:
     curve: dict[str, list] = {"t": [], "running_average": [], "J": [], "saturated": [], "estimator_r2": []}
     values: dict = {}
 
-    start = time.time()
+    start, cpu = time.time(), time.process_time()
     for t in range(1, run.iterations + 1):
         team.step()
         if t % run.record_every == 0 or t == run.iterations:
@@ -260,6 +260,7 @@ def one_run(run: Run) -> dict:
         "values_at": min(VALUE_STEP, run.iterations),
         "values": values,
         "seconds": time.time() - start,
+        "cpu_seconds": time.process_time() - cpu,
     }
 
 

@@ -7,8 +7,10 @@ weights on the rest, so C_t stays doubly stochastic). Online: one env step per i
 critic, μ and λ, β_t = cβ/t^0.95 for the actor, through the algorithm classes' batched linear path
 (:class:`sb3_deco.contrib.linear.batched_team.BatchedLinearTeam`, tested equal to the per-agent SB3 path)::
 
-    python examples/linear_random_mdp.py --setting paper --seeds 0 1 2 3 4 --out results/linear_paper
-    python examples/linear_random_mdp.py --setting tuned --seeds 0 1 2 3 4 --out results/linear_tuned
+    python examples/linear_random_mdp.py --setting paper --seeds 0 1 2 3 4 --out results/linear_paper \
+        --record docs/studies/data/linear_paper.json.gz
+    python examples/linear_random_mdp.py --setting tuned --seeds 0 1 2 3 4 --out results/linear_tuned \
+        --record docs/studies/data/linear_tuned.json.gz
     python examples/linear_random_mdp.py --sweep --seeds 0 1 2 3 4 --out results/linear_sweep
     python examples/linear_random_mdp.py --feature-study --seeds 0 1 2 3 4 --out results/linear_features
 
@@ -16,7 +18,9 @@ Seed k is both the MDP instance and the run's seed. Each run records the exact J
 and the report compares it with J(uniform), J* (best centralised policy) and the ceiling of the linear policy
 class (exact gradient ascent on J(θ)). ``DIR/results.json`` holds one record per variant and seed: ``variant``,
 ``seed``, the final exact ``J``, ``J_star``, ``J_uniform``, ``J_ceiling`` and the final per-agent action
-probabilities ``policies[i][s][a]``, with the curves and the value errors after 3000 steps.
+probabilities ``policies[i][s][a]``, with the curves, the value errors after 3000 steps and the run's CPU seconds;
+the study's settings, seeds and code version (git commit) beside them. ``--record`` writes the same JSON
+gzip-compressed, for ``docs/studies/data`` (``examples/linear_tables.py`` renders the docs' table from it).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -57,6 +62,8 @@ from linear_mdp_runs import (
     uses_estimator,
     variant_family,
 )
+from study_records import write_json
+from tune_spread import code_version
 
 
 def main() -> None:
@@ -77,6 +84,7 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--record-every", type=int, default=100, help="iterations between two exact J records")
     parser.add_argument("--plot-only", action="store_true", help="redraw the figures from DIR/results.json")
+    parser.add_argument("--record", help="also write DIR/results.json here, gzip-compressed (a .json.gz to keep)")
     parser.add_argument("--realisable", action="store_true", help="the instance whose r̄ is linear in φ")
     parser.add_argument("--mu-source", choices=["reward", "estimate"], default="reward", help="μ on r^i or on r̂")
     parser.add_argument("--actor-warmup", type=int, default=0, help="iterations before the actor moves")
@@ -153,8 +161,22 @@ def study(args: argparse.Namespace, setting: dict) -> None:
         ]
         records = run_all(runs, args.jobs)
         rows = summarise(records, refs)
-        with open(os.path.join(args.out, "results.json"), "w") as f:
-            json.dump({"setting": args.setting, **setting, "references": refs, "summary": rows, "runs": records}, f)
+        saved = {
+            "setting": args.setting,
+            **setting,
+            "seeds": args.seeds,
+            "variants": args.variants,
+            "argv": sys.argv[1:],
+            "code": code_version(),
+            "jobs": args.jobs,
+            "cpu_seconds_all_runs": float(sum(r["cpu_seconds"] for r in records)),
+            "references": refs,
+            "summary": rows,
+            "runs": records,
+        }
+        write_json(os.path.join(args.out, "results.json"), saved, indent=None)
+    if args.record:
+        write_json(args.record, saved, compress=True, indent=None)
     print_table(rows, refs, label)
     families = {r["variant"][0] for r in records}  # "Q-..." or "V-..."; plot only the families that ran
     for family, fig in (("Q", "fig1_q_returns"), ("V", "fig2_v_returns")):

@@ -10,9 +10,13 @@ Spread (N=4, private rewards, Discrete actions) on the vectorised env, the tuned
 
 Each trained team is evaluated on mpe2's unscaled Spread (its observations scaled on the way in for the scaled
 runs) over 100 reset seeds, paired against the uniform random policy on the same seeds; returns are in the
-shipped env's units. Writes ``scale_study.json`` and ``scale_study.png`` to ``--out``::
+shipped env's units. Each run's record keeps its settings, seed, code version (git commit), the 100 evaluation
+returns of the trained team and of random (episode ``k`` is reset with seed ``EVAL_SEED + k``), its learning curve
+and its CPU seconds. Writes ``scale_study.json`` and ``scale_study.png`` to ``--out``, and with ``--record`` the
+study JSON gzip-compressed, for ``docs/studies/data`` (``examples/scale_tables.py`` renders the docs' tables)::
 
-    python examples/scale_study.py --budget 100000 --seeds 0 1 --jobs 2
+    python examples/scale_study.py --budget 100000 --seeds 0 1 --jobs 2 \
+        --record docs/studies/data/scale_study.json.gz
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import train_spread  # noqa: E402
+from study_records import write_json  # noqa: E402
+from tune_spread import code_version  # noqa: E402
 
 from sb3_deco import DecoTeam  # noqa: E402
 from sb3_deco.common.team.evaluation import random_policy, run_episodes  # noqa: E402
@@ -50,6 +56,8 @@ SETTINGS = {
     "scaled+normalize": (50.0, 100.0, True),
 }
 EVAL_SEED = 10_000
+#: Bins of the learning curve: the mean training return of the episodes ending in each.
+N_BINS = 20
 
 
 class ScaledVectorSpread(VectorSpread):
@@ -73,16 +81,37 @@ def record_path(job: dict) -> str:
     return os.path.join(job["out"], "runs", f"{job['algo']}_{job['setting']}_seed{job['seed']}_{job['budget']}.json")
 
 
+def curve(monitor: str, budget: int, reward_scale: float) -> list[float | None]:
+    """:return: the mean training return, in the shipped env's units, of the episodes ending in each of N_BINS bins"""
+    with open(monitor) as f:
+        lines = f.read().splitlines()[2:]  # a JSON header line, then the column names
+    if not lines:  # no training episode ended (tiny budgets)
+        return [None] * N_BINS
+    rows = np.array([[float(x) for x in line.split(",")] for line in lines], ndmin=2)
+    bins = np.minimum((np.cumsum(rows[:, 1]) * N_BINS / budget).astype(int), N_BINS - 1)
+    return [float(rows[bins == b, 0].mean() / reward_scale) if (bins == b).any() else None for b in range(N_BINS)]
+
+
 def one_run(job: dict) -> dict:
     """Train and evaluate one (setting, seed); a run whose record exists is read back, so a study resumes."""
     if os.path.exists(record_path(job)):
         with open(record_path(job)) as f:
-            return json.load(f)
+            record = json.load(f)
+        if "code" in record:  # older records lack the evaluation returns and the curve: train those again
+            return record
     th.set_num_threads(1)
     obs_scale, reward_scale, normalize = SETTINGS[job["setting"]]
     env = ScaledVectorSpread(obs_scale, reward_scale, num_envs=8, N=4, max_cycles=30)
     kwargs = dict(train_spread.PRESETS["tuned"], normalize=normalize)
-    team = DecoTeam(train_spread.ALGOS[job["algo"]], env, nx.cycle_graph(4), seed=job["seed"], **kwargs)
+    monitor_dir = record_path(job).removesuffix(".json") + "_monitor"
+    team = DecoTeam(
+        train_spread.ALGOS[job["algo"]],
+        env,
+        nx.cycle_graph(4),
+        seed=job["seed"],
+        config={"monitor_dir": monitor_dir},
+        **kwargs,
+    )
     cpu = time.process_time()
     outcome = "finished"
     try:
@@ -90,7 +119,16 @@ def one_run(job: dict) -> dict:
     except FloatingPointError as exc:  # TrainingDivergedError
         outcome = f"diverged: {str(exc)[:160]}"
     cpu = time.process_time() - cpu
-    record: dict[str, Any] = {**job, "outcome": outcome, "cpu_seconds": cpu}
+    record: dict[str, Any] = {
+        **job,
+        "obs_scale": obs_scale,
+        "reward_scale": reward_scale,
+        "normalize": normalize,
+        "code": code_version(),
+        "outcome": outcome,
+        "cpu_seconds": cpu,
+        "curve": curve(os.path.join(monitor_dir, "team.monitor.csv"), job["budget"], reward_scale),
+    }
     if outcome == "finished":
         eval_env = PrivateSpread(N=4, max_cycles=30)
 
@@ -105,13 +143,15 @@ def one_run(job: dict) -> dict:
             trained_mean=float(np.mean(trained)),
             gain=float(diff.mean()),
             gain_se=float(diff.std(ddof=1) / np.sqrt(len(diff))),
+            eval_seed=EVAL_SEED,
+            episode_returns=[float(x) for x in trained],
+            random_returns=[float(x) for x in random],
             # On the last rollout, in training units (the estimators fit normalised rewards under normalize).
             estimator_r2=float(team.last_metrics["team/estimator_r2"]),
         )
-    print(json.dumps(record), flush=True)
+    print(json.dumps({k: v for k, v in record.items() if not k.endswith("returns")}), flush=True)
     os.makedirs(os.path.dirname(record_path(job)), exist_ok=True)
-    with open(record_path(job), "w") as f:
-        json.dump(record, f, indent=2)
+    write_json(record_path(job), record)
     return record
 
 
@@ -124,6 +164,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--out", default="results/scale_study")
+    parser.add_argument("--record", help="also write the study JSON here, gzip-compressed (a .json.gz to keep)")
     args = parser.parse_args()
     os.makedirs(args.out, exist_ok=True)
     jobs = [
@@ -158,8 +199,10 @@ def main() -> None:
             )
         else:
             print(f"{s:<18} {row['finished']:>8}  diverged: {runs[0]['outcome']}")
-    with open(os.path.join(args.out, "scale_study.json"), "w") as f:
-        json.dump({"args": vars(args), "rows": rows, "runs": records}, f, indent=2)
+    result = {"args": vars(args), "code": code_version(), "rows": rows, "runs": records}
+    write_json(os.path.join(args.out, "scale_study.json"), result)
+    if args.record:
+        write_json(args.record, result, compress=True, indent=None)
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for i, s in enumerate(args.settings):
         gains = [r["gain"] for r in records if r["setting"] == s and r["outcome"] == "finished"]
