@@ -1,9 +1,10 @@
 """The random networked MDP's tables (the paper's Sec. 5.1), from the runs kept in ``docs/studies/data``.
 
 ``examples/make_tables.py`` renders them into ``docs/studies/linear.md``. The records are those of
-``linear_random_mdp.py --setting paper`` and ``--setting tuned`` with ``--record`` (``linear_paper.json.gz`` and
-``linear_tuned.json.gz``): each run keeps the exact average reward ``J`` of its final policies, and each seed the
-exact references of its instance (J(uniform), the linear policy class's ceiling, J*). A run's score is the share
+``linear_random_mdp.py --setting paper``, ``--setting tuned`` and ``--setting realisable`` with ``--record``
+(``linear_paper.json.gz``, ``linear_tuned.json.gz``, ``linear_realisable.json.gz``): each run keeps the exact
+average reward ``J`` of its final policies, and each seed the exact references of its instance (J(uniform), the
+linear policy class's ceiling, J*). A run's score is the share
 of the gap from J(uniform) to the ceiling that it closes; two variants are compared per seed, on the same instance.
 """
 
@@ -17,10 +18,25 @@ from study_stats import MINUS, mean_se, probability_of_improvement, t_interval, 
 
 #: The records, by setting: the paper's step sizes (3000 iterations) and the tuned ones (30k).
 RECORDS = {"paper": "linear_paper", "tuned": "linear_tuned"}
+#: The realisable instance at the tuned scales, 6000 iterations, every variant with the recommended options.
+REALISABLE = "linear_realisable"
 #: The paper's six variants, in the tables' order.
 VARIANTS = ("Q-Deco", "Q-Central", "Q-Decentral", "V-Deco", "V-Central", "V-Decentral")
+#: Every variant the realisable setting runs, in its table's order.
+ALL_VARIANTS = (*VARIANTS, "Q-Independent", "V-Independent", "Q-Deco-joint")
 #: The comparisons (A, B): the paper's claim is Deco's gain ≥ 0.9 × its Central counterpart's.
 COMPARISONS = (("Q-Deco", "Q-Central"), ("V-Deco", "V-Central"), ("Q-Deco", "Q-Decentral"), ("V-Deco", "V-Decentral"))
+#: On the realisable instance: Deco and the joint-critic and joint-reward variants against Central, and the
+#: critic and reward classes against each other.
+REALISABLE_COMPARISONS = (
+    ("Q-Deco", "Q-Central"),
+    ("Q-Deco-joint", "Q-Central"),
+    ("V-Deco", "V-Central"),
+    ("V-Decentral", "V-Central"),
+    ("Q-Deco-joint", "Q-Deco"),
+    ("V-Decentral", "V-Deco"),
+    ("Q-Deco", "Q-Independent"),
+)
 #: The paper's target for Deco's gain over its Central counterpart's.
 TARGET_RATIO = 0.9
 #: The references of each instance: the record's key -> the row's label.
@@ -53,9 +69,9 @@ def interval_cell(values: Sequence[float], digits: int) -> str:
 
 
 def runs(load: Load, setting: str) -> dict[str, dict[int, dict]]:
-    """:return: variant -> seed -> its run's record, in the setting's record"""
+    """:return: variant -> seed -> its run's record, in the setting's record ("realisable" included)"""
     out: dict[str, dict[int, dict]] = {}
-    for run in load(RECORDS[setting])["runs"]:
+    for run in load(RECORDS.get(setting, REALISABLE))["runs"]:
         out.setdefault(run["variant"], {})[int(run["seed"])] = run
     return out
 
@@ -138,44 +154,82 @@ def ratio_cells(a: Sequence[dict], b: Sequence[dict]) -> list[str]:
     ]
 
 
+def paired_rows(setting: str, by_variant: dict[str, dict[int, dict]], comparisons: Sequence[tuple[str, str]]) -> list:
+    """:return: one row per comparison (A, B) whose variants ran: gap closed A − B per seed, and the gain ratio"""
+    rows = []
+    for a, b in comparisons:
+        if a not in by_variant or b not in by_variant:
+            continue
+        seeds = sorted(set(by_variant[a]) & set(by_variant[b]))
+        ra, rb = [by_variant[a][s] for s in seeds], [by_variant[b][s] for s in seeds]
+        sa, sb = [r["gap_closed"] for r in ra], [r["gap_closed"] for r in rb]
+        diffs = [x - y for x, y in zip(sa, sb, strict=True)]
+        rows.append(
+            [
+                setting,
+                f"{a} − {b}",
+                str(len(seeds)),
+                " ".join(num(d, 3, True) for d in diffs),
+                mean_se_cell(diffs, 3, True),
+                f"{interval_cell(diffs, 3)}, {verdict(diffs)}",
+                f"{probability_of_improvement(sa, sb):.2f}",
+                *ratio_cells(ra, rb),
+            ]
+        )
+    return rows
+
+
+PAIRED_HEADER = [
+    "setting",
+    "A − B",
+    "seeds",
+    "gap closed A − B, per seed",
+    "mean ± SE",
+    "95 % interval",
+    "P(A > B)",
+    "gain A / gain B: of means",
+    "per seed",
+    "mean of the per-seed ratios ± SE, 95 %: against 0.9",
+]
+
+
 def linear_paired(load: Load, markdown: Markdown) -> str:
     """Deco against Central and Decentral per seed: gap closed A − B, and Deco's gain over the other's."""
+    rows = [row for setting in RECORDS for row in paired_rows(setting, runs(load, setting), COMPARISONS)]
+    return markdown(PAIRED_HEADER, rows)
+
+
+def linear_realisable(load: Load, markdown: Markdown) -> str:
+    """The realisable instance: every variant's gap closed, its options and its estimator's R² at the end."""
+    data = load(REALISABLE)
+    by_variant = runs(load, "realisable")
     rows = []
-    for setting in RECORDS:
-        by_variant = runs(load, setting)
-        for a, b in COMPARISONS:
-            if a not in by_variant or b not in by_variant:
-                continue
-            seeds = sorted(set(by_variant[a]) & set(by_variant[b]))
-            ra, rb = [by_variant[a][s] for s in seeds], [by_variant[b][s] for s in seeds]
-            sa, sb = [r["gap_closed"] for r in ra], [r["gap_closed"] for r in rb]
-            diffs = [x - y for x, y in zip(sa, sb, strict=True)]
-            word = verdict(diffs)
-            rows.append(
-                [
-                    setting,
-                    f"{a} − {b}",
-                    str(len(seeds)),
-                    " ".join(num(d, 3, True) for d in diffs),
-                    mean_se_cell(diffs, 3, True),
-                    f"{interval_cell(diffs, 3)}, {word}",
-                    f"{probability_of_improvement(sa, sb):.2f}",
-                    *ratio_cells(ra, rb),
-                ]
-            )
+    for variant in (v for v in ALL_VARIANTS if v in by_variant):
+        mine = by_variant[variant]
+        closed = gap_closed(mine)
+        options = ", ".join(f"{k}={v}" for k, v in sorted(mine[min(mine)]["options"].items())) or "the paper's"
+        r2 = [mine[s]["curve"]["estimator_r2"][-1] for s in sorted(mine)]
+        cpu = float(np.median([r["cpu_seconds"] for r in mine.values()]))
+        rows.append([variant, options, str(len(mine)), f"{mean_se_cell(closed, 3, True)}, {interval_cell(closed, 3)}",
+                     " ".join(num(x, 2, True) for x in closed), _median_range(r2, 2), f"{cpu:.1f}"])  # fmt: skip
+    refs = data["references"].values()
+    for key, label in REFERENCES.items():
+        rows.append([label, "", "", num(float(np.median([ref[key] for ref in refs])), 4), "", "", ""])
     header = [
-        "setting",
-        "A − B",
+        "variant",
+        "options",
         "seeds",
-        "gap closed A − B, per seed",
-        "mean ± SE",
-        "95 % interval",
-        "P(A > B)",
-        "gain A / gain B: of means",
+        f"gap closed after {data['iterations']:,} it., mean ± SE, 95 % (references: J, median)",
         "per seed",
-        "mean of the per-seed ratios ± SE, 95 %: against 0.9",
+        "on-policy R² of R(s, a; λ^i) at the end, median (range)",
+        "CPU s per run (median)",
     ]
     return markdown(header, rows)
+
+
+def linear_realisable_paired(load: Load, markdown: Markdown) -> str:
+    """:data:`REALISABLE_COMPARISONS` on the realisable instance, paired by seed."""
+    return markdown(PAIRED_HEADER, paired_rows("realisable", runs(load, "realisable"), REALISABLE_COMPARISONS))
 
 
 def _median_range(values: Sequence[float | None], digits: int) -> str:
