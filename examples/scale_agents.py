@@ -11,7 +11,12 @@ wall time of one iteration (a rollout of 32 joint steps, the estimator fits, one
 update) and of one consensus round alone, the estimator's size, and the growth from the smallest to the largest
 team (as a ratio, and as the fitted exponent of ``time ∝ N^k``). ``--learn-steps`` then trains both estimators
 at ``--learn-size`` agents on the ring and reports the average team reward of the last quarter against the first
-iteration's and a uniform random policy's. Writes ``DIR/scale_agents.json`` and ``DIR/scale_agents.png``.
+iteration's and a uniform random policy's. Writes ``DIR/scale_agents.json`` and ``DIR/scale_agents.png``; the
+JSON is the record the benchmarks page renders its tables from: the settings, the code version and machine
+(``run_context.py``), every timed iteration and consensus round, the learning runs' mean team reward per
+iteration (their learning curves), and the CPU time.
+
+    python examples/scale_agents.py --iterations 10 --out results/scale_agents   # the benchmarks page's record
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from typing import Any
 
@@ -33,6 +39,9 @@ import torch as th  # noqa: E402
 from sb3_deco import DecoTeam, QDeco  # noqa: E402
 from sb3_deco_envs.factored_mdp import FactoredNetworkedMDP  # noqa: E402
 from sb3_deco_envs.random_mdp import random_connected_graph  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from run_context import run_context  # noqa: E402
 
 ESTIMATORS: dict[str, int | None] = {"joint": None, "kappa=1": 1}
 TRAIN = {"n_steps": 32, "batch_size": 32, "n_epochs": 2}
@@ -51,7 +60,7 @@ def build(n: int, graph: nx.Graph, kappa: int | None, seed: int) -> DecoTeam:
     return DecoTeam(QDeco, make, graph, n_envs=1, seed=seed, config={"estimator_kappa": kappa}, **TRAIN)
 
 
-def time_team(team: DecoTeam, iterations: int, rounds: int) -> dict[str, float]:
+def time_team(team: DecoTeam, iterations: int, rounds: int) -> dict[str, Any]:
     """Median seconds per iteration (after one warm-up) and per consensus round."""
     steps = TRAIN["n_steps"]
     team.learn(steps)
@@ -69,6 +78,8 @@ def time_team(team: DecoTeam, iterations: int, rounds: int) -> dict[str, float]:
     return {
         "iteration_s": float(np.median(per_iteration)),
         "round_s": float(np.median(per_round)),
+        "iterations_s": per_iteration,
+        "rounds_s": per_round,
         "estimator_params": int(next(iter(vectors.values())).numel()),
         "mean_degree": float(np.mean([d for _, d in team.team_graph.degree()])),
     }
@@ -106,7 +117,11 @@ def learning(n: int, steps: int, seed: int) -> dict[str, Any]:
         start = time.perf_counter()
         team.learn(steps, callback=TeamRewardRecorder(rewards, next(iter(team.models.values()))))
         quarter = max(1, len(rewards) // 4)
+        per_iteration = [
+            float(np.mean(rewards[k : k + TRAIN["n_steps"]])) for k in range(0, len(rewards), TRAIN["n_steps"])
+        ]
         out[name] = {
+            "reward_per_iteration": per_iteration,
             "first_iteration_reward": float(np.mean(rewards[: TRAIN["n_steps"]])),
             "last_quarter_reward": float(np.mean(rewards[-quarter:])),
             "seconds": time.perf_counter() - start,
@@ -116,6 +131,7 @@ def learning(n: int, steps: int, seed: int) -> dict[str, Any]:
 
 
 def main(args: argparse.Namespace) -> dict:
+    cpu, wall = time.process_time(), time.perf_counter()
     th.set_num_threads(1)
     rows: list[dict[str, Any]] = []
     for n in args.sizes:
@@ -155,6 +171,8 @@ def main(args: argparse.Namespace) -> dict:
                 f"  {name:<8} first iteration {r['first_iteration_reward']:.3f}  last quarter "
                 f"{r['last_quarter_reward']:.3f}  estimator R² {r['estimator_r2']:.2f}  ({r['seconds']:.0f} s)"
             )
+    result.update(run_context())
+    result["cpu_seconds"], result["wall_seconds"] = time.process_time() - cpu, time.perf_counter() - wall
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "scale_agents.json"), "w") as f:
         json.dump(result, f, indent=2)

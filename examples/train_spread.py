@@ -11,13 +11,16 @@ This is the README's ``make demo``::
     python examples/train_spread.py --continuous --reward-mode nearest --preset paper   # Sec. 5.2 as written
     python examples/train_spread.py --hyperparams docs/studies/data/tune_spread/qdeco.yml   # a tuned entry
     python examples/train_spread.py --estimator-form terms   # the reward estimate as a sum of per-agent terms
+    python examples/train_spread.py --seed 1 --out results/demo/qdeco_seed1 --record results/demo/qdeco_seed1.json
 
 Each agent sees only its own reward (``reward_mode="private"`` by default) and talks only to its two neighbours on
 a ring. Training steps :class:`sb3_deco_envs.spread_vec.VectorSpread`, which equals mpe2 step by step (tested) and is
 ~20× faster; ``--env-backend mpe2`` steps mpe2 copies instead. The script evaluates the reloaded team on mpe2's own env,
 with the uniform random policy (and, for Box actions, the stand-still policy) on the same 100 reset seeds (paired
 comparisons), reports how well every agent's reward estimator ``R(s, a; λ^i)`` predicts the team reward ``r̄`` on
-fresh steps, and writes ``summary_<tag>.json`` and ``learning_curve_<tag>.png`` to ``--out``.
+fresh steps, and writes ``summary_<tag>.json`` and ``learning_curve_<tag>.png`` to ``--out``. ``--record FILE``
+also writes the run's record for the benchmarks page (:func:`write_record`): the summary with every setting, the
+evaluation's reset seeds, the code version and the machine, the CPU time and the learning curve.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import copy
 import dataclasses
 import json
 import os
+import sys
 import time
 from dataclasses import dataclass
 
@@ -135,6 +139,8 @@ class Args:
     """Deco variants: joint (the paper's estimator of r̄) or terms (a sum of per-agent terms, each agent's fitted to
     its own reward, with the form's own step size and passes)"""
     out: str = "results/spread"
+    record: str | None = None
+    """also write the run's record (the summary, settings, reset seeds, code, machine, CPU time, learning curve)"""
 
 
 CHOICES = {
@@ -246,7 +252,48 @@ def with_estimator_form(hyper: dict, form: str) -> dict:
     return out
 
 
+#: Bins of joint steps in a record's learning curve.
+CURVE_BINS = 40
+
+
+def binned_curve(monitor: str, timesteps: int, bins: int = CURVE_BINS) -> dict[str, list]:
+    """:return: per equal bin of joint steps, the training episodes that ended in it and their mean team return"""
+    rows = np.loadtxt(monitor, delimiter=",", skiprows=2, ndmin=2)
+    ends = np.cumsum(rows[:, 1])
+    which = np.minimum((ends * bins / timesteps).astype(int), bins - 1)
+    counts = [int((which == b).sum()) for b in range(bins)]
+    means = [float(rows[which == b, 0].mean()) if counts[b] else None for b in range(bins)]
+    return {"bin_end_steps": [timesteps * (b + 1) // bins for b in range(bins)], "episodes": counts, "mean": means}
+
+
+def write_record(args: Args, summary: dict, cpu_seconds: float, train_cpu_seconds: float, monitor: str) -> None:
+    """
+    Write ``args.record``: the run's summary with its settings (``args``), the reset seeds of its evaluation
+    episodes (the same for the random policy, whose own seed is ``args.seed``), the code version and machine
+    (``run_context.py``), its CPU time (the whole run, and ``learn`` alone) and its binned learning curve.
+    """
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from run_context import run_context
+    from study_records import write_json
+
+    record = {
+        **summary,
+        "args": dataclasses.asdict(args),
+        "eval_reset_seeds": [args.eval_seed + k for k in range(args.eval_episodes)],
+        "random_policy_seed": args.seed,
+        **run_context(),
+        "cpu_seconds": cpu_seconds,
+        "train_cpu_seconds": train_cpu_seconds,
+        "curve": binned_curve(monitor, args.timesteps),
+    }
+    folder = os.path.dirname(args.record or "")
+    if folder:
+        os.makedirs(folder, exist_ok=True)
+    write_json(str(args.record), record)
+
+
 def main(args: Args) -> dict:
+    cpu_start = time.process_time()
     th.set_num_threads(args.threads)
     algo = ALGOS[args.algo]
     os.makedirs(args.out, exist_ok=True)
@@ -291,9 +338,9 @@ def main(args: Args) -> dict:
         f"{'Box' if args.continuous else 'Discrete'} actions, ring graph, "
         f"{args.timesteps} joint steps over {args.n_envs} env copies"
     )
-    start = time.time()
+    start, train_cpu = time.time(), time.process_time()
     team.learn(total_timesteps=args.timesteps, log_interval=10, progress_bar=args.progress_bar)
-    train_time = time.time() - start
+    train_time, train_cpu = time.time() - start, time.process_time() - train_cpu
 
     model_dir = os.path.join(args.out, "models", tag)
     team.save(model_dir)
@@ -372,6 +419,10 @@ def main(args: Args) -> dict:
     if r2:
         print("estimator R² vs team reward: " + ", ".join(f"{a} {v:.3f}" for a, v in r2.items()))
     print(f"training time {train_time:.0f} s; wrote {png} and summary_{tag}.json")
+    if args.record:
+        monitor = os.path.join(monitor_dir, "team.monitor.csv")
+        write_record(args, summary, time.process_time() - cpu_start, train_cpu, monitor)
+        print(f"wrote the run's record {args.record}")
     return summary
 
 

@@ -2,6 +2,8 @@
 
     python examples/zoo_table.py --out results/zoo                        # every env, Q-Deco, V-Deco and IPPO, seed 0
     python examples/zoo_table.py --envs simple_spread_v4 vmas_balance --budget 2048 --eval-episodes 4 --out /tmp/z
+    python examples/zoo_table.py --skip pistonball_v6_4 pistonball_v6_20 --budget 4096 --eval-episodes 10 \
+        --out results/zoo                                                # the benchmarks page's table
 
 For each env of :data:`tests.test_zoo.ZOO` (mpe2's cooperative scenarios and ``simple_adversary`` / ``simple_tag``
 with fixed adversaries, ``multiwalker_v10``, ``pursuit_v6``, ``pistonball_v6`` with 4 and 20 pistons, the VMAS
@@ -12,7 +14,10 @@ the team's agents, for the env's budget (:data:`BUDGETS`, or ``--budget`` for al
 own, so that its peak resident memory (``ru_maxrss``) is its alone. Columns: joint env steps per second of ``learn``
 (wall clock, and CPU seconds), peak resident memory, and the gain of the team return ``Σ_t r̄_t`` over the uniform
 random policy (the fixed agents keep their policies), paired over the same ``--eval-episodes`` reset seeds
-(mean ± SE). Writes ``DIR/zoo_table.json``, ``DIR/zoo_table.md`` and ``DIR/zoo_table.png``.
+(mean ± SE). Writes ``DIR/zoo_table.json``, ``DIR/zoo_table.md`` and ``DIR/zoo_table.png``. The JSON is the record
+the benchmarks page's zoo table is rendered from: the command, the code version and machine (``run_context.py``),
+and for every run its settings, the per-episode returns of the team and of the random policy with their reset
+seeds, every training episode's team return and length (the learning curve), and its CPU time.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import resource
 import subprocess
 import sys
 import time
+from collections import deque
 from typing import Any
 
 import matplotlib
@@ -34,6 +40,8 @@ import numpy as np  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)  # the zoo's list of envs lives with its test
+
+from run_context import run_context  # noqa: E402
 
 from sb3_deco import QDeco, VDeco, VIndependent  # noqa: E402
 from sb3_deco.common.team.evaluation import random_policy, run_episodes  # noqa: E402
@@ -67,7 +75,9 @@ def run_one(name: str, learner: str, seed: int, budget: int, eval_episodes: int,
     th.set_num_threads(1)
     case = next(c for c in ZOO if c.name == name)
     case = ZooEnv(**{**case.__dict__, "algo": LEARNERS[learner]})
-    team = build_team(case, seed=seed, small=False, **library_defaults(case, cnn_features))
+    settings = library_defaults(case, cnn_features)
+    team = build_team(case, seed=seed, small=False, **settings)
+    team.monitor.ep_info_buffer = deque()  # every training episode, not the last 100: the learning curve
     wall, cpu = time.perf_counter(), time.process_time()
     team.learn(budget)
     wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
@@ -99,6 +109,17 @@ def run_one(name: str, learner: str, seed: int, budget: int, eval_episodes: int,
         "gain_se": float(gain.std(ddof=1) / np.sqrt(len(gain))) if len(gain) > 1 else float("nan"),
         "eval_episodes": eval_episodes,
         "cnn_features": cnn_features if case.team_kwargs.get("policy") == "CnnPolicy" else None,
+        "n_envs": case.n_envs,
+        "team_settings": settings,
+        "eval_reset_seeds": [EVAL_SEED + k for k in range(eval_episodes)],
+        "random_policy_seed": EVAL_SEED,
+        "episode_returns": np.asarray(stats.returns).tolist(),
+        "random_returns": np.asarray(baseline.returns).tolist(),
+        "training_episodes": {
+            "return": [e["r"] for e in team.ep_info_buffer],
+            "length": [e["l"] for e in team.ep_info_buffer],
+        },
+        "process_cpu_s": time.process_time(),  # the worker's whole life: imports, build, training, evaluation
     }
 
 
@@ -160,6 +181,7 @@ def plot(rows: list[dict], path: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="*", help=f"a subset of {[c.name for c in ZOO]}")
+    parser.add_argument("--skip", nargs="*", default=[], help="envs to leave out")
     parser.add_argument("--learners", nargs="*", default=list(LEARNERS), help=f"a subset of {list(LEARNERS)}")
     parser.add_argument("--seeds", nargs="*", type=int, default=[0])
     parser.add_argument("--budget", type=int, help="joint env steps of every run (default: BUDGETS, else 50k)")
@@ -172,8 +194,8 @@ def main() -> None:
         name, learner, seed, budget = json.loads(args.worker)
         print(json.dumps(run_one(name, learner, seed, budget, args.eval_episodes, args.cnn_features)))
         return
-    names = args.envs or [c.name for c in ZOO]
-    unknown = sorted(set(names) - {c.name for c in ZOO}) + sorted(set(args.learners) - set(LEARNERS))
+    names = [name for name in args.envs or [c.name for c in ZOO] if name not in args.skip]
+    unknown = sorted((set(names) | set(args.skip)) - {c.name for c in ZOO}) + sorted(set(args.learners) - set(LEARNERS))
     if unknown:
         parser.error(f"unknown env or learner {unknown}")
     os.makedirs(args.out, exist_ok=True)
@@ -189,7 +211,7 @@ def main() -> None:
     command = " ".join(["python", "examples/zoo_table.py", *sys.argv[1:]])
     total_cpu = sum(r.get("cpu_s", 0.0) for r in rows)
     with open(os.path.join(args.out, "zoo_table.json"), "w") as f:
-        json.dump({"command": command, "cpu_s_total": total_cpu, "runs": rows}, f, indent=2)
+        json.dump({"command": command, **run_context(), "cpu_s_total": total_cpu, "runs": rows}, f, indent=2)
     with open(os.path.join(args.out, "zoo_table.md"), "w") as f:
         f.write(f"`{command}` ({total_cpu / 60:.1f} CPU-minutes of training)\n\n{table}\n")
     plot(rows, os.path.join(args.out, "zoo_table.png"))
