@@ -21,7 +21,7 @@ import re
 import sys
 from collections.abc import Callable
 
-from benchmark_tables import bench_phases
+import benchmark_tables as bt
 from credit_tables import credit_forms, credit_forms_differences, credit_variants, estimator_cost
 from spread_tables import readme_spread, spread_search_effect, spread_searched, spread_searched_paired
 from study_stats import difference_cells, fmt, fmt_mean_se, mean_se, t_interval
@@ -399,7 +399,7 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "cacc-catchup-paired": ("docs/studies/control.md", lambda: cacc_paired("catchup")),
     "cacc-slowdown-paired": ("docs/studies/control.md", lambda: cacc_paired("slowdown")),
     "bench": ("docs/benchmarks.md", bench),
-    "bench-phases": ("docs/benchmarks.md", lambda: bench_phases(load_record, markdown)),
+    "bench-phases": ("docs/benchmarks.md", lambda: bt.bench_phases(load_record, markdown)),
     "threads": ("docs/benchmarks.md", threads),
     "traffic-kept": ("docs/studies/control.md", traffic_kept),
     "traffic-queue": ("docs/studies/control.md", traffic_queue),
