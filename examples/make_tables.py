@@ -21,6 +21,7 @@ import re
 import sys
 from collections.abc import Callable
 
+import benchmark_tables as bt
 import credit_tables
 from spread_tables import (
     PRESET_COMPARISONS,
@@ -317,6 +318,7 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "cacc-catchup-paired": ("docs/studies/control.md", lambda: cacc_paired("catchup")),
     "cacc-slowdown-paired": ("docs/studies/control.md", lambda: cacc_paired("slowdown")),
     "bench": ("docs/benchmarks.md", bench),
+    "bench-phases": ("docs/benchmarks.md", lambda: bt.bench_phases(load_record, markdown)),
     "threads": ("docs/benchmarks.md", threads),
     "traffic-kept": ("docs/studies/control.md", lambda: traffic_kept(load_record, markdown)),
     "traffic-queue": ("docs/studies/control.md", lambda: traffic_queue(load_record, markdown)),
