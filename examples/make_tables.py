@@ -319,6 +319,7 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "cacc-slowdown-paired": ("docs/studies/control.md", lambda: cacc_paired("slowdown")),
     "bench": ("docs/benchmarks.md", bench),
     "bench-phases": ("docs/benchmarks.md", lambda: bt.bench_phases(load_record, markdown)),
+    "env-speed": ("docs/benchmarks.md", lambda: bt.env_speed(load_record, markdown)),
     "threads": ("docs/benchmarks.md", threads),
     "traffic-kept": ("docs/studies/control.md", lambda: traffic_kept(load_record, markdown)),
     "traffic-queue": ("docs/studies/control.md", lambda: traffic_queue(load_record, markdown)),
