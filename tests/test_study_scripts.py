@@ -93,6 +93,7 @@ def test_traffic_study_trains_reports_and_reads_back(tmp_path):
     names = [row["name"] for row in result["variants"]]
     assert names == ["vdeco", "vindependent", "fixed_time"]
     assert [c["b"] for c in result["comparisons"]] == ["V-Independent (IPPO)"]
+    assert result["code"]["sb3_deco"] and len(result["code"]["git"] or "0" * 40) == 40
     assert os.path.getsize(os.path.join(out, "traffic_grid4x4.png")) > 10_000
     record = os.path.join(out, "runs", "grid4x4_vdeco_seed0", "record.json")
     before = os.path.getmtime(record)
