@@ -32,7 +32,15 @@ from spread_tables import (
     spread_searched_paired,
 )
 from study_stats import difference_cells, fmt, fmt_mean_se, mean_se, t_interval
-from traffic_tables import traffic_kept, traffic_queue, traffic_references, traffic_reward_fit
+from traffic_tables import (
+    traffic_default,
+    traffic_default_paired,
+    traffic_kept,
+    traffic_queue,
+    traffic_queue_paired,
+    traffic_references,
+    traffic_reward_fit,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DATA = os.path.join("docs", "studies", "data")
@@ -323,7 +331,10 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "threads": ("docs/benchmarks.md", threads),
     "traffic-kept": ("docs/studies/control.md", lambda: traffic_kept(load_record, markdown)),
     "traffic-queue": ("docs/studies/control.md", lambda: traffic_queue(load_record, markdown)),
+    "traffic-queue-paired": ("docs/studies/control.md", lambda: traffic_queue_paired(load_record, markdown)),
     "traffic-references": ("docs/studies/control.md", lambda: traffic_references(load_record, markdown)),
+    "traffic-default": ("docs/studies/control.md", lambda: traffic_default(load_record, markdown)),
+    "traffic-default-paired": ("docs/studies/control.md", lambda: traffic_default_paired(load_record, markdown)),
     "traffic-reward-fit": ("docs/studies/control.md", lambda: traffic_reward_fit(load_record, markdown)),
     "tune-spread": ("docs/studies/spread.md", tune_spread),
     "energy-coupled": ("docs/guide/energy.md", lambda: energy_results("coupled")),

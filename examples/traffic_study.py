@@ -66,17 +66,15 @@ VARIANTS: dict[str, tuple[str, str, dict[str, bool]]] = {
 }
 REFERENCES = {"fixed_time": "Fixed time (network's programme)", "max_pressure": "Max pressure"}
 COMPARISONS = [
-    (deco, other)
+    (f"{family}deco", other)
     for family in ("q", "v")
-    for deco in (f"{family}deco",)
     for other in (f"{family}decentral", f"{family}central", f"{family}independent", f"{family}independent_nbr")
 ] + [("qdeco_kappa", "qdeco"), ("vdeco_kappa", "vdeco")]
 METRICS = ("delay", "trip_time", "waiting_time", "return")
 #: sumo-rl's rewards of one signal; the first is its default (the change in accumulated waiting time).
 REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")
 DEFAULT_REWARD = REWARD_FNS[0]
-EVAL_SEED = 10_000
-N_BINS = 20
+EVAL_SEED, N_BINS = 10_000, 20
 #: Training episodes at the end of a run that RESCO's "final" figure averages.
 FINAL_EPISODES = 10
 
@@ -428,7 +426,6 @@ def main() -> None:
         )
     }
     jobs = [{**common, "name": r, "seed": 0} for r in args.references]
-    # seed by seed, so that a study cut short leaves whole seeds of every variant to pair
     jobs += [{**common, "name": v, "seed": s} for s in args.seeds for v in args.variants]
     included = included_runs(
         args.include,

@@ -162,17 +162,30 @@ def _paired(learners: dict[str, list[dict]], a: str, b: str, metric: Callable[[d
     return delay_difference_cells([metric(r) for r in runs], [metric(by_seed[r["seed"]]) for r in runs])
 
 
+PAIRED_HEADER = ["A − B, delay (s)", "episodes", "seeds", "per seed", "mean ± SE", "95 % interval", "P(A better)"]
+
+
+def _paired_rows(learners: dict[str, list[dict]], pairs: list[tuple[str, str]]) -> list[list[str]]:
+    rows = []
+    for a, b in pairs:
+        label = f"{TRAFFIC_LABELS[a]} − {TRAFFIC_LABELS[b]}"
+        rows.append(
+            [label, "last 10 training episodes", *_paired(learners, a, b, lambda r: _training_mean(r, "delay"))]
+        )
+        rows.append([label, "greedy policy", *_paired(learners, a, b, lambda r: _greedy(r, "delay"))])
+    return rows
+
+
 def traffic_default_paired(load_record: Load, markdown: Markdown) -> str:
     """Q-Deco − IPPO on the default reward, paired per training seed, in training and greedy delay."""
     learners, _ = _traffic_runs(load_record, DEFAULT_RECORD)
-    a, b = DECO_IPPO
-    label = f"{TRAFFIC_LABELS[a]} − {TRAFFIC_LABELS[b]}"
-    rows = [
-        [label, "last 10 training episodes", *_paired(learners, a, b, lambda r: _training_mean(r, "delay"))],
-        [label, "greedy policy", *_paired(learners, a, b, lambda r: _greedy(r, "delay"))],
-    ]
-    header = ["A − B, delay (s)", "episodes", "seeds", "per seed", "mean ± SE", "95 % interval", "P(A better)"]
-    return markdown(header, rows)
+    return markdown(PAIRED_HEADER, _paired_rows(learners, [DECO_IPPO]))
+
+
+def traffic_queue_paired(load_record: Load, markdown: Markdown) -> str:
+    """V-Deco and Q-Decentral − IPPO on the normalised ``queue`` reward, paired per training seed."""
+    learners, _ = _traffic_runs(load_record, "traffic_grid4x4_queue_normalize")
+    return markdown(PAIRED_HEADER, _paired_rows(learners, [("vdeco", "vindependent"), ("qdecentral", "vindependent")]))
 
 
 #: How the table names RESCO's controllers.

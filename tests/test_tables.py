@@ -114,7 +114,7 @@ def hand_written_tables(root: str = ROOT) -> dict[str, list[str]]:
             lines = tables.MARKER.sub("", f.read()).splitlines()
         headers = [
             line
-            for line, below in zip(lines, lines[1:])
+            for line, below in zip(lines, lines[1:], strict=False)
             if line.startswith("|") and re.fullmatch(r"\|(\s*:?-+:?\s*\|)+", below)
         ]
         if headers:
