@@ -87,6 +87,7 @@ def test_values_are_written_with_the_decimals_their_size_allows(value, se, text)
 NOT_RESULTS = {
     "README.md": ["| class | critic | trained on | consensus on | from |"],
     "docs/index.md": ["| | |"],
+    "docs/benchmarks.md": ["| Q-Deco | V-Deco |"],  # two learning-curve images side by side
     "docs/algorithms.md": [
         "| symbol | meaning |",
         "| class | critic | trained on | consensus on | actor's advantage |",
