@@ -94,11 +94,12 @@ def demo(load: Load, markdown: Markdown) -> str:
         r2 = _dec(float(np.mean(_r2(run))), 3)
         rows.append([f"seed {seed}", _returns(run), fmt(run["random_mean"]), _gain(run), r2, _train_time(run)])
     gains = [r["mean_diff"] for r in runs]
-    low, high = t_interval(gains)
-    rows.append([f"{len(runs)} seeds, mean ± SE", fmt_mean_se([r["trained_mean"] for r in runs]),
-                 fmt(float(np.mean([r["random_mean"] for r in runs]))),
-                 f"{_signed(gains)}, 95 % [{fmt(low, signed=True)}, {fmt(high, signed=True)}]",
-                 fmt_mean_se([float(np.mean(_r2(r))) for r in runs]), ""])  # fmt: skip
+    if len(runs) > 1:  # one seed has no spread over seeds to report
+        low, high = t_interval(gains)
+        rows.append([f"{len(runs)} seeds, mean ± SE", fmt_mean_se([r["trained_mean"] for r in runs]),
+                     fmt(float(np.mean([r["random_mean"] for r in runs]))),
+                     f"{_signed(gains)}, 95 % [{fmt(low, signed=True)}, {fmt(high, signed=True)}]",
+                     fmt_mean_se([float(np.mean(_r2(r))) for r in runs]), ""])  # fmt: skip
     header = ["Q-Deco, `make demo`", "team return (± std of episodes)", "random, same reset seeds",
               "paired gain over random (± SE)", "estimator R² (mean of agents)",
               "training: CPU s (wall s)"]  # fmt: skip
