@@ -15,16 +15,11 @@ Every table of a timing record ends with a line naming the code version and the 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from study_records import Load, Markdown
 from study_stats import MINUS, difference_cells, fmt, fmt_mean_se, fmt_se, mean_se, t_interval
-
-#: Reads a record under ``docs/studies/data`` by name (``make_tables.load_record``).
-Load = Callable[[str], dict[str, Any]]
-#: Renders a Markdown table from a header and rows (``make_tables.markdown``).
-Markdown = Callable[[list[str], list[list[str]]], str]
 
 DEMO_DIR = "demo"
 DEMO_SEEDS = (0, 1, 2)

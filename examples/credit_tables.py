@@ -11,18 +11,15 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from scipy import stats
+from study_records import Load, Markdown
 from study_stats import fmt, fmt_mean_se, mean_se
 
 FOLDER = "credit_terms"
-#: Reads a record under ``docs/studies/data`` by name (``make_tables.load_record``).
-Load = Callable[[str], dict[str, Any]]
-#: Renders a Markdown table from a header and rows (``make_tables.markdown``).
-Markdown = Callable[[list[str], list[list[str]]], str]
 #: (record file's suffix, mode) -> the row's label; "" is the paper's joint estimator.
 LEARNERS = {
     ("", "exact"): "Eq. 5, exact advantage",

@@ -10,10 +10,10 @@ of the gap from J(uniform) to the ceiling that it closes; two variants are compa
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
+from study_records import Load, Markdown
 from study_stats import MINUS, mean_se, probability_of_improvement, t_interval, verdict
 
 #: The records, by setting: the paper's step sizes (3000 iterations) and the tuned ones (30k).
@@ -41,10 +41,6 @@ REALISABLE_COMPARISONS = (
 TARGET_RATIO = 0.9
 #: The references of each instance: the record's key -> the row's label.
 REFERENCES = {"J_uniform": "J(uniform)", "J_ceiling": "linear-class ceiling", "J_star": "J* (best joint policy)"}
-#: Reads a record under ``docs/studies/data`` by name (``make_tables.load_record``).
-Load = Callable[[str], dict[str, Any]]
-#: Renders a Markdown table from a header and rows (``make_tables.markdown``).
-Markdown = Callable[[list[str], list[list[str]]], str]
 
 
 def num(x: float, digits: int, signed: bool = False) -> str:

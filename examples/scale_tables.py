@@ -8,10 +8,8 @@ are paired over the same episodes.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
-
 import numpy as np
+from study_records import Load, Markdown
 from study_stats import difference_cells, fmt, fmt_mean_se, fmt_se, mean_se, t_interval, verdict
 
 RECORD = "scale_study"
@@ -29,10 +27,6 @@ COMPARISONS = (
     ("scaled+normalize", "plain+normalize", "`normalize=True`: ×50 / ×100 − shipped env"),
     ("scaled", "plain", "defaults: ×50 / ×100 − shipped env"),
 )
-#: Reads a record under ``docs/studies/data`` by name (``make_tables.load_record``).
-Load = Callable[[str], dict[str, Any]]
-#: Renders a Markdown table from a header and rows (``make_tables.markdown``).
-Markdown = Callable[[list[str], list[list[str]]], str]
 
 
 def runs(load: Load) -> dict[str, dict[int, dict]]:

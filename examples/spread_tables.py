@@ -10,10 +10,8 @@ training seed on the same episodes.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
-
 import numpy as np
+from study_records import Load, Markdown
 from study_stats import (
     difference_cells,
     fmt,
@@ -32,10 +30,6 @@ PRESET_RECORD = "spread_preset"
 Q_ADVANTAGE_RECORD = "spread_q_advantage"
 #: Q-Deco and V-Deco at the library's defaults with Box actions, one record per budget.
 DEFAULTS_RECORDS = ("spread_defaults_150k", "spread_defaults_300k")
-#: Reads a record under ``docs/studies/data`` by name (``make_tables.load_record``).
-Load = Callable[[str], dict[str, Any]]
-#: Renders a Markdown table from a header and rows (``make_tables.markdown``).
-Markdown = Callable[[list[str], list[list[str]]], str]
 #: The study's variant -> its row's label, in the tables' order.
 LABELS = {
     "qdeco": "Q-Deco",

@@ -14,6 +14,11 @@ import os
 from collections.abc import Callable, Hashable
 from typing import Any
 
+#: Reads a record under ``docs/studies/data`` by name (``make_tables.load_record``); the table modules take it.
+Load = Callable[[str], dict[str, Any]]
+#: Renders a Markdown table from a header and rows (``make_tables.markdown``).
+Markdown = Callable[[list[str], list[list[str]]], str]
+
 
 def included_runs(
     paths: list[str],

@@ -20,7 +20,6 @@ Writes ``reward_fit_<net>.json`` and ``.png``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from typing import Any
@@ -32,6 +31,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch as th  # noqa: E402
 from gymnasium.spaces import Discrete  # noqa: E402
+from study_records import write_json  # noqa: E402
 from tune_spread import code_version  # noqa: E402
 
 REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")
@@ -171,8 +171,7 @@ def main() -> None:
     cpu = time.process_time() - cpu
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, f"reward_fit_{args.net}")
-    with open(stem + ".json", "w") as f:
-        json.dump({"args": vars(args), "code": code_version(), "cpu_seconds": cpu, "results": results}, f, indent=2)
+    write_json(stem + ".json", {"args": vars(args), "code": code_version(), "cpu_seconds": cpu, "results": results})
     plot(results, args.net, stem + ".png")
     print(
         f"\n{args.net}, uniformly random actions, {args.episodes} episodes of {args.num_seconds} s, the last held out"

@@ -45,7 +45,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import ScalarFormatter  # noqa: E402
 from pettingzoo.utils.wrappers import BaseParallelWrapper  # noqa: E402
-from study_records import included_runs  # noqa: E402
+from study_records import included_runs, write_json  # noqa: E402
 from tune_spread import code_version  # noqa: E402
 
 #: name -> (label, algorithm class name in sb3_deco, options): "nbr" trains on neighbourhood rewards,
@@ -249,8 +249,7 @@ def one_run(job: dict) -> dict:
         record["kappa"] = job["kappa"] if options.get("kappa") else None
     record["cpu_seconds"] = time.process_time() - cpu
     record["wall_seconds"] = time.time() - wall
-    with open(record_path, "w") as f:
-        json.dump(record, f, indent=2)
+    write_json(record_path, record)
     return record
 
 
@@ -450,8 +449,7 @@ def main() -> None:
     }
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.join(args.out, f"traffic_{args.net}")
-    with open(stem + ".json", "w") as f:
-        json.dump(result, f, indent=2)
+    write_json(stem + ".json", result)
     plot(rows, args.net, args.budget, stem + ".png")
 
     print(

@@ -11,10 +11,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+from study_records import Load, Markdown
 from study_stats import fmt, fmt_se, mean_se, probability_of_improvement, t_interval, verdict
-
-Load = Callable[[str], dict]
-Markdown = Callable[[list[str], list[list[str]]], str]
 
 TRAFFIC_LABELS = {
     "qdeco": "Q-Deco",
