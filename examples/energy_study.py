@@ -21,7 +21,11 @@ on one episode of the held-out period (deterministic: the period and the env are
 - CityLearn's district KPIs (``evaluate()``, ratios to the same period without control, lower is better).
 
 A Deco (and Decentral) run also keeps its estimators' R² against the team reward on every rollout
-(``team/estimator_r2``), a Central one not (it has no estimator). The references, on the same period: no control,
+(``team/estimator_r2``), a Central one not (it has no estimator), and after training their *own-direction* R² on
+the held-out period (:func:`sb3_deco.common.team.diagnostics.own_direction_r2`: how much of the variance of the
+effect of each building's own battery action on the team reward its estimate explains, by one-step
+counterfactuals on copies of the env, every ``OWN_EVERY``-th hour of the policies' modes, ``OWN_DRAWS`` actions
+drawn from each policy). The references, on the same period: no control,
 CityLearn's ``BasicBatteryRBC`` and a hand rule (:mod:`sb3_deco_envs.citylearn_control`).
 
 Each run writes its record (settings, seed, code version, evaluation, learning curve, R² curve, CPU time) to
@@ -68,6 +72,9 @@ KPIS = ("cost_total", "carbon_emissions_total", "ramping_average", "daily_one_mi
         "daily_peak_average", "all_time_peak_average")  # fmt: skip
 SUMS = ("district_cost", "district_bill", "district_charge")
 N_BUILDINGS, N_BINS = 5, 10
+#: The own-direction R²'s probes: every 11th hour of the held-out period (11 is prime to 24: every hour of the day
+#: is probed), 4 actions drawn per building and hour.
+OWN_EVERY, OWN_DRAWS = 11, 4
 #: What a record must have been run with to be read back instead of trained again.
 RUN_SETTINGS = ("budget", "n_envs", "eval_split", "episode_days", "eval_days")
 
@@ -139,6 +146,7 @@ def one_run(job: dict) -> dict:
     import torch as th
 
     import sb3_deco
+    from sb3_deco.common.team.diagnostics import own_direction_r2
     from sb3_deco_envs.citylearn import district_graph, parallel_env
 
     th.set_num_threads(1)  # small networks: one thread each, two runs on two cores
@@ -158,12 +166,19 @@ def one_run(job: dict) -> dict:
     evaluation = evaluate(lambda obs: team.predict(obs, deterministic=True)[0], reward, window)
     r2 = recorder.points if algo.uses_reward_estimator else None
     last = [v for _, v in (r2 or [])[-5:] if v is not None]
+    run_cpu, own = time.process_time() - cpu, None
+    if algo.uses_reward_estimator:
+        probed = lambda: parallel_env(reward=reward, split="eval", kpis=False, **window)  # noqa: E731
+        steps = 24 * window["eval_days"] - 1
+        own = own_direction_r2(team, probed, steps, OWN_EVERY, OWN_DRAWS, seed=0, deterministic=True)
     record = {
         "variant": job["variant"], "label": label, "reward": reward, "seed": job["seed"], "algo": algo_name,
         "options": options, "settings": job_settings(job), "code": job["code"],
-        "train_cpu_seconds": train_cpu, "cpu_seconds": time.process_time() - cpu, "wall_seconds": time.time() - wall,
+        "train_cpu_seconds": train_cpu, "cpu_seconds": run_cpu, "wall_seconds": time.time() - wall,
         "evaluation": evaluation, "curve": curve(os.path.join(teams, "team.monitor.csv"), job["budget"]),
         "estimator_r2": r2, "estimator_r2_final": float(np.mean(last)) if last else None,
+        "own_direction_r2": own, "own_direction_r2_mean": None if own is None else float(np.mean(list(own.values()))),
+        "own_direction_cpu_seconds": time.process_time() - cpu - run_cpu,
     }  # fmt: skip
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path + ".tmp", "w") as f:

@@ -72,6 +72,8 @@ from gymnasium import spaces
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
+from sb3_deco_envs.copying import CopiesState
+
 SCENARIOS = ("catchup", "slowdown")
 COLLISION_MODES = ("hold", "published", "terminate")
 #: The published ``(alpha, beta)`` action settings of the OVM.
@@ -241,7 +243,7 @@ def check_options(scenario: str, on_collision: str, n_vehicles: int, hops: int, 
     return table
 
 
-class CACCEnv(ParallelEnv, EzPickle):
+class CACCEnv(CopiesState, ParallelEnv, EzPickle):
     """
     A CACC platoon (module doc); agent ``vehicle_i`` controls vehicle ``i``.
 

@@ -60,6 +60,7 @@ from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
 from sb3_deco_envs.citylearn_data import DATASETS, SPLITS, check_days, draw_window, load_schema
+from sb3_deco_envs.copying import CopiesState
 
 REWARDS = ("private", "coupled")
 #: The district KPIs of CityLearn's ``evaluate()`` in the infos of an episode's last step (1.0 = no control).
@@ -98,7 +99,7 @@ def env_graph(env: Any) -> nx.Graph:
     return nx.relabel_nodes(district_graph(len(agents)), dict(enumerate(agents)))
 
 
-class CityLearnDistrict(ParallelEnv, EzPickle):
+class CityLearnDistrict(CopiesState, ParallelEnv, EzPickle):
     """A CityLearn district with one agent per building (see the module doc).
 
     :param dataset: one of :data:`sb3_deco_envs.citylearn_data.DATASETS`

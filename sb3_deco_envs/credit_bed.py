@@ -35,11 +35,13 @@ import numpy as np
 from gymnasium.utils import EzPickle
 from pettingzoo import ParallelEnv
 
+from sb3_deco_envs.copying import CopiesState
+
 ACTION_TYPES = ("discrete", "box")
 COUPLINGS = ("own", "neighbour")
 
 
-class CreditBed(ParallelEnv, EzPickle):
+class CreditBed(CopiesState, ParallelEnv, EzPickle):
     """
     :param n_agents: number of agents N (2 or more)
     :param n_states: local states S of every agent
