@@ -23,6 +23,7 @@ from collections.abc import Callable
 
 import benchmark_tables as bt
 import credit_tables
+import numpy as np
 from spread_tables import (
     PRESET_COMPARISONS,
     PRESET_RECORD,
@@ -291,14 +292,17 @@ def energy_results(reward: str) -> str:
         r2 = [runs[variant, s]["estimator_r2_final"] for s in seeds]
         cpu = sum(runs[variant, s]["cpu_seconds"] for s in seeds) / len(seeds)
         r2_cell = "" if any(x is None for x in r2) else fmt_mean_se(r2)
+        own = [runs[variant, s].get("own_direction_r2") for s in seeds]  # per building; the median is robust
+        own_cell = "" if None in own else fmt_mean_se([float(np.median(list(o.values()))) for o in own])
         rows.append([label, str(len(seeds)), fmt_mean_se(cost), f"[{fmt(low)}, {fmt(high)}]", *kpis, r2_cell,
-                     f"{cpu:.0f} s"])  # fmt: skip
+                     own_cell, f"{cpu:.0f} s"])  # fmt: skip
     references = load_record(os.path.join("energy_study", "energy_study"))["references"]
     for key, label in ENERGY_REFERENCES.items():
         ref = references[key]
-        rows.append([label, "", fmt(ref["district_cost"]), "", *[_ratio([ref[k]]) for k in ENERGY_KPIS], "", ""])
+        rows.append([label, "", fmt(ref["district_cost"]), "", *[_ratio([ref[k]]) for k in ENERGY_KPIS], "", "", ""])
     header = ["learner or reference", "seeds", "district cost", "95 % interval", "cost", "emissions", "ramping",
-              "1 − load factor", "daily peak", "all-time peak", "estimator R²", "CPU per run"]  # fmt: skip
+              "1 − load factor", "daily peak", "all-time peak", "estimator R²", "own-direction R²",
+              "CPU per run"]  # fmt: skip
     return markdown(header, rows)
 
 

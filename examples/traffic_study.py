@@ -49,16 +49,18 @@ from study_records import included_runs, write_json  # noqa: E402
 from tune_spread import code_version  # noqa: E402
 
 #: name -> (label, algorithm class name in sb3_deco, options): "nbr" trains on neighbourhood rewards,
-#: "kappa" uses κ-hop estimators
+#: "kappa" uses κ-hop estimators, "terms" the reward estimate as a sum of per-agent terms (``form="terms"``)
 VARIANTS: dict[str, tuple[str, str, dict[str, bool]]] = {
     "qdeco": ("Q-Deco", "QDeco", {}),
     "qdeco_kappa": ("Q-Deco, κ-hop estimator", "QDeco", {"kappa": True}),
+    "qdeco_terms": ("Q-Deco, per-agent terms", "QDeco", {"terms": True}),
     "qdecentral": ("Q-Decentral", "QDecentral", {}),
     "qcentral": ("Q-Central", "QCentral", {}),
     "qindependent": ("Q-Independent", "QIndependent", {}),
     "qindependent_nbr": ("Q-Independent, neighbourhood reward", "QIndependent", {"nbr": True}),
     "vdeco": ("V-Deco", "VDeco", {}),
     "vdeco_kappa": ("V-Deco, κ-hop estimator", "VDeco", {"kappa": True}),
+    "vdeco_terms": ("V-Deco, per-agent terms", "VDeco", {"terms": True}),
     "vdecentral": ("V-Decentral", "VDecentral", {}),
     "vcentral": ("V-Central", "VCentral", {}),
     "vindependent": ("V-Independent (IPPO)", "VIndependent", {}),
@@ -69,7 +71,7 @@ COMPARISONS = [
     (f"{family}deco", other)
     for family in ("q", "v")
     for other in (f"{family}decentral", f"{family}central", f"{family}independent", f"{family}independent_nbr")
-] + [("qdeco_kappa", "qdeco"), ("vdeco_kappa", "vdeco")]
+] + [(f"{f}deco_{kind}", f"{f}deco") for kind in ("kappa", "terms") for f in ("q", "v")]
 METRICS = ("delay", "trip_time", "waiting_time", "return")
 #: sumo-rl's rewards of one signal; the first is its default (the change in accumulated waiting time).
 REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")
@@ -214,19 +216,13 @@ def one_run(job: dict) -> dict:
         alpha = job["alpha"] if options.get("nbr") else None
         factory = functools.partial(make_env, net, seconds, alpha, log, reward_fn)
         copies = sumo.copies_kwargs(job["n_envs"])
+        kappa = job["kappa"] if options.get("kappa") else None
+        terms = {"estimator": {"form": "terms"}} if options.get("terms") else {}  # at the form's defaults
         team = sb3_deco.DecoTeam(
-            getattr(sb3_deco, algo),
-            factory,
-            graph,
-            n_envs=copies["n_envs"],
-            seed=job["seed"],
-            config={
-                "env_workers": copies["env_workers"],
-                "estimator_kappa": job["kappa"] if options.get("kappa") else None,
-            },
-            n_steps=job["n_steps"],
-            normalize=job["normalize"],
-        )
+            getattr(sb3_deco, algo), factory, graph, n_envs=copies["n_envs"], seed=job["seed"],
+            config={"env_workers": copies["env_workers"], "estimator_kappa": kappa},
+            n_steps=job["n_steps"], normalize=job["normalize"], **terms,
+        )  # fmt: skip
         start = time.time()
         team.learn(job["budget"])
         record["train_seconds"] = time.time() - start
@@ -332,6 +328,7 @@ def compare(records: list[dict]) -> list[dict]:
 FAMILY_COLOURS = {
     "deco": "tab:blue",
     "deco_kappa": "tab:brown",
+    "deco_terms": "tab:olive",
     "decentral": "tab:orange",
     "central": "tab:green",
     "independent": "tab:red",

@@ -17,10 +17,12 @@ from study_stats import fmt, fmt_se, mean_se, probability_of_improvement, t_inte
 TRAFFIC_LABELS = {
     "qdeco": "Q-Deco",
     "qdeco_kappa": "Q-Deco, κ-hop estimator (κ = 1)",
+    "qdeco_terms": "Q-Deco, per-agent terms",
     "qcentral": "Q-Central",
     "qindependent_nbr": "Q-Independent, neighbourhood reward (α = 0.9)",
     "vdeco": "V-Deco",
     "vdeco_kappa": "V-Deco, κ-hop estimator (κ = 1)",
+    "vdeco_terms": "V-Deco, per-agent terms",
     "vcentral": "V-Central",
     "vindependent": "V-Independent (IPPO)",
     "qdecentral": "Q-Decentral",
@@ -180,10 +182,17 @@ def traffic_default_paired(load_record: Load, markdown: Markdown) -> str:
     return markdown(PAIRED_HEADER, _paired_rows(learners, [DECO_IPPO]))
 
 
+#: The normalised ``queue`` reward's comparisons: each learner against IPPO, Q-Deco against Q-Decentral, and what
+#: the per-agent terms change (where those runs exist).
+QUEUE_PAIRS = [("qdeco", "vindependent"), ("vdeco", "vindependent"), ("qdecentral", "vindependent"),
+               ("qdeco", "qdecentral"), ("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco")]  # fmt: skip
+
+
 def traffic_queue_paired(load_record: Load, markdown: Markdown) -> str:
-    """V-Deco and Q-Decentral − IPPO on the normalised ``queue`` reward, paired per training seed."""
+    """Deco and Q-Decentral − IPPO, and Q-Deco − Q-Decentral, on the normalised ``queue`` reward, paired per seed."""
     learners, _ = _traffic_runs(load_record, "traffic_grid4x4_queue_normalize")
-    return markdown(PAIRED_HEADER, _paired_rows(learners, [("vdeco", "vindependent"), ("qdecentral", "vindependent")]))
+    pairs = [(a, b) for a, b in QUEUE_PAIRS if a in learners and b in learners]
+    return markdown(PAIRED_HEADER, _paired_rows(learners, pairs))
 
 
 #: How the table names RESCO's controllers.

@@ -3,6 +3,7 @@ a team trained on it through the Python API and the command line, on short episo
 
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import re
@@ -19,6 +20,7 @@ from pettingzoo.test import parallel_api_test
 
 from sb3_deco import DecoTeam, QDeco, VIndependent
 from sb3_deco.cli import main
+from sb3_deco.common.team.diagnostics import own_direction_r2
 from sb3_deco.env_registry import registered_envs
 from sb3_deco_envs import citylearn_data
 from sb3_deco_envs.citylearn import KPIS, CityLearnDistrict, district_graph, env_graph, parallel_env
@@ -211,6 +213,23 @@ def test_a_team_trains_in_worker_processes_saves_loads_and_evaluates_on_the_held
         assert stats.lengths[0] == 47
         assert stats.info_sums["district_cost"][0] == pytest.approx(-5 * stats.returns[0], rel=1e-6)
         assert all(np.isfinite(stats.info_final[key][0]) and stats.info_final[key][0] > 0 for key in KPIS)
+        if algo.uses_reward_estimator:  # its estimate in each building's own direction, on the held-out period
+            scores = own_direction_r2(held_out, n_steps=6, every=3, n_draws=2, seed=0)
+            assert set(scores) == set(held_out.models) and all(np.isfinite(v) for v in scores.values())
+
+
+def test_a_copy_of_the_district_steps_on_as_the_district_would_and_apart_from_it():
+    env = parallel_env(reward="coupled", kpis=False, **SHORT)
+    env.reset(seed=3)
+    env.step({a: np.array([0.5], np.float32) for a in env.agents})
+    twin = copy.deepcopy(env)
+    actions = {a: np.array([-0.2 * i], np.float32) for i, a in enumerate(env.agents)}
+    obs_twin, rewards_twin, *_, infos_twin = twin.step(actions)
+    obs, rewards, *_, infos = env.step(actions)
+    assert rewards_twin == rewards and infos_twin == infos  # the ramp charge too: it reads the previous hour's load
+    assert all(np.array_equal(obs_twin[a], obs[a]) for a in obs)
+    twin.step(actions)
+    assert twin.citylearn_env.time_step == env.citylearn_env.time_step + 1
 
 
 def train_on_the_command_line(folder: Path, algo: str, reward: str) -> Path:

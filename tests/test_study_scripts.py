@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import os
 import subprocess
 import sys
@@ -208,6 +209,10 @@ def test_energy_study_trains_evaluates_on_the_held_out_period_and_resumes(tmp_pa
     runs = {r["variant"]: r for r in result["runs"]}
     # Deco keeps its estimators' R² of every rollout (here one, 2 copies x 128 steps); IPPO has no estimator.
     assert [step for step, _ in runs["qdeco"]["estimator_r2"]] == [256] and runs["ippo"]["estimator_r2"] is None
+    # ... and its estimates' own-direction R² on the held-out period, one per building; IPPO none.
+    own = runs["qdeco"]["own_direction_r2"]
+    assert sorted(own) == [f"building_{i}" for i in range(5)] and all(math.isfinite(v) for v in own.values())
+    assert runs["ippo"]["own_direction_r2"] is None
     for kept in runs.values():
         evaluation = kept["evaluation"]
         assert evaluation["steps"] == 47  # the two held-out days
