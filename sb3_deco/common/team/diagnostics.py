@@ -37,8 +37,8 @@ def own_direction_r2(
     The team acts for ``n_steps`` joint steps on a fresh env (``env``'s, else its own factory's or the instance it
     trains on). At every ``every``-th step, for each learner ``i``, ``n_draws`` actions ``b_k ~ π^i`` are drawn at
     its observation, the other agents' actions kept as they were chosen; a copy of the env steps each joint action
-    once and gives ``r̄_k``. With ``d_k = r̄_k − mean_k r̄_k`` (the effect of ``b_k``, against the policy's mean over the draws) and
-    ``d̂_k`` the same of the agent's estimate ``R(s, (b_k, a^{-i}); λ^i)``, the score is
+    once and gives ``r̄_k``. With ``d_k = r̄_k − mean_k r̄_k`` (the effect of ``b_k``, against the policy's mean
+    over the draws) and ``d̂_k`` the same of the agent's estimate ``R(s, (b_k, a^{-i}); λ^i)``, the score is
     ``1 − Σ (d̂_k − d_k)² / Σ d_k²`` over every state and draw: 1 when the estimate ranks and spaces the agent's
     own actions as the team reward does, 0 when it predicts no effect, below 0 when it predicts a wrong one.
 
