@@ -177,7 +177,7 @@ def one_run(job: dict) -> dict:
         "train_cpu_seconds": train_cpu, "cpu_seconds": run_cpu, "wall_seconds": time.time() - wall,
         "evaluation": evaluation, "curve": curve(os.path.join(teams, "team.monitor.csv"), job["budget"]),
         "estimator_r2": r2, "estimator_r2_final": float(np.mean(last)) if last else None,
-        "own_direction_r2": own, "own_direction_r2_mean": None if own is None else float(np.mean(list(own.values()))),
+        "own_direction_r2": own,
         "own_direction_cpu_seconds": time.process_time() - cpu - run_cpu,
     }  # fmt: skip
     os.makedirs(os.path.dirname(path), exist_ok=True)

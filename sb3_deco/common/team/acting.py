@@ -117,15 +117,28 @@ def eval_env(factory: Callable[[], ParallelEnv] | None, instance: ParallelEnv | 
     return instance
 
 
+def fresh_joint_env(
+    team: Any, seed: int | None, factory: Callable[[], ParallelEnv] | None = None
+) -> tuple[JointVecEnv, dict[str, np.ndarray], np.ndarray]:
+    """
+    :param team: the team whose team reward the env's steps give (its team agents)
+    :param seed: reset seed
+    :param factory: the env to make (else the team's own factory, or the instance it trains on)
+    :return: one in-process copy of the env as a joint env, reset, with its observations and global states
+    """
+    joint = JointVecEnv([factory or team._factory or (lambda: team._instance)])
+    joint.team_indices = team.joint_env.team_indices
+    joint.seed(seed)
+    obs, states = joint.reset()
+    return joint, obs, states
+
+
 def fresh_estimator_r2(team: Any, n_steps: int, seed: int | None, deterministic: bool) -> dict[str, float]:
     """
     :return: agent -> ``R²`` of its reward estimator against ``r̄`` on ``n_steps`` fresh joint steps
         (:meth:`~sb3_deco.common.team.team.DecoTeam.estimator_r2`)
     """
-    joint = JointVecEnv([team._factory or (lambda: team._instance)])
-    joint.team_indices = team.joint_env.team_indices
-    joint.seed(seed)
-    obs, states = joint.reset()
+    joint, obs, states = fresh_joint_env(team, seed)
     rows: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for _ in range(n_steps):
         actions = team._act(obs, deterministic)  # the joint env's observations are encoded already

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_deco.common.team.acting import act
+from sb3_deco.common.team.acting import act, fresh_joint_env
 from sb3_deco.common.vec_env.joint import JointVecEnv
 
 
@@ -57,10 +57,7 @@ def own_direction_r2(
         raise ValueError(f"{team.algo_class.__name__} has no reward estimator")
     if n_steps < 1 or every < 1 or n_draws < 2:
         raise ValueError(f"need n_steps >= 1, every >= 1 and n_draws >= 2, got {n_steps}, {every}, {n_draws}")
-    joint = JointVecEnv([env or team._factory or (lambda: team._instance)])
-    joint.team_indices = team.joint_env.team_indices
-    joint.seed(seed)
-    obs, states = joint.reset()
+    joint, obs, states = fresh_joint_env(team, seed, env)
     agents = list(team.env_agents)
     errors = {a: 0.0 for a in team.models}
     spread = {a: 0.0 for a in team.models}
