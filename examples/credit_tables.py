@@ -103,7 +103,7 @@ def _difference(a: Sequence[float], b: Sequence[float]) -> str:
 
 def credit_forms(load: Load, markdown: Markdown) -> str:
     """The main bed (Discrete, own terms, bandit, ring): each learner's steps to 0.9, final score and own R²."""
-    runs = _runs("credit_discrete_own_h1", load)
+    runs = _runs(MAIN, load)
     agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
     rows = []
     for n in agents:
@@ -123,24 +123,39 @@ def credit_forms(load: Load, markdown: Markdown) -> str:
     return markdown(header, rows)
 
 
-def credit_forms_differences(load: Load, markdown: Markdown) -> str:
-    """Final scores of the terms estimator against the paper's and against the exact advantage, per N."""
-    runs = _runs("credit_discrete_own_h1", load)
-    agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
-    pairs = [
-        (("_terms", "critic"), ("", "critic")),
-        (("_terms", "critic"), ("", "exact")),
-        (("_obs_terms", "critic"), ("_terms", "critic")),
-        (("_terms", "vdeco"), ("", "vdeco")),
-    ]
+#: The differences of final scores the tables give: the terms against the paper's estimator and the exact advantage,
+#: the observation critic against the state critic, and V-Deco's two estimators.
+PAIRS = [
+    (("_terms", "critic"), ("", "critic")),
+    (("_terms", "critic"), ("", "exact")),
+    (("_obs_terms", "critic"), ("", "exact")),
+    (("_obs_terms", "critic"), ("_terms", "critic")),
+    (("_terms", "vdeco"), ("", "vdeco")),
+]
+
+
+def _difference_rows(runs: dict[tuple[str, str], list[dict]]) -> list[list[str]]:
+    """:return: per N and pair of :data:`PAIRS` with two or more runs on each side, the row's N, pair, seeds, cell"""
     rows = []
-    for n in agents:
-        for a, b in pairs:
+    for n in sorted({r["n_agents"] for rs in runs.values() for r in rs}):
+        for a, b in PAIRS:
             sa = [r["final_score"] for r in runs.get(a, []) if r["n_agents"] == n]
             sb = [r["final_score"] for r in runs.get(b, []) if r["n_agents"] == n]
             if len(sa) > 1 and len(sb) > 1:
                 rows.append([str(n), f"{LEARNERS[a]} − {LEARNERS[b]}", f"{len(sa)}, {len(sb)}", _difference(sa, sb)])
+    return rows
+
+
+def credit_forms_differences(load: Load, markdown: Markdown) -> str:
+    """Final scores of the terms estimator against the paper's and against the exact advantage, per N."""
     header = ["N", "A − B", "seeds", "final score, difference of means ± SE [95 % interval]"]
+    return markdown(header, _difference_rows(_runs(MAIN, load)))
+
+
+def credit_variants_differences(load: Load, markdown: Markdown) -> str:
+    """The same differences on the bed's other variants."""
+    rows = [[text, *row] for stem, text in VARIANTS.items() for row in _difference_rows(_runs(stem, load))]
+    header = ["variant", "N", "A − B", "seeds", "final score, difference of means ± SE [95 % interval]"]
     return markdown(header, rows)
 
 

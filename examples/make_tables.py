@@ -360,6 +360,10 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
         lambda: credit_tables.credit_forms_differences(load_record, markdown),
     ),
     "credit-variants": ("docs/studies/credit.md", lambda: credit_tables.credit_variants(load_record, markdown)),
+    "credit-variants-differences": (
+        "docs/studies/credit.md",
+        lambda: credit_tables.credit_variants_differences(load_record, markdown),
+    ),
     "estimator-cost": ("docs/studies/credit.md", lambda: credit_tables.estimator_cost(load_record, markdown)),
     "spread-searched": ("docs/studies/spread.md", lambda: spread_searched(load_record, markdown)),
     "spread-searched-paired": ("docs/studies/spread.md", lambda: spread_searched_paired(load_record, markdown)),

@@ -11,6 +11,7 @@ from sb3_deco.common.consensus.manager import ConsensusManager
 from sb3_deco.common.estimation.config import EstimatorConfig
 from sb3_deco.common.team.callbacks import TeamCallback, TeamCheckpointCallback, TeamEvalCallback
 from sb3_deco.common.team.config import TeamConfig
+from sb3_deco.common.team.diagnostics import OwnDirectionCallback
 from sb3_deco.common.team.distributed import DistributedDecoTeam, NullPolicy
 from sb3_deco.common.team.team import DecoTeam
 from sb3_deco.qdeco import QDeco, QDecoJointCritic
@@ -24,6 +25,7 @@ __all__ = [
     "DistributedDecoTeam",
     "EstimatorConfig",
     "NullPolicy",
+    "OwnDirectionCallback",
     "QCentral",
     "QDeco",
     "QDecentral",

@@ -8,9 +8,11 @@ import functools
 import networkx as nx
 import numpy as np
 import pytest
+import torch as th
 
 from sb3_deco import DecoTeam, QDeco, QIndependent
-from sb3_deco.common.team.diagnostics import own_direction_r2
+from sb3_deco.common.team.callback import TeamCallback
+from sb3_deco.common.team.diagnostics import OwnDirectionCallback, own_direction_r2
 from sb3_deco_envs.cacc import CACCEnv
 from sb3_deco_envs.credit_bed import CreditBed
 
@@ -101,3 +103,44 @@ def test_a_learner_without_an_estimator_and_bad_settings_are_refused():
         own_direction_r2(team)
     with pytest.raises(ValueError, match="n_draws >= 2"):
         own_direction_r2(bed_team(), n_draws=1)
+
+
+class Logged(TeamCallback):
+    """Reads what the callbacks before it logged at each update."""
+
+    def __init__(self):
+        super().__init__()
+        self.values: list[tuple[float, float]] = []
+
+    def _on_update(self) -> bool:
+        logged = self.team.logger.name_to_value
+        if "deco/own_direction_r2" in logged:
+            self.values.append((logged["deco/own_direction_r2"], logged["deco/own_direction_r2_min"]))
+        return True
+
+
+def test_the_callback_logs_the_score_during_training_and_leaves_training_as_it_would_have_been():
+    def train(callbacks):
+        team = DecoTeam(QDeco, make_bed, nx.cycle_graph(N), seed=0, n_steps=16, batch_size=16, n_epochs=1)
+        team.learn(64, callback=callbacks)
+        return team
+
+    measure, logged = OwnDirectionCallback(eval_freq=32, n_steps=8, every=2, n_draws=3), Logged()
+    probed, plain = train([measure, logged]), train(None)
+    assert measure.timesteps == [32, 64]
+    assert [set(s) for s in measure.scores] == [set(probed.models)] * 2
+    expected = [(np.median(list(s.values())), min(s.values())) for s in measure.scores]
+    np.testing.assert_allclose(logged.values, expected, rtol=0, atol=0)
+    for agent, model in plain.models.items():  # separately trained teams: the probes' draws were put back
+        for a, b in zip(model.policy.parameters(), probed.models[agent].policy.parameters(), strict=True):
+            assert th.equal(a, b)
+
+
+def test_the_callback_refuses_a_learner_without_an_estimator_and_bad_settings():
+    team = DecoTeam(QIndependent, make_bed, nx.cycle_graph(N), seed=0, n_steps=16, batch_size=16, n_epochs=1)
+    with pytest.raises(ValueError, match="QIndependent has no reward estimator"):
+        team.learn(16, callback=[OwnDirectionCallback(eval_freq=16)])
+    with pytest.raises(ValueError, match="eval_freq"):
+        OwnDirectionCallback(eval_freq=0)
+    with pytest.raises(ValueError, match="n_draws >= 2"):
+        OwnDirectionCallback(eval_freq=16, n_draws=1)

@@ -7,18 +7,22 @@ traffic's demand, which no action changes) and still know nothing of that effect
 :func:`own_direction_r2` measures the effect itself on a fresh env, by one-step counterfactuals: it needs an env
 that ``copy.deepcopy`` copies in its simulation state (the copy steps on exactly as the env would; an env that
 pickles through ``EzPickle`` is rebuilt from its constructor's arguments instead, unless it defines
-``__deepcopy__``), and a reward that the step's state and joint action decide.
+``__deepcopy__``), and a reward that the step's state and joint action decide. :class:`OwnDirectionCallback`
+logs it during training.
 """
 
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
+import torch as th
 
 from sb3_deco.common.team.acting import act, fresh_joint_env
+from sb3_deco.common.team.callback import TeamCallback
 from sb3_deco.common.vec_env.joint import JointVecEnv
 
 
@@ -83,6 +87,95 @@ def own_direction_r2(
         obs, states = step.obs, step.states
     joint.close()
     return {a: 1.0 - errors[a] / spread[a] if spread[a] > 0 else float("nan") for a in team.models}
+
+
+class OwnDirectionCallback(TeamCallback):
+    """
+    Measure :func:`own_direction_r2` every ``eval_freq`` joint steps and log it: ``deco/own_direction_r2`` (the
+    median over the agents) and ``deco/own_direction_r2_min`` to the team's logger (TensorBoard, CSV), and each
+    measurement in :attr:`timesteps` and :attr:`scores`.
+
+    The probes draw from the policies' random streams, which are put back afterwards, so training goes on as it
+    would have without the callback. Each measurement costs about ``n_steps`` joint steps plus
+    ``N · n_draws · n_steps / every`` copied steps of the env (each copy a ``copy.deepcopy``).
+
+    :param eval_freq: joint env steps between measurements
+    :param env: a zero-argument factory of the env to probe (None: the team's own); a team that trains on a
+        transformed reward (e.g. scaled by a wrapper) needs an env that gives the same reward
+    :param n_steps: see :func:`own_direction_r2`
+    :param every: see :func:`own_direction_r2`
+    :param n_draws: see :func:`own_direction_r2`
+    :param seed: reset seed of the probed env, the same at every measurement
+    :param verbose: 1 prints each measurement
+    """
+
+    def __init__(
+        self,
+        eval_freq: int,
+        env: Callable[[], Any] | None = None,
+        n_steps: int = 720,
+        every: int = 7,
+        n_draws: int = 6,
+        seed: int | None = 0,
+        verbose: int = 0,
+    ):
+        super().__init__(verbose)
+        if int(eval_freq) < 1:
+            raise ValueError(f"eval_freq must be a positive number of joint steps, got {eval_freq!r}")
+        if n_steps < 1 or every < 1 or n_draws < 2:
+            raise ValueError(f"need n_steps >= 1, every >= 1 and n_draws >= 2, got {n_steps}, {every}, {n_draws}")
+        self.eval_freq, self.env, self.seed = int(eval_freq), env, seed
+        self.n_steps, self.every, self.n_draws = n_steps, every, n_draws
+        #: joint steps of each measurement
+        self.timesteps: list[int] = []
+        #: agent -> score, one dict per measurement
+        self.scores: list[dict[str, float]] = []
+        self._last = 0
+
+    def _on_training_start(self) -> None:
+        if not self.team.algo_class.uses_reward_estimator:
+            raise ValueError(f"{self.team.algo_class.__name__} has no reward estimator to measure")
+        self._last = self.num_timesteps
+
+    def measure(self) -> dict[str, float]:
+        """
+        Measure now and log.
+
+        :return: agent -> the score
+        """
+        team = self.team
+        with _streams_kept(team):
+            scores = own_direction_r2(team, self.env, self.n_steps, self.every, self.n_draws, self.seed)
+        self.timesteps.append(team.num_timesteps)
+        self.scores.append(scores)
+        values = np.array([v for v in scores.values() if np.isfinite(v)])
+        if len(values):
+            team.logger.record("deco/own_direction_r2", float(np.median(values)))
+            team.logger.record("deco/own_direction_r2_min", float(values.min()))
+        if self.verbose >= 1:
+            summary = f"median {np.median(values):.3f}, min {values.min():.3f}" if len(values) else "no variation"
+            print(f"own-direction R² at {team.num_timesteps} joint steps: {summary}")
+        self._last = team.num_timesteps
+        return scores
+
+    def _on_update(self) -> bool:
+        if self.num_timesteps // self.eval_freq > self._last // self.eval_freq:
+            self.measure()
+        return True
+
+
+@contextmanager
+def _streams_kept(team: Any) -> Iterator[None]:
+    """Run the block, then put back the global torch and numpy generators and every learner's own streams."""
+    outer = th.random.get_rng_state(), np.random.get_state()  # noqa: NPY002
+    own = {a: copy.deepcopy(m._rng_streams) for a, m in team.models.items()}
+    try:
+        yield
+    finally:
+        th.random.set_rng_state(outer[0])
+        np.random.set_state(outer[1])  # noqa: NPY002
+        for agent, streams in own.items():
+            team.models[agent]._rng_streams = streams
 
 
 def _copy_of(joint: JointVecEnv) -> JointVecEnv:
