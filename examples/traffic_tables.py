@@ -185,7 +185,8 @@ def traffic_default_paired(load_record: Load, markdown: Markdown) -> str:
 #: The normalised ``queue`` reward's comparisons: each learner against IPPO, Q-Deco against Q-Decentral, and what
 #: the per-agent terms change (where those runs exist).
 QUEUE_PAIRS = [("qdeco", "vindependent"), ("vdeco", "vindependent"), ("qdecentral", "vindependent"),
-               ("qdeco", "qdecentral"), ("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco")]  # fmt: skip
+               ("qdeco", "qdecentral"), ("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco"),
+               ("qdeco_terms", "vindependent"), ("vdeco_terms", "vindependent")]  # fmt: skip
 
 
 def traffic_queue_paired(load_record: Load, markdown: Markdown) -> str:
