@@ -23,6 +23,7 @@ import torch as th
 
 from sb3_deco.common.team.acting import act, fresh_joint_env
 from sb3_deco.common.team.callback import TeamCallback
+from sb3_deco.common.team.callbacks import _due
 from sb3_deco.common.vec_env.joint import JointVecEnv
 
 
@@ -59,8 +60,7 @@ def own_direction_r2(
     """
     if not team.algo_class.uses_reward_estimator:
         raise ValueError(f"{team.algo_class.__name__} has no reward estimator")
-    if n_steps < 1 or every < 1 or n_draws < 2:
-        raise ValueError(f"need n_steps >= 1, every >= 1 and n_draws >= 2, got {n_steps}, {every}, {n_draws}")
+    _check_probes(n_steps, every, n_draws)
     joint, obs, states = fresh_joint_env(team, seed, env)
     agents = list(team.env_agents)
     errors = {a: 0.0 for a in team.models}
@@ -122,8 +122,7 @@ class OwnDirectionCallback(TeamCallback):
         super().__init__(verbose)
         if int(eval_freq) < 1:
             raise ValueError(f"eval_freq must be a positive number of joint steps, got {eval_freq!r}")
-        if n_steps < 1 or every < 1 or n_draws < 2:
-            raise ValueError(f"need n_steps >= 1, every >= 1 and n_draws >= 2, got {n_steps}, {every}, {n_draws}")
+        _check_probes(n_steps, every, n_draws)
         self.eval_freq, self.env, self.seed = int(eval_freq), env, seed
         self.n_steps, self.every, self.n_draws = n_steps, every, n_draws
         #: joint steps of each measurement
@@ -159,9 +158,15 @@ class OwnDirectionCallback(TeamCallback):
         return scores
 
     def _on_update(self) -> bool:
-        if self.num_timesteps // self.eval_freq > self._last // self.eval_freq:
+        if _due(self.num_timesteps, self._last, self.eval_freq):
             self.measure()
         return True
+
+
+def _check_probes(n_steps: int, every: int, n_draws: int) -> None:
+    """:raises ValueError: unless ``n_steps >= 1``, ``every >= 1`` and ``n_draws >= 2``"""
+    if n_steps < 1 or every < 1 or n_draws < 2:
+        raise ValueError(f"need n_steps >= 1, every >= 1 and n_draws >= 2, got {n_steps}, {every}, {n_draws}")
 
 
 @contextmanager
