@@ -26,8 +26,10 @@ LEARNERS = {
     ("", "critic"): "Q-Deco, joint estimator (the paper's)",
     ("_terms", "critic"): "Q-Deco, per-agent terms",
     ("_obs_terms", "critic"): "Q-Deco, per-agent terms, critic on the own observation",
+    ("_decomposed_cep4_terms", "critic"): "Q-Deco, per-agent terms, decomposed state critic, 4 critic-only epochs",
     ("", "vdeco"): "V-Deco, joint estimator (the paper's)",
     ("_terms", "vdeco"): "V-Deco, per-agent terms",
+    ("_obs_terms", "vdeco"): "V-Deco, per-agent terms, critic on the own observation",
 }
 #: The advantage a Q-Deco team's actor follows (``credit_assignment.py --modes``) -> its row's label.
 ADVANTAGES = {
@@ -124,13 +126,18 @@ def credit_forms(load: Load, markdown: Markdown) -> str:
 
 
 #: The differences of final scores the tables give: the terms against the paper's estimator and the exact advantage,
-#: the observation critic against the state critic, and V-Deco's two estimators.
+#: the observation critic and the decomposed state critic against the plain state critic and the exact advantage, and
+#: V-Deco's the same.
 PAIRS = [
     (("_terms", "critic"), ("", "critic")),
     (("_terms", "critic"), ("", "exact")),
     (("_obs_terms", "critic"), ("", "exact")),
     (("_obs_terms", "critic"), ("_terms", "critic")),
+    (("_decomposed_cep4_terms", "critic"), ("", "exact")),
+    (("_decomposed_cep4_terms", "critic"), ("_terms", "critic")),
     (("_terms", "vdeco"), ("", "vdeco")),
+    (("_obs_terms", "vdeco"), ("", "exact")),
+    (("_obs_terms", "vdeco"), ("_terms", "vdeco")),
 ]
 
 
@@ -326,7 +333,7 @@ def plot_forms(load: Load, path: str) -> None:
     runs = _runs("credit_discrete_own_h1", load)
     agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
     fig, axes = plt.subplots(2, len(agents), figsize=(3.6 * len(agents), 5.6), sharex=True, squeeze=False)
-    colours = dict(zip(LEARNERS, ("C2", "C0", "C1", "C3", "C4", "C5"), strict=True))
+    colours = dict(zip(LEARNERS, ("C2", "C0", "C1", "C3", "C6", "C4", "C5", "C7"), strict=True))
     for col, n in enumerate(agents):
         for key, label in LEARNERS.items():
             mine = [r for r in runs.get(key, []) if r["n_agents"] == n]
@@ -341,8 +348,8 @@ def plot_forms(load: Load, path: str) -> None:
         axes[0, col].axhline(0.9, color="grey", ls=":", lw=1)
         axes[0, col].set_title(f"N = {n}")
         axes[1, col].set(ylim=(-0.5, 1.05), xlabel="joint steps")
-    axes[0, 0].set_ylabel("normalised score (mean of seeds)")
-    axes[1, 0].set_ylabel("own-direction R² (mean of seeds)")
+    axes[0, 0].set_ylabel("score, mean of seeds")
+    axes[1, 0].set_ylabel("own-direction R²")
     handles, labels = axes[0, -1].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8)
     fig.suptitle("credit bed, Discrete, ring: the paper's estimator against per-agent terms (R² clipped at −0.5)")

@@ -145,6 +145,28 @@ def cacc_paired(scenario: str) -> str:
     return markdown(header, rows)
 
 
+def cacc_own_direction() -> str:
+    """Each Deco learner's own-direction R² on CACC (the median and the minimum over the vehicles), and the terms'
+    difference from the joint estimator on the same training seeds (``examples/cacc_own_direction.py``)."""
+    runs = {(r["scenario"], r["variant"], r["seed"]): r for r in load_record("cacc_own_direction")["runs"]}
+    rows = []
+    for scenario, variant in sorted({(sc, v) for sc, v, _ in runs}, key=lambda k: list(CACC_LABELS).index(k[1])):
+        seeds = sorted(s for sc, v, s in runs if (sc, v) == (scenario, variant))
+        cells = [fmt_mean_se([runs[scenario, variant, s][k] for s in seeds]) for k in ("median", "min")]
+        rows.append([scenario, CACC_LABELS[variant], str(len(seeds)), *cells, "", ""])
+    for scenario, variant in sorted({(sc, v) for sc, v, _ in runs if v.endswith("_terms")}):
+        joint = variant.removesuffix("_terms")
+        seeds = sorted(s for sc, v, s in runs if (sc, v) == (scenario, variant) and (sc, joint, s) in runs)
+        if len(seeds) > 1:
+            a, b = ([runs[scenario, v, s]["median"] for s in seeds] for v in (variant, joint))
+            cells = difference_cells([x - y for x, y in zip(a, b, strict=True)], a, b)
+            rows.append([scenario, f"{CACC_LABELS[variant]} − {CACC_LABELS[joint]}", str(len(seeds)), "", "",
+                         cells[1], cells[2]])  # fmt: skip
+    header = ["scenario", "learner", "seeds", "median over vehicles", "minimum over vehicles",
+              "difference of medians ± SE", "95 % interval"]  # fmt: skip
+    return markdown(header, rows)
+
+
 # --- make bench (examples/benchmark_spread.py) ---------------------------------------------------------------------
 
 BENCH_LABELS = {
@@ -329,6 +351,7 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "cacc-slowdown": ("docs/studies/control.md", lambda: cacc_results("slowdown")),
     "cacc-catchup-paired": ("docs/studies/control.md", lambda: cacc_paired("catchup")),
     "cacc-slowdown-paired": ("docs/studies/control.md", lambda: cacc_paired("slowdown")),
+    "cacc-own-direction": ("docs/studies/control.md", cacc_own_direction),
     "bench": ("docs/benchmarks.md", bench),
     "bench-phases": ("docs/benchmarks.md", lambda: bt.bench_phases(load_record, markdown)),
     "env-speed": ("docs/benchmarks.md", lambda: bt.env_speed(load_record, markdown)),

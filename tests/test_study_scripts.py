@@ -46,6 +46,18 @@ def test_cacc_study_trains_reports_and_reads_back(tmp_path):
     labels = [row["label"] for row in result["summary"]["catchup"]["variants"]]
     assert labels == ["Q-Deco", "V-Independent"]
     assert os.path.getsize(os.path.join(out, "cacc_study.png")) > 10_000
+    # The own-direction R² of the saved teams: Q-Deco's, per vehicle; V-Independent has no estimate to score.
+    measured = str(tmp_path / "own")
+    printed = run_script("cacc_own_direction.py", "--runs", os.path.join(out, "runs"), "--n-steps", "14", "--out",
+                         measured)  # fmt: skip
+    assert "Q-Deco" in printed and "V-Independent" not in printed
+    own = json.loads(open(os.path.join(measured, "cacc_own_direction.json")).read())
+    assert [(r["variant"], r["seed"]) for r in own["runs"]] == [("qdeco", 0)]
+    scores = own["runs"][0]["per_agent"]
+    finite = sorted(v for v in scores.values() if math.isfinite(v))  # NaN: the draws did not move r̄
+    assert len(scores) == 8 and finite and all(v <= 1 for v in finite)
+    assert own["runs"][0]["min"] == finite[0] <= own["runs"][0]["median"] <= finite[-1]
+    assert os.path.getsize(os.path.join(measured, "cacc_own_direction.png")) > 10_000
     record = os.path.join(out, "runs", "catchup_qdeco_seed0", "record.json")
     before = os.path.getmtime(record)
     # The report reads the saved runs back: nothing is trained again, the figures are the same.
