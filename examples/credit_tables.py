@@ -173,7 +173,7 @@ def credit_variants(load: Load, markdown: Markdown) -> str:
         runs = _runs(stem, load)
         agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
         for n in agents:
-            for key in (("", "exact"), ("", "critic"), ("_terms", "critic"), ("_obs_terms", "critic")):
+            for key in [k for k in LEARNERS if k[1] != "vdeco"]:
                 mine = [r for r in runs.get(key, []) if r["n_agents"] == n]
                 if not mine:
                     continue

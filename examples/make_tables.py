@@ -150,7 +150,8 @@ def cacc_own_direction() -> str:
     difference from the joint estimator on the same training seeds (``examples/cacc_own_direction.py``)."""
     runs = {(r["scenario"], r["variant"], r["seed"]): r for r in load_record("cacc_own_direction")["runs"]}
     rows = []
-    for scenario, variant in sorted({(sc, v) for sc, v, _ in runs}, key=lambda k: list(CACC_LABELS).index(k[1])):
+    order = list(CACC_LABELS)
+    for scenario, variant in sorted({(sc, v) for sc, v, _ in runs}, key=lambda k: (k[0], order.index(k[1]))):
         seeds = sorted(s for sc, v, s in runs if (sc, v) == (scenario, variant))
         cells = [fmt_mean_se([runs[scenario, variant, s][k] for s in seeds]) for k in ("median", "min")]
         rows.append([scenario, CACC_LABELS[variant], str(len(seeds)), *cells, "", ""])
