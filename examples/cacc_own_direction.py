@@ -58,7 +58,7 @@ def measure(folder: str, n_steps: int) -> dict[str, Any] | None:
     job = {**record["settings"], "scenario": record["scenario"]}
     kwargs = env_kwargs(job, train=True)  # the scale the estimate was fitted at
     start = time.process_time()
-    team = sb3_deco.DecoTeam.load(os.path.join(folder, "team"), lambda: cacc.parallel_env(**kwargs))
+    team = sb3_deco.DecoTeam.load(os.path.join(folder, "team"), lambda: cacc.parallel_env(**kwargs), device="cpu")
     scores = own_direction_r2(team, n_steps=n_steps, seed=job["eval_seed"])
     values = [v for v in scores.values() if np.isfinite(v)]
     return {
@@ -74,6 +74,8 @@ def summarise(measured: list[dict[str, Any]]) -> list[list[str]]:
     rows = []
     for scenario, variant in sorted({(m["scenario"], m["variant"]) for m in measured}):
         mine = [m for m in measured if (m["scenario"], m["variant"]) == (scenario, variant) and m["median"] is not None]
+        if not mine:
+            continue
         rows.append([scenario, mine[0]["label"], str(len(mine)), fmt_mean_se([m["median"] for m in mine]),
                      fmt_mean_se([m["min"] for m in mine])])  # fmt: skip
     return rows
@@ -87,7 +89,7 @@ def plot(measured: list[dict[str, Any]], path: str) -> None:
     for ax, scenario in zip(axes[0], scenarios, strict=True):
         labels = sorted({m["label"] for m in measured if m["scenario"] == scenario})
         for k, label in enumerate(labels):
-            mine = [m for m in measured if (m["scenario"], m["label"]) == (scenario, label)]
+            mine = [m for m in measured if (m["scenario"], m["label"]) == (scenario, label) and m["median"] is not None]
             for j, m in enumerate(mine):
                 values = [1 - v for v in m["per_agent"].values()]
                 ax.scatter(np.arange(len(values)) + 0.15 * k, values, s=14, color=f"C{k}",

@@ -127,7 +127,7 @@ def credit_forms(load: Load, markdown: Markdown) -> str:
 
 #: The differences of final scores the tables give: the terms against the paper's estimator and the exact advantage,
 #: the observation critic and the decomposed state critic against the plain state critic and the exact advantage, and
-#: V-Deco's the same.
+#: V-Deco's observation critic against V-Deco on the state and the exact advantage.
 PAIRS = [
     (("_terms", "critic"), ("", "critic")),
     (("_terms", "critic"), ("", "exact")),
@@ -167,7 +167,7 @@ def credit_variants_differences(load: Load, markdown: Markdown) -> str:
 
 
 def credit_variants(load: Load, markdown: Markdown) -> str:
-    """The bed's other variants: the exact advantage and Q-Deco on either estimator."""
+    """The bed's other variants: the exact advantage, and Q-Deco on either estimator and each critic setting."""
     rows = []
     for stem, description in VARIANTS.items():
         runs = _runs(stem, load)
@@ -349,7 +349,7 @@ def plot_forms(load: Load, path: str) -> None:
         axes[0, col].set_title(f"N = {n}")
         axes[1, col].set(ylim=(-0.5, 1.05), xlabel="joint steps")
     axes[0, 0].set_ylabel("score, mean of seeds")
-    axes[1, 0].set_ylabel("own-direction R²")
+    axes[1, 0].set_ylabel("own-direction R², mean of seeds")
     handles, labels = axes[0, -1].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8)
     fig.suptitle("credit bed, Discrete, ring: the paper's estimator against per-agent terms (R² clipped at −0.5)")

@@ -148,7 +148,9 @@ def cacc_paired(scenario: str) -> str:
 def cacc_own_direction() -> str:
     """Each Deco learner's own-direction R² on CACC (the median and the minimum over the vehicles), and the terms'
     difference from the joint estimator on the same training seeds (``examples/cacc_own_direction.py``)."""
-    runs = {(r["scenario"], r["variant"], r["seed"]): r for r in load_record("cacc_own_direction")["runs"]}
+    record = load_record("cacc_own_direction")["runs"]
+    # A team whose every vehicle's draws left r̄ unmoved has no score (None); it is left out, as the script does.
+    runs = {(r["scenario"], r["variant"], r["seed"]): r for r in record if r["median"] is not None}
     rows = []
     order = list(CACC_LABELS)
     for scenario, variant in sorted({(sc, v) for sc, v, _ in runs}, key=lambda k: (k[0], order.index(k[1]))):
