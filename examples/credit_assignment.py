@@ -30,11 +30,11 @@ For every agent count N the script trains one Q-Deco team per advantage and seed
     python examples/credit_assignment.py --agents 2 4 --seeds 0 --budget 2048 --out /tmp/credit   # a smoke run
 
 Writes ``credit_<action>_<coupling>_h<horizon>.json`` and ``.png`` to ``--out`` (with ``_r<rounds>``,
-``_<architecture>``, ``_cep<k>``, ``_obs``, ``_k<κ>``, ``_terms`` or ``_e<hash>`` when ``--rounds``,
-``--critic-architecture``, ``--critic-epochs``, ``--critic-input``, ``--estimator-kappa``, ``--estimator-form`` or
-``--estimator`` are set), and prints the table. A run already in that file (same N, seed and mode) is not run
-again. Each run's record holds its settings, seed, code version (the git commit), score curve (the bed's score is
-exact: no episodes are sampled), gradient statistics after every rollout, and CPU time.
+``_<architecture>``, ``_cep<k>``, ``_obs``, ``_w<steps>``, ``_k<κ>``, ``_terms`` or ``_e<hash>`` when ``--rounds``,
+``--critic-architecture``, ``--critic-epochs``, ``--critic-input``, ``--actor-warmup``, ``--estimator-kappa``,
+``--estimator-form`` or ``--estimator`` are set), and prints the table. A run already in that file (same N, seed and
+mode) is not run again. Each run's record holds its settings, seed, code version (the git commit), score curve (the
+bed's score is exact: no episodes are sampled), gradient statistics after every rollout, and CPU time.
 """
 
 from __future__ import annotations
@@ -76,6 +76,8 @@ class BedQDeco(QDeco):
     bed: CreditBed
     index: int
     mode: str = "critic"
+    #: Joint steps whose rollouts leave the actor still: its advantages are zeroed, the critic still learns.
+    actor_warmup: int = 0
     own_r2: float | None = None
     statistics: list[dict[str, float]]
     team_models: list[BedQDeco]
@@ -101,6 +103,8 @@ class BedQDeco(QDeco):
                 for m in self.team_models
             ).reshape(shape)  # fmt: skip
         buf.advantages = found[self.mode].astype(np.float32)
+        if self.num_timesteps <= self.actor_warmup:
+            buf.advantages[:] = 0.0  # only the entropy bonus moves the actor: the critic learns before it is used
         if self.index == 0:
             self.statistics.append(gradient_statistics(self, obs, actions, found))
         if self.reward_source == "estimate":
@@ -299,6 +303,7 @@ def run(
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
         model.team_models = list(team.models.values())
+        model.actor_warmup = options.get("actor_warmup", 0)
     callback = ScoreCallback(bed)
     start = time.process_time()
     team.learn(budget, callback=[callback])
@@ -424,6 +429,8 @@ def main() -> None:
     parser.add_argument("--critic-architecture", choices=["mlp", "decomposed", "compatible"], default="mlp")
     parser.add_argument("--critic-epochs", type=int, default=0, help="critic-only epochs per rollout")
     parser.add_argument("--critic-input", choices=["state", "obs"], default="state", help="what the critic reads")
+    parser.add_argument("--actor-warmup", type=int, default=0,
+                        help="joint steps whose rollouts train only the critic (zero actor advantages)")  # fmt: skip
     parser.add_argument("--estimator-kappa", type=int, help="estimators read the actions within κ hops (default: all)")
     parser.add_argument("--estimator-form", choices=["joint", "terms"], default="joint",
                         help="the reward estimator: one joint network (the paper's) or per-agent terms")  # fmt: skip
@@ -438,6 +445,7 @@ def main() -> None:
         "estimator_form": args.estimator_form,
         "estimator": args.estimator,
         "critic_input": args.critic_input,
+        **({"actor_warmup": args.actor_warmup} if args.actor_warmup else {}),
     }
     if args.horizon > 1 and "return_exact" in args.modes:
         args.modes.remove("return_exact")  # the exact return is written for bandits only
@@ -449,6 +457,7 @@ def main() -> None:
         + ("" if args.critic_architecture == "mlp" else f"_{args.critic_architecture}")
         + (f"_cep{args.critic_epochs}" if args.critic_epochs else "")
         + ("" if args.critic_input == "state" else f"_{args.critic_input}")
+        + (f"_w{args.actor_warmup}" if args.actor_warmup else "")
         + ("" if args.estimator_kappa is None else f"_k{args.estimator_kappa}")
         + ("" if args.estimator_form == "joint" else f"_{args.estimator_form}")
         + (

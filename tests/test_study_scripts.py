@@ -288,6 +288,28 @@ def test_the_credit_beds_own_direction_r2_is_one_for_the_true_reward_and_not_for
         assert model.probes[1] <= 0.0  # a flat estimate explains none of it
 
 
+@pytest.mark.parametrize("warmup", [0, 10_000])
+def test_the_credit_studys_actor_warmup_zeroes_only_the_actors_advantages(warmup, one_torch_thread):
+    import networkx as nx
+
+    from sb3_deco import DecoTeam
+    from sb3_deco_envs.credit_bed import CreditBed
+
+    credit = load_example("credit_assignment")
+    bed = CreditBed(n_agents=2, horizon=4)
+    team = DecoTeam(credit.BedQDeco, lambda: CreditBed(n_agents=2, horizon=4), nx.cycle_graph(2), n_envs=2, seed=0,
+                    n_steps=16, batch_size=32)  # fmt: skip
+    for i, model in enumerate(team.models.values()):
+        model.bed, model.index, model.mode, model.statistics = bed, i, "critic", []
+        model.team_models, model.actor_warmup = list(team.models.values()), warmup
+    team.learn(64)
+    for model in team.models.values():
+        assert (not model.rollout_buffer.advantages.any()) == (warmup > 0)
+        assert model.rollout_buffer.returns.any()  # the critic's targets are left as they were
+    # The critic's own advantage is still computed and measured against the exact one during the warm-up.
+    assert np.isfinite(team.models["agent_0"].statistics[-1]["corr_critic"])
+
+
 @pytest.mark.scripts
 def test_credit_study_writes_its_record_table_and_figure(tmp_path):
     args = ["--agents", "2", "--seeds", "0", "--modes", "critic", "vdeco", "--budget", "512", "--n-envs", "2"]
