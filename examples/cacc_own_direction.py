@@ -69,27 +69,25 @@ def measure(folder: str, n_steps: int) -> dict[str, Any] | None:
     }  # fmt: skip
 
 
-def summarise(measured: list[dict[str, Any]]) -> list[list[str]]:
-    """:return: per (scenario, learner): seeds, the median's and the minimum's mean ± SE over seeds"""
+def summarise(scored: list[dict[str, Any]]) -> list[list[str]]:
+    """:return: per (scenario, learner) of the runs with a score: seeds, the median's and the minimum's mean ± SE"""
     rows = []
-    for scenario, variant in sorted({(m["scenario"], m["variant"]) for m in measured}):
-        mine = [m for m in measured if (m["scenario"], m["variant"]) == (scenario, variant) and m["median"] is not None]
-        if not mine:
-            continue
+    for scenario, variant in sorted({(m["scenario"], m["variant"]) for m in scored}):
+        mine = [m for m in scored if (m["scenario"], m["variant"]) == (scenario, variant)]
         rows.append([scenario, mine[0]["label"], str(len(mine)), fmt_mean_se([m["median"] for m in mine]),
                      fmt_mean_se([m["min"] for m in mine])])  # fmt: skip
     return rows
 
 
-def plot(measured: list[dict[str, Any]], path: str) -> None:
+def plot(scored: list[dict[str, Any]], path: str) -> None:
     """Each vehicle's ``1 − R²`` (the squared error of the predicted effects over the effects' own square), on a log
     scale, one marker per seed, one panel per scenario: 1 is an estimate that predicts no effect."""
-    scenarios = sorted({m["scenario"] for m in measured})
+    scenarios = sorted({m["scenario"] for m in scored})
     fig, axes = plt.subplots(1, len(scenarios), figsize=(7 * len(scenarios), 4), squeeze=False)
     for ax, scenario in zip(axes[0], scenarios, strict=True):
-        labels = sorted({m["label"] for m in measured if m["scenario"] == scenario})
+        labels = sorted({m["label"] for m in scored if m["scenario"] == scenario})
         for k, label in enumerate(labels):
-            mine = [m for m in measured if (m["scenario"], m["label"]) == (scenario, label) and m["median"] is not None]
+            mine = [m for m in scored if (m["scenario"], m["label"]) == (scenario, label)]
             for j, m in enumerate(mine):
                 values = [1 - v for v in m["per_agent"].values()]
                 ax.scatter(np.arange(len(values)) + 0.15 * k, values, s=14, color=f"C{k}",
@@ -115,7 +113,8 @@ def main() -> None:
     measured = [m for m in (measure(f, args.n_steps) for f in folders) if m is not None]
     if not measured:
         raise SystemExit(f"no saved team with a reward estimator under {args.runs}")
-    rows = summarise(measured)
+    scored = [m for m in measured if m["median"] is not None]  # None: no vehicle's draws moved r̄
+    rows = summarise(scored)
     header = ["scenario", "learner", "seeds", "median over vehicles", "minimum over vehicles"]
     print(" | ".join(header))
     for row in rows:
@@ -124,7 +123,7 @@ def main() -> None:
     cpu = sum(m["cpu_seconds"] for m in measured)
     record = {"runs": measured, "rows": rows, "cpu_s": cpu, "code": code_version()}
     write_json(os.path.join(args.out, "cacc_own_direction.json"), record)
-    plot(measured, os.path.join(args.out, "cacc_own_direction.png"))
+    plot(scored, os.path.join(args.out, "cacc_own_direction.png"))
     print(f"\nCPU time {cpu / 60:.1f} min; wrote {args.out}/cacc_own_direction.json and .png")
 
 
