@@ -30,11 +30,12 @@ For every agent count N the script trains one Q-Deco team per advantage and seed
     python examples/credit_assignment.py --agents 2 4 --seeds 0 --budget 2048 --out /tmp/credit   # a smoke run
 
 Writes ``credit_<action>_<coupling>_h<horizon>.json`` and ``.png`` to ``--out`` (with ``_r<rounds>``,
-``_<architecture>``, ``_cep<k>``, ``_obs``, ``_w<steps>``, ``_k<κ>``, ``_terms`` or ``_e<hash>`` when ``--rounds``,
-``--critic-architecture``, ``--critic-epochs``, ``--critic-input``, ``--actor-warmup``, ``--estimator-kappa``,
-``--estimator-form`` or ``--estimator`` are set), and prints the table. A run already in that file (same N, seed and
-mode) is not run again. Each run's record holds its settings, seed, code version (the git commit), score curve (the
-bed's score is exact: no episodes are sampled), gradient statistics after every rollout, and CPU time.
+``_<architecture>``, ``_cep<k>``, ``_obs``, ``_w<steps>``, ``_g<γ>``, ``_avg``, ``_k<κ>``, ``_terms`` or ``_e<hash>``
+when ``--rounds``, ``--critic-architecture``, ``--critic-epochs``, ``--critic-input``, ``--actor-warmup``, ``--gamma``,
+``--objective``, ``--estimator-kappa``, ``--estimator-form`` or ``--estimator`` are set), and prints the table. A
+run already in that file (same N, seed and mode) is not run again. Each run's record holds its settings, seed, code
+version (the git commit), score curve (the bed's score is exact: no episodes are sampled), gradient statistics after
+every rollout, and CPU time.
 """
 
 from __future__ import annotations
@@ -299,7 +300,8 @@ def run(
                     seed=seed, consensus={"rounds": rounds}, config={"estimator_kappa": options["estimator_kappa"]},
                     estimator={"form": options["estimator_form"], **options["estimator"]},
                     critic_epochs=options["critic_epochs"], critic_input=options.get("critic_input", "state"),
-                    policy_kwargs=policy_kwargs, **PRESET)  # fmt: skip
+                    policy_kwargs=policy_kwargs, gamma=options.get("gamma", 0.99),
+                    objective=options.get("objective", "discounted"), **PRESET)  # fmt: skip
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
         model.team_models = list(team.models.values())
@@ -431,6 +433,10 @@ def main() -> None:
     parser.add_argument("--critic-input", choices=["state", "obs"], default="state", help="what the critic reads")
     parser.add_argument("--actor-warmup", type=int, default=0,
                         help="joint steps whose rollouts train only the critic (zero actor advantages)")  # fmt: skip
+    parser.add_argument("--gamma", type=float, default=0.99,
+                        help="the learners' discount (suffix _g<gamma> unless the library's 0.99)")  # fmt: skip
+    parser.add_argument("--objective", choices=["discounted", "average"], default="discounted",
+                        help="the learners' objective (suffix _avg for the average reward)")  # fmt: skip
     parser.add_argument("--estimator-kappa", type=int, help="estimators read the actions within κ hops (default: all)")
     parser.add_argument("--estimator-form", choices=["joint", "terms"], default="joint",
                         help="the reward estimator: one joint network (the paper's) or per-agent terms")  # fmt: skip
@@ -446,6 +452,8 @@ def main() -> None:
         "estimator": args.estimator,
         "critic_input": args.critic_input,
         **({"actor_warmup": args.actor_warmup} if args.actor_warmup else {}),
+        **({"gamma": args.gamma} if args.gamma != 0.99 else {}),
+        **({"objective": args.objective} if args.objective != "discounted" else {}),
     }
     if args.horizon > 1 and "return_exact" in args.modes:
         args.modes.remove("return_exact")  # the exact return is written for bandits only
@@ -458,6 +466,8 @@ def main() -> None:
         + (f"_cep{args.critic_epochs}" if args.critic_epochs else "")
         + ("" if args.critic_input == "state" else f"_{args.critic_input}")
         + (f"_w{args.actor_warmup}" if args.actor_warmup else "")
+        + (f"_g{args.gamma:g}" if args.gamma != 0.99 else "")
+        + ("_avg" if args.objective == "average" else "")
         + ("" if args.estimator_kappa is None else f"_k{args.estimator_kappa}")
         + ("" if args.estimator_form == "joint" else f"_{args.estimator_form}")
         + (

@@ -310,6 +310,25 @@ def test_the_credit_studys_actor_warmup_zeroes_only_the_actors_advantages(warmup
     assert np.isfinite(team.models["agent_0"].statistics[-1]["corr_critic"])
 
 
+def test_the_credit_studys_gamma_and_objective_reach_every_learner(monkeypatch, one_torch_thread):
+    credit = load_example("credit_assignment")
+    teams = []
+
+    class Recorded(credit.DecoTeam):  # type: ignore[name-defined]
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            teams.append(self)
+
+    monkeypatch.setattr(credit, "DecoTeam", Recorded)
+    options = {"critic_architecture": "mlp", "critic_epochs": 0, "estimator_kappa": None, "estimator_form": "terms",
+               "estimator": {}}  # fmt: skip
+    for chosen in (options, {**options, "gamma": 0.5, "objective": "average"}):
+        credit.run({"n_agents": 2, "horizon": 4}, "critic", 0, 128, 2, 1, chosen)
+        models = teams[-1].models.values()
+        expected = (chosen.get("gamma", 0.99), chosen.get("objective", "discounted"))
+        assert {(m.gamma, m.objective) for m in models} == {expected}
+
+
 @pytest.mark.scripts
 def test_credit_study_writes_its_record_table_and_figure(tmp_path):
     args = ["--agents", "2", "--seeds", "0", "--modes", "critic", "vdeco", "--budget", "512", "--n-envs", "2"]
