@@ -185,6 +185,41 @@ def credit_variants(load: Load, markdown: Markdown) -> str:
     return markdown(header, rows)
 
 
+#: The 4-step variant's objectives: the discount γ (0.99 is the library's, the record without a tag) or the paper's
+#: average reward (no discount), and the record's tag before ``_terms``.
+OBJECTIVES = {"0.01": "_g0.01", "0.5": "_g0.5", "0.9": "_g0.9", "0.99": "", "none (average reward)": "_avg"}
+#: The critics of that sweep, by the suffix their records carry before the objective's tag.
+OBJECTIVE_CRITICS = {"": "state critic", "_decomposed_cep4": "decomposed state critic, 4 critic-only epochs"}
+
+
+def credit_objectives(load: Load, markdown: Markdown) -> str:
+    """
+    The 4-step variant, Q-Deco on the terms at each discount γ and on the average reward, beside the exact advantage.
+    The bed's dynamics ignore the actions, so its exact advantage is the same whatever the objective (its runs are at
+    the library's 0.99); what the objective changes is what the critic has to learn besides the own action's effect.
+    """
+    stem = "credit_discrete_own_h4"
+    exact = [r for r in load(os.path.join(FOLDER, stem))["runs"] if r["mode"] == "exact"]
+    exact_finals = [r["final_score"] for r in exact]
+    budget = int(exact[0]["budget"])
+    rows = [[ADVANTAGES["exact"], "any", str(exact[0]["n_agents"]), str(len(exact)), _steps(exact, budget),
+             fmt_mean_se(exact_finals), "", ""]]  # fmt: skip
+    for suffix, label in OBJECTIVE_CRITICS.items():
+        for gamma, tag in OBJECTIVES.items():
+            try:
+                record = load(os.path.join(FOLDER, f"{stem}{suffix}{tag}_terms"))
+            except FileNotFoundError:
+                continue
+            runs = [r for r in record["runs"] if r["mode"] == "critic"]
+            finals = [r["final_score"] for r in runs]
+            rows.append([f"Q-Deco, per-agent terms, {label}", gamma, str(runs[0]["n_agents"]), str(len(runs)),
+                         _steps(runs, budget), fmt_mean_se(finals), _own_r2(runs),
+                         _difference(finals, exact_finals)])  # fmt: skip
+    header = ["learner", "γ", "N", "seeds", "joint steps to 0.9 (reached)", "final score", "own-direction R²",
+              "final score − exact's, ± SE [95 % interval]"]  # fmt: skip
+    return markdown(header, rows)
+
+
 def _advantage_runs(stem: str, load: Load) -> dict[str, list[dict]]:
     """
     :return: advantage -> its runs in the joint-estimator record ``stem`` of :data:`FOLDER` and of :data:`RERUN`

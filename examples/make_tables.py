@@ -25,9 +25,12 @@ import benchmark_tables as bt
 import credit_tables
 import numpy as np
 from spread_tables import (
+    CRITIC_LABELS,
+    CRITIC_RECORD,
     PRESET_COMPARISONS,
     PRESET_RECORD,
     readme_spread,
+    spread_critic_paired,
     spread_search_effect,
     spread_searched,
     spread_searched_paired,
@@ -84,6 +87,7 @@ CACC_LABELS = {
     "qdeco_k_eq5": "Q-Deco, κ-hop, Eq. 5 as written",
     "qdeco_terms": "Q-Deco, per-agent terms (κ = 1)",
     "vdeco_terms": "V-Deco, per-agent terms (κ = 1)",
+    "qdeco_terms_dc4": "Q-Deco, per-agent terms (κ = 1), decomposed critic, 4 critic-only epochs",
 }
 CACC_METRICS = ("team_return", "collided", "headway_error", "speed_error", "rbar")
 CACC_REFERENCES = {
@@ -100,7 +104,8 @@ CACC_COMPARISONS = [
     for other in ("decentral", "central", "independent", "independent_nbr", "deco_k")
 ] + [("qdeco", "vindependent"), ("qdeco", "qdeco_eq5"), ("qdeco_eq5", "qdecentral"), ("qdeco_k", "qdeco_k_eq5")]
 CACC_COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco"), ("qdeco_terms", "vindependent"),
-                     ("vdeco_terms", "vindependent")]  # fmt: skip
+                     ("vdeco_terms", "vindependent"), ("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"),
+                     ("qdeco_terms_dc4", "vindependent")]  # fmt: skip
 
 
 def _cacc_runs(scenario: str) -> dict[tuple[str, int], dict]:
@@ -386,6 +391,7 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
         lambda: credit_tables.credit_forms_differences(load_record, markdown),
     ),
     "credit-variants": ("docs/studies/credit.md", lambda: credit_tables.credit_variants(load_record, markdown)),
+    "credit-objectives": ("docs/studies/credit.md", lambda: credit_tables.credit_objectives(load_record, markdown)),
     "credit-variants-differences": (
         "docs/studies/credit.md",
         lambda: credit_tables.credit_variants_differences(load_record, markdown),
@@ -393,6 +399,11 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "estimator-cost": ("docs/studies/credit.md", lambda: credit_tables.estimator_cost(load_record, markdown)),
     "spread-searched": ("docs/studies/spread.md", lambda: spread_searched(load_record, markdown)),
     "spread-searched-paired": ("docs/studies/spread.md", lambda: spread_searched_paired(load_record, markdown)),
+    "spread-critic": (
+        "docs/studies/spread.md",
+        lambda: spread_searched(load_record, markdown, CRITIC_RECORD, CRITIC_LABELS),
+    ),
+    "spread-critic-paired": ("docs/studies/spread.md", lambda: spread_critic_paired(load_record, markdown)),
     "spread-search-effect": ("docs/studies/spread.md", lambda: spread_search_effect(load_record, markdown)),
     "spread-preset": ("docs/studies/spread.md", lambda: spread_searched(load_record, markdown, PRESET_RECORD)),
     "spread-preset-paired": (

@@ -60,6 +60,11 @@ COMPARISONS = [
 PRESET_COMPARISONS = [("qdeco", "qindependent"), ("qdeco", "vindependent"), ("qindependent", "vindependent")]
 Q_ADVANTAGE_COMPARISONS = [("qdeco", "qdeco_eq5")]
 BASELINE = "vindependent"
+#: Q-Deco on the terms with the decomposed critic and 4 critic-only epochs, at Q-Deco's searched settings otherwise
+#: (``spread_paper.py --critic-architecture decomposed --critic-epochs 4``); its runs pair with those of RECORD.
+CRITIC_RECORD = "spread_searched_dc4"
+CRITIC_LABELS = {"qdeco_terms": "Q-Deco, per-agent terms, decomposed critic, 4 critic-only epochs"}
+CRITIC_COMPARED = ("qdeco_terms", "qdeco", "vindependent")
 
 
 def runs(load: Load, record: str = RECORD) -> dict[str, dict[int, dict]]:
@@ -92,12 +97,12 @@ def _interval(values: list[float]) -> str:
     return f"[{fmt(low)}, {fmt(high)}]"
 
 
-def spread_searched(load: Load, markdown: Markdown, record: str = RECORD) -> str:
-    """Every learner of ``record``: its final return over seeds, its gain over uniform random, its return acting
-    with the policies' modes, its estimator's R², its CPU time."""
+def spread_searched(load: Load, markdown: Markdown, record: str = RECORD, labels: dict[str, str] = LABELS) -> str:
+    """Every learner of ``record`` (``labels`` names them): its final return over seeds, its gain over uniform
+    random, its return acting with the policies' modes, its estimator's R², its CPU time."""
     by_variant = runs(load, record)
     rows = []
-    for variant, label in LABELS.items():
+    for variant, label in labels.items():
         if variant not in by_variant:
             continue
         mine = by_variant[variant]
@@ -124,6 +129,20 @@ def spread_searched_paired(
         if a in by_variant and b in by_variant:
             diffs, sa, sb = paired(by_variant[a], by_variant[b])
             rows.append([f"{LABELS[a]} − {LABELS[b]}", str(len(diffs)), *difference_cells(diffs, sa, sb)])
+    header = ["A − B", "seeds", "per training seed", "mean ± SE", "95 % interval", "P(A > B)"]
+    return markdown(header, rows)
+
+
+def spread_critic_paired(load: Load, markdown: Markdown) -> str:
+    """Q-Deco on the terms with the decomposed critic and critic-only epochs (:data:`CRITIC_RECORD`) against the
+    learners of :data:`RECORD`, paired per training seed on the shared evaluation episodes."""
+    mine = runs(load, CRITIC_RECORD)["qdeco_terms"]
+    others = runs(load)
+    rows = []
+    for other in CRITIC_COMPARED:
+        diffs, sa, sb = paired(mine, others[other])
+        rows.append([f"{CRITIC_LABELS['qdeco_terms']} − {LABELS[other]}", str(len(diffs)),
+                     *difference_cells(diffs, sa, sb)])  # fmt: skip
     header = ["A − B", "seeds", "per training seed", "mean ± SE", "95 % interval", "P(A > B)"]
     return markdown(header, rows)
 
