@@ -27,6 +27,9 @@ LEARNERS = {
     ("_terms", "critic"): "Q-Deco, per-agent terms",
     ("_obs_terms", "critic"): "Q-Deco, per-agent terms, critic on the own observation",
     ("_decomposed_cep4_terms", "critic"): "Q-Deco, per-agent terms, decomposed state critic, 4 critic-only epochs",
+    ("_decomposed_cep4_avg_terms", "critic"): (
+        "Q-Deco, per-agent terms, decomposed state critic, 4 critic-only epochs, average reward"
+    ),
     ("", "vdeco"): "V-Deco, joint estimator (the paper's)",
     ("_terms", "vdeco"): "V-Deco, per-agent terms",
     ("_obs_terms", "vdeco"): "V-Deco, per-agent terms, critic on the own observation",
@@ -126,8 +129,9 @@ def credit_forms(load: Load, markdown: Markdown) -> str:
 
 
 #: The differences of final scores the tables give: the terms against the paper's estimator and the exact advantage,
-#: the observation critic and the decomposed state critic against the plain state critic and the exact advantage, and
-#: V-Deco's observation critic against V-Deco on the state and the exact advantage.
+#: the observation critic and the decomposed state critic against the plain state critic and the exact advantage, the
+#: decomposed critic on the average reward against the exact advantage and the same critic discounted, and V-Deco's
+#: observation critic against V-Deco on the state and the exact advantage.
 PAIRS = [
     (("_terms", "critic"), ("", "critic")),
     (("_terms", "critic"), ("", "exact")),
@@ -135,6 +139,8 @@ PAIRS = [
     (("_obs_terms", "critic"), ("_terms", "critic")),
     (("_decomposed_cep4_terms", "critic"), ("", "exact")),
     (("_decomposed_cep4_terms", "critic"), ("_terms", "critic")),
+    (("_decomposed_cep4_avg_terms", "critic"), ("", "exact")),
+    (("_decomposed_cep4_avg_terms", "critic"), ("_decomposed_cep4_terms", "critic")),
     (("_terms", "vdeco"), ("", "vdeco")),
     (("_obs_terms", "vdeco"), ("", "exact")),
     (("_obs_terms", "vdeco"), ("_terms", "vdeco")),
@@ -368,7 +374,7 @@ def plot_forms(load: Load, path: str) -> None:
     runs = _runs("credit_discrete_own_h1", load)
     agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
     fig, axes = plt.subplots(2, len(agents), figsize=(3.6 * len(agents), 5.6), sharex=True, squeeze=False)
-    colours = dict(zip(LEARNERS, ("C2", "C0", "C1", "C3", "C6", "C4", "C5", "C7"), strict=True))
+    colours = dict(zip(LEARNERS, ("C2", "C0", "C1", "C3", "C6", "C8", "C4", "C5", "C7"), strict=True))
     for col, n in enumerate(agents):
         for key, label in LEARNERS.items():
             mine = [r for r in runs.get(key, []) if r["n_agents"] == n]

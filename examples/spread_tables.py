@@ -140,6 +140,11 @@ def spread_critic_paired(load: Load, markdown: Markdown) -> str:
     others = runs(load)
     rows = []
     for other in CRITIC_COMPARED:
+        # Two records pair only on the same evaluation episodes (reset seeds ``eval_seed + k``).
+        shared = set(mine) & set(others[other])
+        episodes = {(r[k]["eval_seed"], len(r[k]["episode_returns"])) for r in (mine, others[other]) for k in shared}
+        if len(episodes) != 1:
+            raise ValueError(f"{CRITIC_RECORD} and {RECORD} evaluated {other} on other episodes: they do not pair")
         diffs, sa, sb = paired(mine, others[other])
         rows.append([f"{CRITIC_LABELS['qdeco_terms']} − {LABELS[other]}", str(len(diffs)),
                      *difference_cells(diffs, sa, sb)])  # fmt: skip

@@ -131,3 +131,14 @@ def test_every_results_table_is_generated_from_records():
     }
     assert {page: headers for page, headers in stray.items() if headers} == {}
     assert hand_written_tables() == {page: headers for page, headers in NOT_RESULTS.items()}
+
+
+def test_the_spread_critic_runs_pair_only_on_the_episodes_of_the_runs_they_join():
+    spread_tables = load_example("spread_tables")
+    kept = {name: tables.load_record(name) for name in (spread_tables.RECORD, spread_tables.CRITIC_RECORD)}
+    assert "not resolved" in spread_tables.spread_critic_paired(kept.__getitem__, tables.markdown)
+    moved = {**kept[spread_tables.CRITIC_RECORD]}
+    moved["runs"] = [{**run, "eval_seed": run["eval_seed"] + 1} for run in moved["runs"]]
+    load = {**kept, spread_tables.CRITIC_RECORD: moved}.__getitem__
+    with pytest.raises(ValueError, match="do not pair"):
+        spread_tables.spread_critic_paired(load, tables.markdown)
