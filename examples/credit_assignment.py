@@ -300,8 +300,8 @@ def run(
                     seed=seed, consensus={"rounds": rounds}, config={"estimator_kappa": options["estimator_kappa"]},
                     estimator={"form": options["estimator_form"], **options["estimator"]},
                     critic_epochs=options["critic_epochs"], critic_input=options.get("critic_input", "state"),
-                    policy_kwargs=policy_kwargs, gamma=options.get("gamma", 0.99),
-                    objective=options.get("objective", "discounted"), **PRESET)  # fmt: skip
+                    policy_kwargs=policy_kwargs, **{k: options[k] for k in ("gamma", "objective") if k in options},
+                    **PRESET)  # fmt: skip
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
         model.team_models = list(team.models.values())
