@@ -78,17 +78,20 @@ VARIANTS: dict[str, tuple[str, str, bool, bool]] = {
     "qdeco_terms": ("Q-Deco, per-agent terms", "QDeco", False, False),
     "vdeco_terms": ("V-Deco, per-agent terms", "VDeco", False, False),
     "qdeco_terms_dc4": ("Q-Deco, per-agent terms, decomposed critic, 4 critic-only epochs", "QDeco", False, False),
+    "qdeco_terms_qest": ("Q-Deco, per-agent terms, the step from the estimate", "QDeco", False, False),
 }
 #: Each variant's learner options beyond the presets: Eq. 5 with the critic's own Q(s, a^i) as its first term; the
-#: state-value-plus-own-action-advantage critic with 4 critic-only epochs per rollout.
+#: state-value-plus-own-action-advantage critic with 4 critic-only epochs per rollout; the step's counterfactual from
+#: the reward estimate and the critic for what follows (``q_advantage="estimate"``).
 OPTIONS: dict[str, dict[str, Any]] = {
     "qdeco_eq5": {"q_advantage": "critic"},
     "qdeco_k_eq5": {"q_advantage": "critic"},
     "qdeco_terms_dc4": {"policy_kwargs": {"critic_architecture": "decomposed"}, "critic_epochs": 4},
+    "qdeco_terms_qest": {"q_advantage": "estimate"},
 }
 #: The variants whose reward estimate is a sum of per-agent terms (``EstimatorConfig(form="terms")``, the terms
 #: reading the vehicles within ``--kappa`` hops): their fit is the form's own (Adam), not the joint preset's SGD.
-TERMS = ("qdeco_terms", "vdeco_terms", "qdeco_terms_dc4")
+TERMS = ("qdeco_terms", "vdeco_terms", "qdeco_terms_dc4", "qdeco_terms_qest")
 #: Deco against its counterparts, paired per seed on the evaluation episodes.
 COMPARISONS = [
     (f"{f}deco", f"{f}{other}")
@@ -97,6 +100,7 @@ COMPARISONS = [
 ] + [("qdeco", "qdeco_eq5"), ("qdeco_eq5", "qdecentral"), ("qdeco_k", "qdeco_k_eq5")]
 COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco")]
 COMPARISONS += [("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"), ("qdeco_terms_dc4", "vindependent")]
+COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
 #: One preset for every learner (the library's Spread preset; 128 steps x 8 copies per rollout).
 PRESET: dict[str, Any] = dict(
     n_steps=128, batch_size=256, n_epochs=4, learning_rate=3e-4, critic_learning_rate=1e-3,

@@ -86,10 +86,14 @@ class BedQDeco(QDeco):
     def finish_rollout(self) -> None:
         buf = self.rollout_buffer
         found = {}
-        for source in ("critic", "return"):
-            self.q_advantage = source
+        if self.q_advantage == "estimate":  # its critic learns only what follows the step: one advantage
             super().finish_rollout()
-            found[source] = buf.advantages.copy()
+            found["critic"] = buf.advantages.copy()
+        else:
+            for source in ("critic", "return"):
+                self.q_advantage = source
+                super().finish_rollout()
+                found[source] = buf.advantages.copy()
         if self.reward_source == "team":  # this team's critic learns from r̄ itself
             found = {"critic_team": found["critic"]}
         states = buf.flat("states").reshape(-1, self.bed.n_agents, self.bed.n_states).argmax(axis=2)
@@ -301,6 +305,8 @@ def run(
                     estimator={"form": options["estimator_form"], **options["estimator"]},
                     critic_epochs=options["critic_epochs"], critic_input=options.get("critic_input", "state"),
                     policy_kwargs=policy_kwargs, **{k: options[k] for k in ("gamma", "objective") if k in options},
+                    **({"q_advantage": options["q_advantage"]} if mode == "critic" and "q_advantage" in options
+                       else {}),
                     **PRESET)  # fmt: skip
     for i, model in enumerate(team.models.values()):
         model.bed, model.index, model.mode, model.statistics = bed, i, mode, []
@@ -437,6 +443,9 @@ def main() -> None:
                         help="the learners' discount (suffix _g<gamma> unless the library's 0.99)")  # fmt: skip
     parser.add_argument("--objective", choices=["discounted", "average"], default="discounted",
                         help="the learners' objective (suffix _avg for the average reward)")  # fmt: skip
+    parser.add_argument("--q-advantage", choices=["critic", "estimate"], default="critic",
+                        help="the critic mode's Q̃^i: the critic's, or the estimate's step plus the critic's future "
+                        "(suffix _qest)")  # fmt: skip
     parser.add_argument("--estimator-kappa", type=int, help="estimators read the actions within κ hops (default: all)")
     parser.add_argument("--estimator-form", choices=["joint", "terms"], default="joint",
                         help="the reward estimator: one joint network (the paper's) or per-agent terms")  # fmt: skip
@@ -454,6 +463,7 @@ def main() -> None:
         **({"actor_warmup": args.actor_warmup} if args.actor_warmup else {}),
         **({"gamma": args.gamma} if args.gamma != 0.99 else {}),
         **({"objective": args.objective} if args.objective != "discounted" else {}),
+        **({"q_advantage": args.q_advantage} if args.q_advantage != "critic" else {}),
     }
     if args.horizon > 1 and "return_exact" in args.modes:
         args.modes.remove("return_exact")  # the exact return is written for bandits only
@@ -468,6 +478,7 @@ def main() -> None:
         + (f"_w{args.actor_warmup}" if args.actor_warmup else "")
         + (f"_g{args.gamma:g}" if args.gamma != 0.99 else "")
         + ("_avg" if args.objective == "average" else "")
+        + ("_qest" if args.q_advantage == "estimate" else "")
         + ("" if args.estimator_kappa is None else f"_k{args.estimator_kappa}")
         + ("" if args.estimator_form == "joint" else f"_{args.estimator_form}")
         + (

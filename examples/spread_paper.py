@@ -331,7 +331,7 @@ def main() -> None:
     parser.add_argument("--reward-mode", choices=["private", "nearest", "shared"], default="private")
     parser.add_argument(
         "--q-advantage",
-        choices=["auto", "critic", "return"],
+        choices=["auto", "critic", "return", "estimate"],
         default="auto",
         help="Q variants' advantage (use its own --out)",
     )

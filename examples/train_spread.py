@@ -148,7 +148,7 @@ CHOICES = {
     "preset": list(PRESETS),
     "reward_mode": list(spread.REWARD_MODES),
     "env_backend": ["vector", "mpe2"],
-    "q_advantage": ["auto", "critic", "return"],
+    "q_advantage": ["auto", "critic", "return", "estimate"],
     "critic_architecture": ["mlp", "decomposed", "compatible"],
     "estimator_form": ["joint", "terms"],
 }

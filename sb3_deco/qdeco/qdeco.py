@@ -35,6 +35,16 @@ class QDeco(DecoOnPolicyAlgorithm):
     ``"critic"``; on discrete Spread ``"critic"`` gained less than ``"return"``, and the joint critics' teams
     ended below the random policy; on the credit bed the two were level (docs/decisions.md has the numbers).
 
+    ``q_advantage="estimate"`` (not the paper's) splits ``Q̃^i(s, a^i)`` at the step: the reward estimate gives the
+    step's own counterfactual and the critic ``F^i(s, a^i)`` learns only what follows, from the targets
+    ``y − r̂`` of the same TD(λ) returns ``y``::
+
+        Ã^i = [r̂(s, a) − Σ_b π^i(b | o) r̂(s, (b, a^{-i}))] + [F^i(s, a^i) − Σ_b π^i(b | o) F^i(s, b)]
+
+    the other agents' actions as they were taken (COMA's counterfactual, on the estimate rather than on a critic).
+    With the per-agent terms (``EstimatorConfig(form="terms")``) the first bracket holds only the terms agent i's
+    action enters. The bootstraps read a joint action drawn at the next state, as the joint critics' do.
+
     What is Q-Deco's own is :meth:`finish_rollout`: the critic's targets and Eq. 5's advantages. SB3's ``train()``
     then reads them, the same for every variant:
     :meth:`~sb3_deco.common.agent.base_algorithm.DecoOnPolicyAlgorithm.train`, whose loop is
@@ -101,21 +111,45 @@ class QDeco(DecoOnPolicyAlgorithm):
         """
         assert joint is not None
         s, a = self._tensor(states), self._tensor(joint)
-        n = len(s)
+        rows, probs = self._counterfactual_joint_actions(a, distribution)
+        k = probs.shape[1]
+        q_all = self.policy.critic_values(th.cat([s.repeat_interleave(k, dim=0), rows], dim=1)).reshape(len(s), k)
+        baseline = counterfactual_baseline(q_all, probs)
+        taken = self.policy.critic_values(th.cat([s, a], dim=1)).squeeze(1) if with_taken else None
+        return taken, baseline
+
+    def _counterfactual_joint_actions(self, joint: th.Tensor, distribution: Any) -> tuple[th.Tensor, th.Tensor]:
+        """
+        :param joint: ``(n, joint_action_dim)`` flat joint actions ``a``
+        :param distribution: ``π^i`` at the agent's observations
+        :return: ``(n · k, joint_action_dim)`` the joint actions ``(b, a^{-i})`` (row ``r`` of sample ``r // k``) and
+            ``(n, k)`` the weights of the ``b``: every own action with its probability ``π^i(b | o)`` for Discrete
+            actions, ``k = n_baseline_samples`` draws from ``π^i`` weighted ``1/k`` otherwise
+        """
+        n = len(joint)
         if isinstance(self.action_space, spaces.Discrete):
             k = int(self.action_space.n)
-            own = th.eye(k, device=a.device).repeat(n, 1)  # row r: own action r % k
+            own = th.eye(k, device=joint.device).repeat(n, 1)  # row r: own action r % k
             probs = distribution.distribution.probs
         else:
             k = self.n_baseline_samples
             draws = th.stack([distribution.sample() for _ in range(k)], dim=1)  # (n, k, ...)
             own = self.encode_own_actions(draws.reshape(n * k, *draws.shape[2:]))
-            probs = th.full((n, k), 1.0 / k, device=a.device)
-        rows = self.substitute_own_action(a.repeat_interleave(k, dim=0), own)
-        q_all = self.policy.critic_values(th.cat([s.repeat_interleave(k, dim=0), rows], dim=1)).reshape(n, k)
-        baseline = counterfactual_baseline(q_all, probs)
-        taken = self.policy.critic_values(th.cat([s, a], dim=1)).squeeze(1) if with_taken else None
-        return taken, baseline
+            probs = th.full((n, k), 1.0 / k, device=joint.device)
+        return self.substitute_own_action(joint.repeat_interleave(k, dim=0), own), probs
+
+    def _estimate_baseline(self, states: np.ndarray, obs: np.ndarray, joint: np.ndarray) -> np.ndarray:
+        """
+        :return: ``(n,)`` the estimate's counterfactual baseline ``Σ_b π^i(b | o) r̂^i(s, (b, a^{-i}))``, the other
+            agents' actions as they were
+        """
+        assert self.estimator is not None
+        with th.no_grad():
+            distribution = self.policy.get_distribution(self._tensor(obs))
+            rows, probs = self._counterfactual_joint_actions(self._tensor(joint), distribution)
+        k = probs.shape[1]
+        r_all = self.estimator.team_estimate(np.repeat(states, k, axis=0), rows.cpu().numpy(), self.mu)
+        return (r_all.reshape(len(states), k) * probs.cpu().numpy()).sum(axis=1)
 
     def _joint_compatible_q_and_baseline(
         self, states: np.ndarray, z: th.Tensor | None
@@ -135,6 +169,19 @@ class QDeco(DecoOnPolicyAlgorithm):
         terms = critic.advantage(s) * z
         q_taken = value + terms.sum(dim=1)
         return q_taken, q_taken - terms[:, self._own_block].sum(dim=1)
+
+    @property
+    def _splits_step(self) -> bool:
+        """Whether ``Q̃^i`` is split into the estimate of the step's reward and a critic of what follows."""
+        return self.q_advantage == "estimate"
+
+    def _expected_q(self, states: np.ndarray, obs: np.ndarray, joint: np.ndarray | None) -> np.ndarray:
+        """:return: ``(n,)`` ``Σ_b π^i(b | o) Q̃^i(s, b)``, the bootstrap at the states given"""
+        value = self._q_and_baseline(states, obs, joint, None)[1].cpu().numpy()
+        if self._splits_step:
+            assert joint is not None
+            value = value + self._shift_reward(self._estimate_baseline(states, obs, joint))
+        return value
 
     def finish_rollout(self) -> None:
         buf = self.rollout_buffer
@@ -159,26 +206,30 @@ class QDeco(DecoOnPolicyAlgorithm):
         # Eq. 5: the truncated counterfactual advantage.
         advantages = (q_taken_t - baseline).cpu().numpy().reshape(shape)
         q_taken = q_taken_t.cpu().numpy().reshape(shape)
-        rewards = self._shift_reward(self._training_rewards())
+        step_rewards = self._shift_reward(self._training_rewards())
+        rewards, values = step_rewards, q_taken
+        if self._splits_step:
+            # Q̃^i = r̂ + F^i: the critic holds only F^i, the value of what follows the step.
+            values = q_taken + step_rewards
         truncated = buf.flat("truncated")
         if truncated.any():
             boot = np.zeros(truncated.shape[0], dtype=np.float32)
-            boot[truncated] = (
-                self._q_and_baseline(
-                    buf.flat("terminal_states")[truncated],
-                    buf.flat("terminal_obs")[truncated],
-                    buf.flat("terminal_joint_actions")[truncated],
-                    None,
-                )[1]
-                .cpu()
-                .numpy()
+            boot[truncated] = self._expected_q(
+                buf.flat("terminal_states")[truncated],
+                buf.flat("terminal_obs")[truncated],
+                buf.flat("terminal_joint_actions")[truncated],
             )
             rewards = rewards + self._gae_gamma * boot.reshape(shape)
         # SARSA inside the rollout (values are Q of the taken actions); the expected value at its end.
-        last_values = self._q_and_baseline(buf.last_states, buf.last_obs, buf.last_joint_actions, None)[1]
-        _, returns = self._gae(rewards, q_taken, last_values.cpu().numpy())
+        last_values = self._expected_q(buf.last_states, buf.last_obs, buf.last_joint_actions)
+        _, returns = self._gae(rewards, values, last_values)
         buf.returns = returns
-        if self._advantage_source == "return":
+        if self._splits_step:
+            buf.returns, buf.values = returns - step_rewards, q_taken.astype(np.float32)
+            # Eq. 5 with Q̃^i = r̂ + F^i: the estimate's own counterfactual for the step, the critic's for the rest.
+            immediate = step_rewards - self._shift_reward(self._estimate_baseline(states, obs, joint).reshape(shape))
+            advantages = immediate + advantages
+        elif self._advantage_source == "return":
             # Q(s, a^i) of Eq. 5 replaced by its TD(λ) target: the observed r̂ and the next state carry the
             # action's effect, which a Box-action critic's slope in a^i does not resolve (docs/decisions.md).
             advantages = returns - baseline.cpu().numpy().reshape(shape)

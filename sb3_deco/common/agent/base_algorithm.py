@@ -104,7 +104,9 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         counterfactual baseline ``mean_m Q(s, b_m)`` (and for expected-value bootstraps)
     :param q_advantage: Q variants: the first term of Eq. 5's advantage, ``"critic"`` (``Q(s, a^i)``, Eq. 5 as
         written), ``"return"`` (its TD(λ) target) or ``"auto"`` (the library's choice: ``"return"`` for every
-        action type and critic, from the studies in docs/decisions.md; see :class:`~sb3_deco.QDeco`)
+        action type and critic, from the studies in docs/decisions.md; see :class:`~sb3_deco.QDeco`), or
+        ``"estimate"``: ``Q̃^i = r̂ + F^i``, the step's counterfactual from the reward estimate and a critic ``F^i``
+        of what follows (Q-Deco only; not the paper's)
     :param stats_window_size: window of the episode statistics
     :param target_kl: SB3 PPO's KL early stop: the update's epochs end for an agent at the first minibatch whose
         approximate KL to the rollout's policy exceeds ``1.5 * target_kl`` (that minibatch takes no step). None
@@ -283,6 +285,12 @@ class DecoOnPolicyAlgorithm(OnPolicyAlgorithm):
         return self.critic_kind == "q" and not isinstance(self.action_space, spaces.Discrete)
 
     _critic_input_dim = agent_setup.critic_input_dim
+
+    @property
+    def reads_next_joint_action(self) -> bool:
+        """Whether its bootstraps read a joint action at the next state: a joint critic's, and ``Q̃^i = r̂ + F^i``'s
+        with ``q_advantage="estimate"`` (``r̂`` reads the joint action)."""
+        return self.joint_critic or self.q_advantage == "estimate"
 
     @property
     def joint_compatible_critic(self) -> bool:

@@ -35,7 +35,7 @@ OBJECTIVES = ("discounted", "average")
 #: The mixed critics' shared initial value is drawn from the estimator config's ``seed + CRITIC_SEED_OFFSET``.
 CRITIC_SEED_OFFSET = 7919
 CRITIC_INPUTS = ("state", "obs")
-Q_ADVANTAGES = ("auto", "critic", "return")
+Q_ADVANTAGES = ("auto", "critic", "return", "estimate")
 
 
 # ------------------------------------------------------------------ the constructor's checks
@@ -85,6 +85,12 @@ def check_reward_settings(model: BuildingLearner, q_advantage: str) -> None:
         raise ValueError(f"mu_source='estimate' needs a critic trained on R(s, a; λ); {type(model).__name__} has {has}")
     if q_advantage not in Q_ADVANTAGES:
         raise ValueError(f"q_advantage must be one of {Q_ADVANTAGES}, got {q_advantage!r}")
+    on_estimate = model.uses_reward_estimator and model.reward_source == "estimate"
+    if q_advantage == "estimate" and (model.critic_kind != "q" or model.joint_critic or not on_estimate):
+        raise ValueError(
+            "q_advantage='estimate' splits Q̃^i(s, a^i) into the reward estimate of the step and a critic of what "
+            f"follows: it needs a truncated Q critic trained on R(s, a; λ), which {type(model).__name__} has not"
+        )
 
 
 def check_spaces(model: BuildingLearner) -> None:

@@ -55,6 +55,9 @@ class TeamParts(Protocol):
     @property
     def num_timesteps(self) -> int: ...  # pragma: no cover
 
+    @property
+    def reads_next_joint_action(self) -> bool: ...  # pragma: no cover
+
     def _model_env_indices(self) -> list[int]: ...  # pragma: no cover
 
     def _all_actions(self, own: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...  # pragma: no cover
@@ -219,7 +222,7 @@ class TeamLoop:
             if not keep_going:
                 return False
             terminal_joint = None
-            if team.algo_class.joint_critic and step.truncated.any():
+            if team.reads_next_joint_action and step.truncated.any():
                 terminal_joint = self.sample_joint_action(step.terminal_obs)
             for i, (agent, model) in enumerate(team.models.items()):
                 model._update_info_buffer(agent_infos[i], dones)
@@ -294,7 +297,7 @@ class TeamLoop:
             buf = model.rollout_buffer
             buf.last_obs, buf.last_dones = model.model_obs(self.obs[agent]), self.episode_starts
             buf.last_states = model.model_states(self.states)
-        if team.algo_class.joint_critic:
+        if team.reads_next_joint_action:
             # The next joint action is not sampled yet: draw one, for the critics' bootstrap.
             last_joint = self.sample_joint_action(self.obs)
             for model in models:

@@ -197,6 +197,11 @@ class DecoTeam(ClosableTeam):
 
     # ------------------------------------------------------------------ accessors
     @property
+    def reads_next_joint_action(self) -> bool:
+        """Whether the bootstraps read a joint action drawn at the next state (joint critics, ``"estimate"`` Q)."""
+        return any(model.reads_next_joint_action for model in self.models.values())
+
+    @property
     def num_timesteps(self) -> int:
         """Joint env steps taken so far (each agent's ``num_timesteps``)."""
         return next(iter(self.models.values())).num_timesteps
