@@ -30,6 +30,12 @@ LEARNERS = {
     ("_decomposed_cep4_avg_terms", "critic"): (
         "Q-Deco, per-agent terms, decomposed state critic, 4 critic-only epochs, average reward"
     ),
+    ("_decomposed_qest_terms", "critic"): (
+        "Q-Deco, per-agent terms, decomposed state critic, the step from the estimate"
+    ),
+    ("_decomposed_qest", "critic"): (
+        "Q-Deco, joint estimator (the paper's), decomposed state critic, the step from the estimate"
+    ),
     ("", "vdeco"): "V-Deco, joint estimator (the paper's)",
     ("_terms", "vdeco"): "V-Deco, per-agent terms",
     ("_obs_terms", "vdeco"): "V-Deco, per-agent terms, critic on the own observation",
@@ -130,8 +136,9 @@ def credit_forms(load: Load, markdown: Markdown) -> str:
 
 #: The differences of final scores the tables give: the terms against the paper's estimator and the exact advantage,
 #: the observation critic and the decomposed state critic against the plain state critic and the exact advantage, the
-#: decomposed critic on the average reward against the exact advantage and the same critic discounted, and V-Deco's
-#: observation critic against V-Deco on the state and the exact advantage.
+#: decomposed critic on the average reward against the exact advantage and the same critic discounted, the step from
+#: the estimate against the exact advantage and Eq. 5's critics (and on the paper's estimator against Q-Deco on it),
+#: and V-Deco's observation critic against V-Deco on the state and the exact advantage.
 PAIRS = [
     (("_terms", "critic"), ("", "critic")),
     (("_terms", "critic"), ("", "exact")),
@@ -141,6 +148,10 @@ PAIRS = [
     (("_decomposed_cep4_terms", "critic"), ("_terms", "critic")),
     (("_decomposed_cep4_avg_terms", "critic"), ("", "exact")),
     (("_decomposed_cep4_avg_terms", "critic"), ("_decomposed_cep4_terms", "critic")),
+    (("_decomposed_qest_terms", "critic"), ("", "exact")),
+    (("_decomposed_qest_terms", "critic"), ("_terms", "critic")),
+    (("_decomposed_qest_terms", "critic"), ("_decomposed_cep4_terms", "critic")),
+    (("_decomposed_qest", "critic"), ("", "critic")),
     (("_terms", "vdeco"), ("", "vdeco")),
     (("_obs_terms", "vdeco"), ("", "exact")),
     (("_obs_terms", "vdeco"), ("_terms", "vdeco")),
@@ -194,8 +205,13 @@ def credit_variants(load: Load, markdown: Markdown) -> str:
 #: The 4-step variant's objectives: the discount γ (0.99 is the library's, the record without a tag) or the paper's
 #: average reward (no discount), and the record's tag before ``_terms``.
 OBJECTIVES = {"0.01": "_g0.01", "0.5": "_g0.5", "0.9": "_g0.9", "0.99": "", "none (average reward)": "_avg"}
-#: The critics of that sweep, by the suffix their records carry before the objective's tag.
-OBJECTIVE_CRITICS = {"": "state critic", "_decomposed_cep4": "decomposed state critic, 4 critic-only epochs"}
+#: The critics of that sweep, by the suffixes their records carry before and after the objective's tag.
+OBJECTIVE_CRITICS = {
+    ("", ""): "state critic",
+    ("_decomposed_cep4", ""): "decomposed state critic, 4 critic-only epochs",
+    ("", "_qest"): "state critic, the step from the estimate",
+    ("_decomposed", "_qest"): "decomposed state critic, the step from the estimate",
+}
 
 
 def credit_objectives(load: Load, markdown: Markdown) -> str:
@@ -210,10 +226,10 @@ def credit_objectives(load: Load, markdown: Markdown) -> str:
     budget = int(exact[0]["budget"])
     rows = [[ADVANTAGES["exact"], "any", str(exact[0]["n_agents"]), str(len(exact)), _steps(exact, budget),
              fmt_mean_se(exact_finals), "", ""]]  # fmt: skip
-    for suffix, label in OBJECTIVE_CRITICS.items():
+    for (before, after), label in OBJECTIVE_CRITICS.items():
         for gamma, tag in OBJECTIVES.items():
             try:
-                record = load(os.path.join(FOLDER, f"{stem}{suffix}{tag}_terms"))
+                record = load(os.path.join(FOLDER, f"{stem}{before}{tag}{after}_terms"))
             except FileNotFoundError:
                 continue
             runs = [r for r in record["runs"] if r["mode"] == "critic"]
@@ -374,7 +390,7 @@ def plot_forms(load: Load, path: str) -> None:
     runs = _runs("credit_discrete_own_h1", load)
     agents = sorted({r["n_agents"] for rs in runs.values() for r in rs})
     fig, axes = plt.subplots(2, len(agents), figsize=(3.6 * len(agents), 5.6), sharex=True, squeeze=False)
-    colours = dict(zip(LEARNERS, ("C2", "C0", "C1", "C3", "C6", "C8", "C4", "C5", "C7"), strict=True))
+    colours = dict(zip(LEARNERS, ("C2", "C0", "C1", "C3", "C6", "C8", "C9", "k", "C4", "C5", "C7"), strict=True))
     for col, n in enumerate(agents):
         for key, label in LEARNERS.items():
             mine = [r for r in runs.get(key, []) if r["n_agents"] == n]
@@ -391,10 +407,13 @@ def plot_forms(load: Load, path: str) -> None:
         axes[1, col].set(ylim=(-0.5, 1.05), xlabel="joint steps")
     axes[0, 0].set_ylabel("score, mean of seeds")
     axes[1, 0].set_ylabel("own-direction R², mean of seeds")
-    handles, labels = axes[0, -1].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8)
+    legend: dict[str, Any] = {}  # every learner once, also those run at some N only
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            legend.setdefault(label, handle)
+    fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=3, fontsize=8)
     fig.suptitle("credit bed, Discrete, ring: the paper's estimator against per-agent terms (R² clipped at −0.5)")
-    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
 

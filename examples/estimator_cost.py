@@ -1,7 +1,8 @@
 """What the per-agent-terms estimator costs against the paper's joint one: messages and CPU per rollout.
 
 On the credit bed (Discrete actions, ring graph, the library's defaults but ``n_steps=64``, 8 env copies), a Q-Deco
-team of each estimator form trains for a few rollouts after one of warm-up, and the script records per rollout
+team of each estimator form (and one on the terms whose advantage takes the step from the estimate, ``terms+step``)
+trains for a few rollouts after one of warm-up, and the script records per rollout
 
 - the CPU time of the whole ``learn()`` and of the rollout's end alone (local fits, consensus, ``r̂`` and the
   advantages), the median over ``--repeats`` teams, and the terms form's as a multiple of the joint form's;
@@ -36,7 +37,15 @@ import torch as th  # noqa: E402
 from sb3_deco import DecoTeam, EstimatorConfig, QDeco  # noqa: E402
 from sb3_deco_envs.credit_bed import CreditBed  # noqa: E402
 
-FORMS = ("joint", "terms")
+#: The learners timed: the paper's joint estimator, the per-agent terms, and the terms with the step's counterfactual
+#: from the estimate (``q_advantage="estimate"``, on the decomposed critic it was run with on the bed).
+FORMS = ("joint", "terms", "terms+step")
+SETTINGS: dict[str, dict[str, Any]] = {
+    "joint": {"estimator": EstimatorConfig(form="joint")},
+    "terms": {"estimator": EstimatorConfig(form="terms")},
+    "terms+step": {"estimator": EstimatorConfig(form="terms"), "q_advantage": "estimate",
+                   "policy_kwargs": {"critic_architecture": "decomposed"}},
+}  # fmt: skip
 N_ENVS, N_STEPS = 8, 64
 
 
@@ -56,7 +65,7 @@ def edge_floats(team: DecoTeam) -> tuple[int, int]:
 def measure(n_agents: int, form: str, seed: int, rollouts: int) -> dict[str, Any]:
     """:return: the CPU seconds and edge traffic per rollout of one team"""
     team = DecoTeam(QDeco, lambda: CreditBed(n_agents=n_agents), nx.cycle_graph(n_agents), n_envs=N_ENVS, seed=seed,
-                    n_steps=N_STEPS, estimator=EstimatorConfig(form=form))  # fmt: skip
+                    n_steps=N_STEPS, **SETTINGS[form])  # fmt: skip
     loop = team.loop
     spent = [0.0]
     end_rollout = loop.end_rollout
@@ -122,10 +131,10 @@ def main() -> None:
                 print(f"N={n} {form} seed {seed}: {records[-1]['cpu_per_rollout']:.2f} CPU-s per rollout", flush=True)
     rows = summarise(records)
     print(f"\nper rollout ({N_ENVS} copies x {N_STEPS} steps), medians over {args.repeats} teams; x: against joint")
-    print(f"{'N':>4} {'form':>6} {'CPU s':>8} {'x':>6} {'end CPU s':>10} {'x':>6} {'messages':>9} {'x':>6} "
+    print(f"{'N':>4} {'form':>10} {'CPU s':>8} {'x':>6} {'end CPU s':>10} {'x':>6} {'messages':>9} {'x':>6} "
           f"{'floats':>11} {'x':>6}")  # fmt: skip
     for r in rows:
-        print(f"{r['n_agents']:>4} {r['form']:>6} {r['cpu_per_rollout']:>8.3f} {r['cpu_per_rollout_ratio']:>6.2f} "
+        print(f"{r['n_agents']:>4} {r['form']:>10} {r['cpu_per_rollout']:>8.3f} {r['cpu_per_rollout_ratio']:>6.2f} "
               f"{r['end_cpu_per_rollout']:>10.3f} {r['end_cpu_per_rollout_ratio']:>6.2f} {r['messages']:>9.0f} "
               f"{r['messages_ratio']:>6.2f} {r['floats']:>11.0f} {r['floats_ratio']:>6.2f}")  # fmt: skip
     cpu = sum(r["cpu_per_rollout"] * (args.rollouts + 1) for r in records)
@@ -135,7 +144,7 @@ def main() -> None:
                    "rollouts": args.rollouts, "cpu_s": cpu}, f, indent=1)  # fmt: skip
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
     agents = sorted({r["n_agents"] for r in rows})
-    for form, colour in zip(FORMS, ("C0", "C1"), strict=True):
+    for form, colour in zip(FORMS, ("C0", "C1", "C2"), strict=True):
         mine = [r for r in rows if r["form"] == form]
         axes[0].plot(agents, [r["end_cpu_per_rollout"] for r in mine], "o-", color=colour, label=form)
         axes[1].plot(agents, [r["floats"] for r in mine], "o-", color=colour, label=form)

@@ -27,6 +27,8 @@ import numpy as np
 from spread_tables import (
     CRITIC_LABELS,
     CRITIC_RECORD,
+    ESTIMATE_LABELS,
+    ESTIMATE_RECORD,
     PRESET_COMPARISONS,
     PRESET_RECORD,
     readme_spread,
@@ -88,6 +90,7 @@ CACC_LABELS = {
     "qdeco_terms": "Q-Deco, per-agent terms (κ = 1)",
     "vdeco_terms": "V-Deco, per-agent terms (κ = 1)",
     "qdeco_terms_dc4": "Q-Deco, per-agent terms (κ = 1), decomposed critic, 4 critic-only epochs",
+    "qdeco_terms_qest": "Q-Deco, per-agent terms (κ = 1), the step from the estimate",
 }
 CACC_METRICS = ("team_return", "collided", "headway_error", "speed_error", "rbar")
 CACC_REFERENCES = {
@@ -106,6 +109,7 @@ CACC_COMPARISONS = [
 CACC_COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco"), ("qdeco_terms", "vindependent"),
                      ("vdeco_terms", "vindependent"), ("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"),
                      ("qdeco_terms_dc4", "vindependent")]  # fmt: skip
+CACC_COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
 
 
 def _cacc_runs(scenario: str) -> dict[tuple[str, int], dict]:
@@ -404,6 +408,14 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
         lambda: spread_searched(load_record, markdown, CRITIC_RECORD, CRITIC_LABELS),
     ),
     "spread-critic-paired": ("docs/studies/spread.md", lambda: spread_critic_paired(load_record, markdown)),
+    "spread-estimate": (
+        "docs/studies/spread.md",
+        lambda: spread_searched(load_record, markdown, ESTIMATE_RECORD, ESTIMATE_LABELS),
+    ),
+    "spread-estimate-paired": (
+        "docs/studies/spread.md",
+        lambda: spread_critic_paired(load_record, markdown, ESTIMATE_RECORD, ESTIMATE_LABELS),
+    ),
     "spread-search-effect": ("docs/studies/spread.md", lambda: spread_search_effect(load_record, markdown)),
     "spread-preset": ("docs/studies/spread.md", lambda: spread_searched(load_record, markdown, PRESET_RECORD)),
     "spread-preset-paired": (

@@ -64,6 +64,9 @@ BASELINE = "vindependent"
 #: (``spread_paper.py --critic-architecture decomposed --critic-epochs 4``); its runs pair with those of RECORD.
 CRITIC_RECORD = "spread_searched_dc4"
 CRITIC_LABELS = {"qdeco_terms": "Q-Deco, per-agent terms, decomposed critic, 4 critic-only epochs"}
+#: Q-Deco on the terms with the step's counterfactual from the estimate (``q_advantage="estimate"``), 10 seeds.
+ESTIMATE_RECORD = "spread_searched_qest"
+ESTIMATE_LABELS = {"qdeco_terms": "Q-Deco, per-agent terms, the step from the estimate"}
 CRITIC_COMPARED = ("qdeco_terms", "qdeco", "vindependent")
 
 
@@ -133,10 +136,13 @@ def spread_searched_paired(
     return markdown(header, rows)
 
 
-def spread_critic_paired(load: Load, markdown: Markdown) -> str:
-    """Q-Deco on the terms with the decomposed critic and critic-only epochs (:data:`CRITIC_RECORD`) against the
-    learners of :data:`RECORD`, paired per training seed on the shared evaluation episodes."""
-    mine = runs(load, CRITIC_RECORD)["qdeco_terms"]
+def spread_critic_paired(
+    load: Load, markdown: Markdown, record: str = CRITIC_RECORD, labels: dict[str, str] = CRITIC_LABELS
+) -> str:
+    """Q-Deco on the terms in ``record`` (by default with the decomposed critic and critic-only epochs,
+    :data:`CRITIC_RECORD`; ``labels`` names it) against the learners of :data:`RECORD`, paired per training seed on
+    the shared evaluation episodes."""
+    mine = runs(load, record)["qdeco_terms"]
     others = runs(load)
     rows = []
     for other in CRITIC_COMPARED:
@@ -144,9 +150,9 @@ def spread_critic_paired(load: Load, markdown: Markdown) -> str:
         shared = set(mine) & set(others[other])
         episodes = {(r[k]["eval_seed"], len(r[k]["episode_returns"])) for r in (mine, others[other]) for k in shared}
         if len(episodes) != 1:
-            raise ValueError(f"{CRITIC_RECORD} and {RECORD} evaluated {other} on other episodes: they do not pair")
+            raise ValueError(f"{record} and {RECORD} evaluated {other} on other episodes: they do not pair")
         diffs, sa, sb = paired(mine, others[other])
-        rows.append([f"{CRITIC_LABELS['qdeco_terms']} − {LABELS[other]}", str(len(diffs)),
+        rows.append([f"{labels['qdeco_terms']} − {LABELS[other]}", str(len(diffs)),
                      *difference_cells(diffs, sa, sb)])  # fmt: skip
     header = ["A − B", "seeds", "per training seed", "mean ± SE", "95 % interval", "P(A > B)"]
     return markdown(header, rows)

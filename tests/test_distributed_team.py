@@ -28,11 +28,22 @@ TRAIN = {"n_steps": 8, "batch_size": 8, "n_epochs": 2, "estimator_epochs": 2}
 #: Each agent its own random streams, as a split team draws.
 AGENT_STREAMS = {"rng_streams": "agent"}
 STEPS = 3 * 8 * 2
+
+
+class QDecoOnTheStepEstimate(QDeco):
+    """Q-Deco with ``q_advantage="estimate"`` (the cases build their teams from a class and the env's settings)."""
+
+    def __init__(self, *args, q_advantage="estimate", **kwargs):
+        super().__init__(*args, q_advantage=q_advantage, **kwargs)
+
+
 CASES = {
     # the paper's setting: Box actions and nearest-landmark rewards, two agents per rank
     "qdeco_box": (QDeco, {"continuous_actions": True, "reward_mode": "nearest"}, {"rounds": 3, "fit_blocks": 2}),
     # a joint critic (its bootstrap draws joint actions, exchanged too) mixed by consensus over dropping edges
     "qdecentral_discrete": (QDecentral, {"reward_mode": "private"}, {"rounds": 2, "edge_drop_prob": 0.3}),
+    # the step from the estimate: its bootstrap reads a joint action drawn at the next state, exchanged as well
+    "qdeco_estimate": (QDecoOnTheStepEstimate, {"reward_mode": "private"}, {"rounds": 2}),
 }
 
 
@@ -120,7 +131,7 @@ def in_process(case: str) -> DecoTeam:
     return team.learn(STEPS)
 
 
-@pytest.mark.parametrize(("world", "case"), [(2, "qdeco_box"), (4, "qdecentral_discrete")])
+@pytest.mark.parametrize(("world", "case"), [(2, "qdeco_box"), (4, "qdecentral_discrete"), (2, "qdeco_estimate")])
 def test_a_split_team_repeats_the_in_process_run(world, case, tmp_path):
     results = run(world, {"case": case}, tmp_path)
     assert sorted(results) == list(range(world)), "a rank did not finish"
@@ -137,7 +148,7 @@ def test_a_split_team_repeats_the_in_process_run(world, case, tmp_path):
     fresh = parameters(DecoTeam(algo, MakeSpread(**env_kwargs), GRAPH, seed=3, **TRAIN).models["agent_0"])
     assert any(not th.allclose(fresh[k], v) for k, v in got["agent_0"].items())
     # The ranks' save is one team that loads in one process, with the same parameters.
-    loaded = DecoTeam.load(str(tmp_path / "team"), env=MakeSpread(**env_kwargs))
+    loaded = DecoTeam.load(str(tmp_path / "team"), env=MakeSpread(**env_kwargs), algo_class=algo)
     assert loaded.agents == reference.agents and loaded.num_timesteps == STEPS
     for agent, model in loaded.models.items():
         for key, value in parameters(model).items():
