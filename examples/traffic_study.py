@@ -49,11 +49,13 @@ from study_records import included_runs, write_json  # noqa: E402
 from tune_spread import code_version  # noqa: E402
 
 #: name -> (label, algorithm class name in sb3_deco, options): "nbr" trains on neighbourhood rewards,
-#: "kappa" uses κ-hop estimators, "terms" the reward estimate as a sum of per-agent terms (``form="terms"``)
+#: "kappa" uses κ-hop estimators, "terms" the reward estimate as a sum of per-agent terms (``form="terms"``),
+#: "qest" the step's own effect from the reward estimate and the critic for what follows (``q_advantage="estimate"``)
 VARIANTS: dict[str, tuple[str, str, dict[str, bool]]] = {
     "qdeco": ("Q-Deco", "QDeco", {}),
     "qdeco_kappa": ("Q-Deco, κ-hop estimator", "QDeco", {"kappa": True}),
     "qdeco_terms": ("Q-Deco, per-agent terms", "QDeco", {"terms": True}),
+    "qdeco_terms_qest": ("Q-Deco, per-agent terms, the step from the estimate", "QDeco", {"terms": True, "qest": True}),
     "qdecentral": ("Q-Decentral", "QDecentral", {}),
     "qcentral": ("Q-Central", "QCentral", {}),
     "qindependent": ("Q-Independent", "QIndependent", {}),
@@ -72,6 +74,7 @@ COMPARISONS = [
     for family in ("q", "v")
     for other in (f"{family}decentral", f"{family}central", f"{family}independent", f"{family}independent_nbr")
 ] + [(f"{f}deco_{kind}", f"{f}deco") for kind in ("kappa", "terms") for f in ("q", "v")]
+COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
 METRICS = ("delay", "trip_time", "waiting_time", "return")
 #: sumo-rl's rewards of one signal; the first is its default (the change in accumulated waiting time).
 REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")
@@ -217,11 +220,13 @@ def one_run(job: dict) -> dict:
         factory = functools.partial(make_env, net, seconds, alpha, log, reward_fn)
         copies = sumo.copies_kwargs(job["n_envs"])
         kappa = job["kappa"] if options.get("kappa") else None
-        terms = {"estimator": {"form": "terms"}} if options.get("terms") else {}  # at the form's defaults
+        extra: dict[str, Any] = {"estimator": {"form": "terms"}} if options.get("terms") else {}  # form's defaults
+        if options.get("qest"):
+            extra["q_advantage"] = "estimate"
         team = sb3_deco.DecoTeam(
             getattr(sb3_deco, algo), factory, graph, n_envs=copies["n_envs"], seed=job["seed"],
             config={"env_workers": copies["env_workers"], "estimator_kappa": kappa},
-            n_steps=job["n_steps"], normalize=job["normalize"], **terms,
+            n_steps=job["n_steps"], normalize=job["normalize"], **extra,
         )  # fmt: skip
         start = time.time()
         team.learn(job["budget"])
@@ -329,6 +334,7 @@ FAMILY_COLOURS = {
     "deco": "tab:blue",
     "deco_kappa": "tab:brown",
     "deco_terms": "tab:olive",
+    "deco_terms_qest": "tab:cyan",
     "decentral": "tab:orange",
     "central": "tab:green",
     "independent": "tab:red",
