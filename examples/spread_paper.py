@@ -12,7 +12,9 @@ critic lr 2e-4, 2x64 ReLU), ``defaults`` (the library's defaults) and/or ``searc
 ``tune_spread.py``, the file ``--hyperparams-dir/<learner>.yml``). The ``*_terms`` variants are Q-Deco and V-Deco with
 the reward estimate as a sum of per-agent terms (``EstimatorConfig(form="terms")`` at that form's defaults), on
 Q-Deco's and V-Deco's other hyperparameters; ``qdeco_eq5`` is Q-Deco with Eq. 5 as written (``q_advantage="critic"``),
-to pair with Q-Deco's default in one study::
+to pair with Q-Deco's default in one study. ``qdeco_oracle`` and ``vdeco_oracle`` replace the consensus estimate
+``r̂`` with the true team reward ``r̄`` (every reward is read; not a decentralised learner) at their Deco's settings,
+searched included: how far any estimate of ``r̄`` could move Deco::
 
     python examples/spread_paper.py --budget 150000 --seeds 0 1 2 3 4 5 6 7 8 9 --presets searched \
         --variants qdeco vdeco qdeco_terms vdeco_terms qindependent vindependent qcentral qdecentral \
@@ -63,6 +65,7 @@ VARIANTS = {
     "vindependent": "V-Independent",
     "qcentral_peragent": "Q-Central (per-agent critics)",
     "qdeco_oracle": "Q-Deco (oracle: critic on r̄)",
+    "vdeco_oracle": "V-Deco (oracle: critic and R(s, a^i; ζ) on r̄)",
     "qdeco_terms": "Q-Deco, per-agent terms",
     "vdeco_terms": "V-Deco, per-agent terms",
     "qdeco_eq5": "Q-Deco, Eq. 5 as written",
@@ -83,6 +86,8 @@ COMPARISONS = [
     *((f"{deco}{TERMS}", deco) for deco in ("qdeco", "vdeco")),
     *((deco, "vindependent") for deco in ("qdeco", "qdeco_terms", "vdeco_terms")),
     ("qdeco", f"qdeco{EQ5}"),
+    *((f"{deco}{form}", f"{deco}_oracle") for deco in ("qdeco", "vdeco") for form in ("", TERMS)),
+    *((f"{deco}_oracle", "vindependent") for deco in ("qdeco", "vdeco")),
 ]
 N_BINS = 20
 
@@ -142,7 +147,9 @@ def spread_args(job: dict) -> train_spread.Args:
     args = train_spread.Args(
         algo=algo,
         preset="tuned" if searched else job["preset"],
-        hyperparams=os.path.join(job["hyperparams_dir"], f"{algo}.yml") if searched else None,
+        hyperparams=(
+            os.path.join(job["hyperparams_dir"], f"{train_spread.FILE_ENTRY.get(algo, algo)}.yml") if searched else None
+        ),
         estimator_form="terms" if job["algo"].endswith(TERMS) else "joint",
         timesteps=job["budget"],
         seed=job["seed"],

@@ -65,7 +65,19 @@ class QDecoOnTeamReward(sb3_deco.QDeco):
     reward_source = "team"
 
 
+class VDecoOnTeamReward(sb3_deco.VDeco):
+    """V-Deco whose critic and truncated ``R(s, a^i; ζ)`` learn from the true team reward ``r̄`` in place of the
+    consensus estimate ``r̂``: the same oracle ablation for V-Deco (it needs every reward)."""
+
+    uses_reward_estimator = False
+    consensus_on = ()
+    reward_source = "team"
+
+
 ALGOS["qdeco_oracle"] = QDecoOnTeamReward
+ALGOS["vdeco_oracle"] = VDecoOnTeamReward
+#: The entry of a ``--hyperparams`` file that an oracle reads: its Deco's, so that against Deco only the reward changes.
+FILE_ENTRY = {"qdeco_oracle": "qdeco", "vdeco_oracle": "vdeco"}
 
 #: Hyperparameters per preset. "tuned" was chosen by short runs on a 2-core machine (see NOTES.md).
 PRESETS: dict[str, dict] = {
@@ -226,18 +238,22 @@ def episode_record(stats: EpisodeStats) -> dict:
 
 def file_hyperparams(args: Args) -> dict:
     """
-    :return: ``args.algo``'s entry of the file ``args.hyperparams``, less its ``env_kwargs`` and ``n_envs``
-    :raises ValueError: where those are not this run's (the entry was tuned on another task)
+    :return: ``args.algo``'s entry of the file ``args.hyperparams`` (an oracle's: its Deco's, :data:`FILE_ENTRY`),
+        less its ``env_kwargs`` and ``n_envs``
+    :raises ValueError: where the file has no such entry, or its task is not this run's (tuned on another task)
     """
     from sb3_deco.cli_setup import load_hyperparams
 
     assert args.hyperparams is not None
-    hyper = load_hyperparams("spread", args.algo, args.hyperparams)
+    entry = FILE_ENTRY.get(args.algo, args.algo)
+    hyper = load_hyperparams("spread", entry, args.hyperparams)
+    if not hyper:
+        raise ValueError(f"{args.hyperparams} has no {entry} entry (nor a default one) for --algo {args.algo}")
     env_kwargs, n_envs = hyper.pop("env_kwargs", {}), hyper.pop("n_envs", args.n_envs)
     task = {"N": args.n_agents, "max_cycles": args.max_cycles}
     if n_envs != args.n_envs or any(env_kwargs.get(k, v) != v for k, v in task.items()):
         raise ValueError(
-            f"{args.hyperparams}: its {args.algo} entry is for n_envs={n_envs}, env_kwargs={env_kwargs}; this run has "
+            f"{args.hyperparams}: its {entry} entry is for n_envs={n_envs}, env_kwargs={env_kwargs}; this run has "
             f"n_envs={args.n_envs}, {task}"
         )
     return hyper

@@ -360,3 +360,9 @@ def test_the_spread_study_reads_a_searched_entry_and_swaps_in_the_terms_estimato
     other.write_text(yaml.safe_dump({"qdeco": {**kept, "env_kwargs": {"N": 6, "max_cycles": 30}}}))
     with pytest.raises(ValueError, match=r"'N': 6"):
         train.file_hyperparams(train.Args(algo="qdeco", hyperparams=str(other)))
+    # An oracle reads its Deco's entry; a file without the learner's entry is refused, not read as no settings.
+    oracle = train.file_hyperparams(train.Args(algo="qdeco_oracle", hyperparams=searched))
+    assert oracle == hyper
+    assert train.ALGOS["qdeco_oracle"].reward_source == train.ALGOS["vdeco_oracle"].reward_source == "team"
+    with pytest.raises(ValueError, match=r"no vdeco entry .* --algo vdeco_oracle"):
+        train.file_hyperparams(train.Args(algo="vdeco_oracle", hyperparams=searched))
