@@ -68,6 +68,23 @@ CRITIC_LABELS = {"qdeco_terms": "Q-Deco, per-agent terms, decomposed critic, 4 c
 ESTIMATE_RECORD = "spread_searched_qest"
 ESTIMATE_LABELS = {"qdeco_terms": "Q-Deco, per-agent terms, the step from the estimate"}
 CRITIC_COMPARED = ("qdeco_terms", "qdeco", "vindependent")
+#: Q-Deco and V-Deco with the true team reward ``r̄`` in place of the consensus estimate, at their Deco's searched
+#: settings (``spread_paper.py --variants qdeco_oracle vdeco_oracle``): how far any estimate of ``r̄`` could move them.
+ORACLE_RECORD = "spread_searched_oracle"
+ORACLE_LABELS = {
+    "qdeco_oracle": "Q-Deco on the true r̄ (oracle)",
+    "vdeco_oracle": "V-Deco on the true r̄ (oracle)",
+}
+#: (A, B) with each variant in RECORD or ORACLE_RECORD.
+ORACLE_COMPARISONS = [
+    ("qdeco", "qdeco_oracle"),
+    ("qdeco_terms", "qdeco_oracle"),
+    ("vdeco", "vdeco_oracle"),
+    ("vdeco_terms", "vdeco_oracle"),
+    ("qdeco_oracle", "qcentral"),
+    ("qdeco_oracle", "vindependent"),
+    ("vdeco_oracle", "vindependent"),
+]
 
 
 def runs(load: Load, record: str = RECORD) -> dict[str, dict[int, dict]]:
@@ -146,14 +163,33 @@ def spread_critic_paired(
     others = runs(load)
     rows = []
     for other in CRITIC_COMPARED:
-        # Two records pair only on the same evaluation episodes (reset seeds ``eval_seed + k``).
-        shared = set(mine) & set(others[other])
-        episodes = {(r[k]["eval_seed"], len(r[k]["episode_returns"])) for r in (mine, others[other]) for k in shared}
-        if len(episodes) != 1:
-            raise ValueError(f"{record} and {RECORD} evaluated {other} on other episodes: they do not pair")
-        diffs, sa, sb = paired(mine, others[other])
+        diffs, sa, sb = paired_across(mine, others[other], f"{record} and {RECORD}, for {other}")
         rows.append([f"{labels['qdeco_terms']} − {LABELS[other]}", str(len(diffs)),
                      *difference_cells(diffs, sa, sb)])  # fmt: skip
+    header = ["A − B", "seeds", "per training seed", "mean ± SE", "95 % interval", "P(A > B)"]
+    return markdown(header, rows)
+
+
+def paired_across(a: dict[int, dict], b: dict[int, dict], what: str) -> tuple[list[float], list[float], list[float]]:
+    """:func:`paired` for runs from two records, which pair only on the same evaluation episodes (reset seeds
+    ``eval_seed + k``); ``what`` names them in the error otherwise."""
+    shared = set(a) & set(b)
+    episodes = {(r[k]["eval_seed"], len(r[k]["episode_returns"])) for r in (a, b) for k in shared}
+    if len(episodes) != 1:
+        raise ValueError(f"{what}: evaluated on other episodes, they do not pair")
+    return paired(a, b)
+
+
+def spread_oracle_paired(load: Load, markdown: Markdown) -> str:
+    """:data:`ORACLE_COMPARISONS`: Deco against itself on the true team reward, and the oracles against the
+    others, paired per training seed on the shared evaluation episodes."""
+    by_variant = {**runs(load), **runs(load, ORACLE_RECORD)}
+    labels = {**LABELS, **ORACLE_LABELS}
+    rows = []
+    for a, b in ORACLE_COMPARISONS:
+        if a in by_variant and b in by_variant:
+            diffs, sa, sb = paired_across(by_variant[a], by_variant[b], f"{a} and {b}")
+            rows.append([f"{labels[a]} − {labels[b]}", str(len(diffs)), *difference_cells(diffs, sa, sb)])
     header = ["A − B", "seeds", "per training seed", "mean ± SE", "95 % interval", "P(A > B)"]
     return markdown(header, rows)
 

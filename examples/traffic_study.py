@@ -6,8 +6,9 @@ hyperparameters, on the road network's signal graph (``sb3_deco_envs.sumo_graph`
 Q-/V-Deco, their Decentral, Central and Independent counterparts, independent learners on spatially discounted
 neighbourhood rewards ``r^i + α Σ_{j∈N(i)} r^j`` (``sb3_deco_envs.neighbourhood_reward``; Chu et al., ICLR 2020, α =
 0.9 as their traffic-grid configuration ``config_ia2c_cu_grid.ini``), and Deco with κ-hop estimators
-(``estimator_kappa``). The references are SUMO running the network's own fixed programme and max pressure
-(``sb3_deco_envs.sumo_control``)::
+(``estimator_kappa``), and Q-Deco on the true team reward in place of its estimate (``qdeco_oracle``, from
+``oracle_learners``: it reads every signal's reward). The references are SUMO running the network's own fixed
+programme and max pressure (``sb3_deco_envs.sumo_control``)::
 
     python examples/traffic_study.py --net grid4x4 --budget 72000 --seeds 0 1 2 --jobs 2 --out results/traffic
     python examples/traffic_study.py --num-seconds 300 --budget 240 --seeds 0 --eval-episodes 1 --out /tmp/t
@@ -43,19 +44,22 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import oracle_learners  # noqa: E402
 from matplotlib.ticker import ScalarFormatter  # noqa: E402
 from pettingzoo.utils.wrappers import BaseParallelWrapper  # noqa: E402
 from study_records import included_runs, write_json  # noqa: E402
 from tune_spread import code_version  # noqa: E402
 
-#: name -> (label, algorithm class name in sb3_deco, options): "nbr" trains on neighbourhood rewards,
+#: name -> (label, algorithm class name in sb3_deco or oracle_learners, options): "nbr" trains on neighbourhood rewards,
 #: "kappa" uses κ-hop estimators, "terms" the reward estimate as a sum of per-agent terms (``form="terms"``),
-#: "qest" the step's own effect from the reward estimate and the critic for what follows (``q_advantage="estimate"``)
+#: "qest" the step's own effect from the reward estimate and the critic for what follows (``q_advantage="estimate"``);
+#: an oracle (``oracle_learners``) learns from the true team reward in place of the estimate
 VARIANTS: dict[str, tuple[str, str, dict[str, bool]]] = {
     "qdeco": ("Q-Deco", "QDeco", {}),
     "qdeco_kappa": ("Q-Deco, κ-hop estimator", "QDeco", {"kappa": True}),
     "qdeco_terms": ("Q-Deco, per-agent terms", "QDeco", {"terms": True}),
     "qdeco_terms_qest": ("Q-Deco, per-agent terms, the step from the estimate", "QDeco", {"terms": True, "qest": True}),
+    "qdeco_oracle": ("Q-Deco on the true r̄ (oracle)", "QDecoOnTeamReward", {}),
     "qdecentral": ("Q-Decentral", "QDecentral", {}),
     "qcentral": ("Q-Central", "QCentral", {}),
     "qindependent": ("Q-Independent", "QIndependent", {}),
@@ -75,6 +79,7 @@ COMPARISONS = [
     for other in (f"{family}decentral", f"{family}central", f"{family}independent", f"{family}independent_nbr")
 ] + [(f"{f}deco_{kind}", f"{f}deco") for kind in ("kappa", "terms") for f in ("q", "v")]
 COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
+COMPARISONS += [("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"), ("qdeco_oracle", "vindependent")]
 METRICS = ("delay", "trip_time", "waiting_time", "return")
 #: sumo-rl's rewards of one signal; the first is its default (the change in accumulated waiting time).
 REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")
@@ -223,8 +228,9 @@ def one_run(job: dict) -> dict:
         extra: dict[str, Any] = {"estimator": {"form": "terms"}} if options.get("terms") else {}  # form's defaults
         if options.get("qest"):
             extra["q_advantage"] = "estimate"
+        learner = getattr(sb3_deco, algo, None) or getattr(oracle_learners, algo)
         team = sb3_deco.DecoTeam(
-            getattr(sb3_deco, algo), factory, graph, n_envs=copies["n_envs"], seed=job["seed"],
+            learner, factory, graph, n_envs=copies["n_envs"], seed=job["seed"],
             config={"env_workers": copies["env_workers"], "estimator_kappa": kappa},
             n_steps=job["n_steps"], normalize=job["normalize"], **extra,
         )  # fmt: skip
@@ -335,6 +341,7 @@ FAMILY_COLOURS = {
     "deco_kappa": "tab:brown",
     "deco_terms": "tab:olive",
     "deco_terms_qest": "tab:cyan",
+    "deco_oracle": "tab:pink",
     "decentral": "tab:orange",
     "central": "tab:green",
     "independent": "tab:red",

@@ -18,6 +18,8 @@ TRAFFIC_LABELS = {
     "qdeco": "Q-Deco",
     "qdeco_kappa": "Q-Deco, κ-hop estimator (κ = 1)",
     "qdeco_terms": "Q-Deco, per-agent terms",
+    "qdeco_terms_qest": "Q-Deco, per-agent terms, the step from the estimate",
+    "qdeco_oracle": "Q-Deco on the true r̄ (oracle)",
     "qcentral": "Q-Central",
     "qindependent_nbr": "Q-Independent, neighbourhood reward (α = 0.9)",
     "vdeco": "V-Deco",
@@ -183,10 +185,14 @@ def traffic_default_paired(load_record: Load, markdown: Markdown) -> str:
 
 
 #: The normalised ``queue`` reward's comparisons: each learner against IPPO, Q-Deco against Q-Decentral, and what
-#: the per-agent terms change (where those runs exist).
+#: the per-agent terms and the step from the estimate change, and Q-Deco against itself on the true team reward
+#: (where those runs exist).
 QUEUE_PAIRS = [("qdeco", "vindependent"), ("vdeco", "vindependent"), ("qdecentral", "vindependent"),
                ("qdeco", "qdecentral"), ("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco"),
-               ("qdeco_terms", "vindependent"), ("vdeco_terms", "vindependent")]  # fmt: skip
+               ("qdeco_terms", "vindependent"), ("vdeco_terms", "vindependent"),
+               ("qdeco_terms_qest", "qdeco_terms"), ("qdeco_terms_qest", "qdeco"),
+               ("qdeco_terms_qest", "vindependent"), ("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"),
+               ("qdeco_oracle", "vindependent")]  # fmt: skip
 
 
 def traffic_queue_paired(load_record: Load, markdown: Markdown) -> str:

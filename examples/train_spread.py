@@ -49,29 +49,14 @@ from sb3_deco.common.team.evaluation import EpisodeStats, random_policy, run_epi
 from sb3_deco_envs import spread  # noqa: E402
 from sb3_deco_envs.spread_vec import VectorSpread  # noqa: E402
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from oracle_learners import QDecoOnTeamReward, VDecoOnTeamReward  # noqa: E402
+
 ALGOS = {
     name.lower(): getattr(sb3_deco, name)
     for name in ("QDeco", "VDeco", "QCentral", "VCentral", "QDecentral", "VDecentral", "QIndependent", "VIndependent")
 }
 ALGOS["qcentral_peragent"] = sb3_deco.baselines.QCentralPerAgent
-
-
-class QDecoOnTeamReward(sb3_deco.QDeco):
-    """Q-Deco whose truncated critic learns from the true team reward ``r̄``, not the consensus estimate ``r̂``:
-    an oracle ablation that tells the estimator's share of a result from the critic's (it needs every reward)."""
-
-    uses_reward_estimator = False
-    consensus_on = ()
-    reward_source = "team"
-
-
-class VDecoOnTeamReward(sb3_deco.VDeco):
-    """V-Deco whose critic and truncated ``R(s, a^i; ζ)`` learn from the true team reward ``r̄`` in place of the
-    consensus estimate ``r̂``: the same oracle ablation for V-Deco (it needs every reward)."""
-
-    uses_reward_estimator = False
-    consensus_on = ()
-    reward_source = "team"
 
 
 ALGOS["qdeco_oracle"] = QDecoOnTeamReward
