@@ -232,8 +232,6 @@ def file_hyperparams(args: Args) -> dict:
     assert args.hyperparams is not None
     entry = FILE_ENTRY.get(args.algo, args.algo)
     hyper = load_hyperparams("spread", entry, args.hyperparams)
-    if not hyper:
-        raise ValueError(f"{args.hyperparams} has no {entry} entry (nor a default one) for --algo {args.algo}")
     env_kwargs, n_envs = hyper.pop("env_kwargs", {}), hyper.pop("n_envs", args.n_envs)
     task = {"N": args.n_agents, "max_cycles": args.max_cycles}
     if n_envs != args.n_envs or any(env_kwargs.get(k, v) != v for k, v in task.items()):

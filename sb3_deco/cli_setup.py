@@ -163,6 +163,8 @@ def load_hyperparams(env_name: str, algo: str, path: str | None) -> dict[str, An
     """
     :return: the algorithm's entry of ``path`` (or of the shipped file for a registered env; ``default`` when the
         algorithm has none), empty for an env without a file
+    :raises CLIError: for a file ``path`` that cannot be read, is not a mapping of algorithms, or has neither the
+        algorithm's entry nor ``default`` (a misspelt key would otherwise train silently at the library's defaults)
     """
     if path is not None:
         try:
@@ -178,6 +180,10 @@ def load_hyperparams(env_name: str, algo: str, path: str | None) -> dict[str, An
     entry = table.get(algo, table.get("default", {})) if isinstance(table, dict) else None
     if not isinstance(entry, (dict, type(None))):
         raise CLIError(f"argument --hyperparams: {path} must map algorithm names (or default) to dicts of keywords")
+    if path is not None and algo not in table and "default" not in table:
+        raise CLIError(
+            f"argument --hyperparams: {path} has no {algo} entry nor a default one; its entries: {sorted(table)}"
+        )
     return dict(entry or {})
 
 

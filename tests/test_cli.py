@@ -95,6 +95,18 @@ def test_a_yaml_key_the_algorithm_does_not_accept_is_named(tmp_path, capsys):
     assert "VDeco does not accept the hyperparameter(s) ['estimator_lr']" in capsys.readouterr().err
 
 
+def test_a_yaml_file_without_the_algorithms_entry_is_refused_not_read_as_no_settings(tmp_path, capsys):
+    hyper = tmp_path / "h.yml"
+    hyper.write_text("QDeco:\n  n_envs: 2\n")  # the class's name, not the CLI's
+    logs = tmp_path / "logs"
+    assert main(["train", "--hyperparams", str(hyper), "-f", str(logs), "--timesteps", "64"]) == 2
+    err = capsys.readouterr().err
+    assert f"{hyper} has no qdeco entry nor a default one; its entries: ['QDeco']" in err, err
+    assert not logs.exists()
+    hyper.write_text("default:\n  n_envs: 2\n")  # a default entry serves every algorithm
+    assert main(["train", "--hyperparams", str(hyper), "-f", str(logs), "--timesteps", "64"]) == 0
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [

@@ -364,5 +364,5 @@ def test_the_spread_study_reads_a_searched_entry_and_swaps_in_the_terms_estimato
     oracle = train.file_hyperparams(train.Args(algo="qdeco_oracle", hyperparams=searched))
     assert oracle == hyper
     assert train.ALGOS["qdeco_oracle"].reward_source == train.ALGOS["vdeco_oracle"].reward_source == "team"
-    with pytest.raises(ValueError, match=r"no vdeco entry .* --algo vdeco_oracle"):
+    with pytest.raises(ValueError, match=r"no vdeco entry nor a default one; its entries: \['qdeco'\]"):
         train.file_hyperparams(train.Args(algo="vdeco_oracle", hyperparams=searched))
