@@ -8,14 +8,15 @@ headway, speed and acceleration, a collision penalty, 60 s episodes of 0.1 s ste
     python examples/cacc_study.py --budget 2048 --seeds 0 --eval-episodes 2 --out /tmp/cacc   # a smoke run
     python examples/cacc_study.py --report-only --out results/cacc_study   # the table of the runs saved so far
 
-Learners: Q-Deco and V-Deco, their Decentral, Central and Independent counterparts, independent learners on
-spatially discounted neighbourhood rewards ``r^i + alpha * sum_{j in N(i)} r^j`` (Chu et al.'s cooperation factor;
-``--alpha``, :mod:`sb3_deco_envs.neighbourhood_reward`), Deco with a kappa-hop reward estimator (``estimator_kappa``,
-``--kappa``), Deco on the reward estimate as a sum of per-agent terms (``EstimatorConfig(form="terms")``, the
-terms reading the vehicles within ``--kappa`` hops), and Q-Deco with Eq. 5 as the paper writes it
-(``q_advantage="critic"``: the critic's own ``Q(s, a^i)`` as its first term, where the default takes its
-TD(lambda) target). Non-learning references on the same evaluation episodes: each constant OVM setting
-(``ovm(0.5, 0.5)`` is the full optimal-velocity model) and the uniform random policy.
+Learners: Q-Deco and V-Deco, their Decentral, Central and Independent counterparts, independent learners on spatially
+discounted neighbourhood rewards ``r^i + alpha * sum_{j in N(i)} r^j`` (Chu et al.'s cooperation factor; ``--alpha``,
+:mod:`sb3_deco_envs.neighbourhood_reward`), Deco with a kappa-hop reward estimator (``estimator_kappa``, ``--kappa``),
+Deco on the reward estimate as a sum of per-agent terms (``EstimatorConfig(form="terms")``, the terms reading the
+vehicles within ``--kappa`` hops), Q-Deco with Eq. 5 as the paper writes it (``q_advantage="critic"``: the
+critic's own ``Q(s, a^i)`` as its first term, where the default takes its TD(lambda) target), and Q-Deco on the true
+team reward in place of its estimate (``qdeco_oracle``, from ``oracle_learners``: it reads every vehicle's reward).
+Non-learning references on the same evaluation episodes: each constant OVM setting (``ovm(0.5, 0.5)`` is the full
+optimal-velocity model) and the uniform random policy.
 
 Every learner trains with one preset (below) on the batched :class:`sb3_deco_envs.cacc_vec.VectorCACC` (equal to the
 ``ParallelEnv`` step by step; ``--backend parallel`` steps ``CACCEnv`` copies), rewards scaled by
@@ -51,6 +52,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import oracle_learners  # noqa: E402
 import torch as th  # noqa: E402
 from study_records import included_runs  # noqa: E402
 
@@ -59,7 +61,7 @@ from sb3_deco_envs import cacc  # noqa: E402
 from sb3_deco_envs.cacc_vec import VectorCACC  # noqa: E402
 from sb3_deco_envs.neighbourhood_reward import neighbourhood_reward  # noqa: E402
 
-#: key -> (label, algorithm class name, reward wrapper?, kappa-hop estimator?)
+#: key -> (label, algorithm class name in sb3_deco or oracle_learners, reward wrapper?, kappa-hop estimator?)
 VARIANTS: dict[str, tuple[str, str, bool, bool]] = {
     "qdeco": ("Q-Deco", "QDeco", False, False),
     "vdeco": ("V-Deco", "VDeco", False, False),
@@ -79,6 +81,7 @@ VARIANTS: dict[str, tuple[str, str, bool, bool]] = {
     "vdeco_terms": ("V-Deco, per-agent terms", "VDeco", False, False),
     "qdeco_terms_dc4": ("Q-Deco, per-agent terms, decomposed critic, 4 critic-only epochs", "QDeco", False, False),
     "qdeco_terms_qest": ("Q-Deco, per-agent terms, the step from the estimate", "QDeco", False, False),
+    "qdeco_oracle": ("Q-Deco on the true r̄ (oracle)", "QDecoOnTeamReward", False, False),
 }
 #: Each variant's learner options beyond the presets: Eq. 5 with the critic's own Q(s, a^i) as its first term; the
 #: state-value-plus-own-action-advantage critic with 4 critic-only epochs per rollout; the step's counterfactual from
@@ -101,6 +104,7 @@ COMPARISONS = [
 COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco")]
 COMPARISONS += [("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"), ("qdeco_terms_dc4", "vindependent")]
 COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
+COMPARISONS += [("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"), ("qdeco_oracle", "vindependent")]
 #: One preset for every learner (the library's Spread preset; 128 steps x 8 copies per rollout).
 PRESET: dict[str, Any] = dict(
     n_steps=128, batch_size=256, n_epochs=4, learning_rate=3e-4, critic_learning_rate=1e-3,
@@ -237,7 +241,7 @@ def one_run(job: dict) -> dict:
             if job["backend"] == "vector"
             else (lambda: neighbourhood_reward(inner(), graph, job["alpha"]))
         )
-    algo = getattr(sb3_deco, algo_name)
+    algo = getattr(sb3_deco, algo_name, None) or getattr(oracle_learners, algo_name)
     params = dict(PRESET, **(ESTIMATOR_PRESET if algo.uses_reward_estimator else {}))
     if job["variant"] in TERMS:
         params = dict(PRESET, consensus=ESTIMATOR_PRESET["consensus"], estimator={"form": "terms"})

@@ -94,6 +94,7 @@ CACC_LABELS = {
     "vdeco_terms": "V-Deco, per-agent terms (κ = 1)",
     "qdeco_terms_dc4": "Q-Deco, per-agent terms (κ = 1), decomposed critic, 4 critic-only epochs",
     "qdeco_terms_qest": "Q-Deco, per-agent terms (κ = 1), the step from the estimate",
+    "qdeco_oracle": "Q-Deco on the true r̄ (oracle)",
 }
 CACC_METRICS = ("team_return", "collided", "headway_error", "speed_error", "rbar")
 CACC_REFERENCES = {
@@ -113,6 +114,7 @@ CACC_COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco"), ("qdeco
                      ("vdeco_terms", "vindependent"), ("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"),
                      ("qdeco_terms_dc4", "vindependent")]  # fmt: skip
 CACC_COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
+CACC_COMPARISONS += [("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"), ("qdeco_oracle", "vindependent")]
 
 
 def _cacc_runs(scenario: str) -> dict[tuple[str, int], dict]:
