@@ -241,7 +241,7 @@ def one_run(job: dict) -> dict:
             if job["backend"] == "vector"
             else (lambda: neighbourhood_reward(inner(), graph, job["alpha"]))
         )
-    algo = getattr(sb3_deco, algo_name, None) or getattr(oracle_learners, algo_name)
+    algo = oracle_learners.learner_class(algo_name)
     params = dict(PRESET, **(ESTIMATOR_PRESET if algo.uses_reward_estimator else {}))
     if job["variant"] in TERMS:
         params = dict(PRESET, consensus=ESTIMATOR_PRESET["consensus"], estimator={"form": "terms"})

@@ -8,6 +8,8 @@ agent, on the agent's own action). The study scripts (``spread_paper.py``, ``tra
 
 from __future__ import annotations
 
+from typing import Any
+
 import sb3_deco
 
 
@@ -25,3 +27,8 @@ class VDecoOnTeamReward(sb3_deco.VDeco):
     uses_reward_estimator = False
     consensus_on = ()
     reward_source = "team"
+
+
+def learner_class(name: str) -> Any:
+    """:return: the learner class ``name``: sb3_deco's, or one of this module's oracles"""
+    return getattr(sb3_deco, name, None) or globals()[name]

@@ -228,7 +228,7 @@ def one_run(job: dict) -> dict:
         extra: dict[str, Any] = {"estimator": {"form": "terms"}} if options.get("terms") else {}  # form's defaults
         if options.get("qest"):
             extra["q_advantage"] = "estimate"
-        learner = getattr(sb3_deco, algo, None) or getattr(oracle_learners, algo)
+        learner = oracle_learners.learner_class(algo)
         team = sb3_deco.DecoTeam(
             learner, factory, graph, n_envs=copies["n_envs"], seed=job["seed"],
             config={"env_workers": copies["env_workers"], "estimator_kappa": kappa},

@@ -178,7 +178,7 @@ def load_hyperparams(env_name: str, algo: str, path: str | None) -> dict[str, An
     else:
         return {}
     entry = table.get(algo, table.get("default", {})) if isinstance(table, dict) else None
-    if not isinstance(entry, (dict, type(None))):
+    if not isinstance(table, dict) or not isinstance(entry, (dict, type(None))):
         raise CLIError(f"argument --hyperparams: {path} must map algorithm names (or default) to dicts of keywords")
     if path is not None and algo not in table and "default" not in table:
         raise CLIError(
