@@ -13,8 +13,9 @@ discounted neighbourhood rewards ``r^i + alpha * sum_{j in N(i)} r^j`` (Chu et a
 :mod:`sb3_deco_envs.neighbourhood_reward`), Deco with a kappa-hop reward estimator (``estimator_kappa``, ``--kappa``),
 Deco on the reward estimate as a sum of per-agent terms (``EstimatorConfig(form="terms")``, the terms reading the
 vehicles within ``--kappa`` hops), Q-Deco with Eq. 5 as the paper writes it (``q_advantage="critic"``: the
-critic's own ``Q(s, a^i)`` as its first term, where the default takes its TD(lambda) target), and Q-Deco on the true
-team reward in place of its estimate (``qdeco_oracle``, from ``oracle_learners``: it reads every vehicle's reward).
+critic's own ``Q(s, a^i)`` as its first term, where the default takes its TD(lambda) target), and Q-Deco and V-Deco on
+the true team reward in place of their estimate (``qdeco_oracle``, ``vdeco_oracle``, from ``oracle_learners``: they
+read every vehicle's reward).
 Non-learning references on the same evaluation episodes: each constant OVM setting (``ovm(0.5, 0.5)`` is the full
 optimal-velocity model) and the uniform random policy.
 
@@ -82,6 +83,7 @@ VARIANTS: dict[str, tuple[str, str, bool, bool]] = {
     "qdeco_terms_dc4": ("Q-Deco, per-agent terms, decomposed critic, 4 critic-only epochs", "QDeco", False, False),
     "qdeco_terms_qest": ("Q-Deco, per-agent terms, the step from the estimate", "QDeco", False, False),
     "qdeco_oracle": ("Q-Deco on the true r̄ (oracle)", "QDecoOnTeamReward", False, False),
+    "vdeco_oracle": ("V-Deco on the true r̄ (oracle)", "VDecoOnTeamReward", False, False),
 }
 #: Each variant's learner options beyond the presets: Eq. 5 with the critic's own Q(s, a^i) as its first term; the
 #: state-value-plus-own-action-advantage critic with 4 critic-only epochs per rollout; the step's counterfactual from
@@ -104,7 +106,11 @@ COMPARISONS = [
 COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco")]
 COMPARISONS += [("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"), ("qdeco_terms_dc4", "vindependent")]
 COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
-COMPARISONS += [("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"), ("qdeco_oracle", "vindependent")]
+COMPARISONS += [
+    (f"{f}deco{kind}", other)
+    for f in "qv"
+    for kind, other in (("", f"{f}deco_oracle"), ("_terms", f"{f}deco_oracle"), ("_oracle", "vindependent"))
+]
 #: One preset for every learner (the library's Spread preset; 128 steps x 8 copies per rollout).
 PRESET: dict[str, Any] = dict(
     n_steps=128, batch_size=256, n_epochs=4, learning_rate=3e-4, critic_learning_rate=1e-3,

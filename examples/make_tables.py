@@ -95,6 +95,7 @@ CACC_LABELS = {
     "qdeco_terms_dc4": "Q-Deco, per-agent terms (κ = 1), decomposed critic, 4 critic-only epochs",
     "qdeco_terms_qest": "Q-Deco, per-agent terms (κ = 1), the step from the estimate",
     "qdeco_oracle": "Q-Deco on the true r̄ (oracle)",
+    "vdeco_oracle": "V-Deco on the true r̄ (oracle)",
 }
 CACC_METRICS = ("team_return", "collided", "headway_error", "speed_error", "rbar")
 CACC_REFERENCES = {
@@ -114,7 +115,11 @@ CACC_COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco"), ("qdeco
                      ("vdeco_terms", "vindependent"), ("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"),
                      ("qdeco_terms_dc4", "vindependent")]  # fmt: skip
 CACC_COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
-CACC_COMPARISONS += [("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"), ("qdeco_oracle", "vindependent")]
+CACC_COMPARISONS += [
+    (f"{f}deco{kind}", other)
+    for f in "qv"
+    for kind, other in (("", f"{f}deco_oracle"), ("_terms", f"{f}deco_oracle"), ("_oracle", "vindependent"))
+]
 
 
 def _cacc_runs(scenario: str) -> dict[tuple[str, int], dict]:

@@ -6,9 +6,9 @@ hyperparameters, on the road network's signal graph (``sb3_deco_envs.sumo_graph`
 Q-/V-Deco, their Decentral, Central and Independent counterparts, independent learners on spatially discounted
 neighbourhood rewards ``r^i + α Σ_{j∈N(i)} r^j`` (``sb3_deco_envs.neighbourhood_reward``; Chu et al., ICLR 2020, α =
 0.9 as their traffic-grid configuration ``config_ia2c_cu_grid.ini``), and Deco with κ-hop estimators
-(``estimator_kappa``), and Q-Deco on the true team reward in place of its estimate (``qdeco_oracle``, from
-``oracle_learners``: it reads every signal's reward). The references are SUMO running the network's own fixed
-programme and max pressure (``sb3_deco_envs.sumo_control``)::
+(``estimator_kappa``), and Q-Deco and V-Deco on the true team reward in place of their estimate (``qdeco_oracle``,
+``vdeco_oracle``, from ``oracle_learners``: they read every signal's reward). The references are SUMO running the
+network's own fixed programme and max pressure (``sb3_deco_envs.sumo_control``)::
 
     python examples/traffic_study.py --net grid4x4 --budget 72000 --seeds 0 1 2 --jobs 2 --out results/traffic
     python examples/traffic_study.py --num-seconds 300 --budget 240 --seeds 0 --eval-episodes 1 --out /tmp/t
@@ -67,6 +67,7 @@ VARIANTS: dict[str, tuple[str, str, dict[str, bool]]] = {
     "vdeco": ("V-Deco", "VDeco", {}),
     "vdeco_kappa": ("V-Deco, κ-hop estimator", "VDeco", {"kappa": True}),
     "vdeco_terms": ("V-Deco, per-agent terms", "VDeco", {"terms": True}),
+    "vdeco_oracle": ("V-Deco on the true r̄ (oracle)", "VDecoOnTeamReward", {}),
     "vdecentral": ("V-Decentral", "VDecentral", {}),
     "vcentral": ("V-Central", "VCentral", {}),
     "vindependent": ("V-Independent (IPPO)", "VIndependent", {}),
@@ -79,7 +80,11 @@ COMPARISONS = [
     for other in (f"{family}decentral", f"{family}central", f"{family}independent", f"{family}independent_nbr")
 ] + [(f"{f}deco_{kind}", f"{f}deco") for kind in ("kappa", "terms") for f in ("q", "v")]
 COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
-COMPARISONS += [("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"), ("qdeco_oracle", "vindependent")]
+COMPARISONS += [
+    (f"{f}deco{kind}", other)
+    for f in "qv"
+    for kind, other in (("", f"{f}deco_oracle"), ("_terms", f"{f}deco_oracle"), ("_oracle", "vindependent"))
+]
 METRICS = ("delay", "trip_time", "waiting_time", "return")
 #: sumo-rl's rewards of one signal; the first is its default (the change in accumulated waiting time).
 REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")

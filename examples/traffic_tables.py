@@ -20,6 +20,7 @@ TRAFFIC_LABELS = {
     "qdeco_terms": "Q-Deco, per-agent terms",
     "qdeco_terms_qest": "Q-Deco, per-agent terms, the step from the estimate",
     "qdeco_oracle": "Q-Deco on the true r̄ (oracle)",
+    "vdeco_oracle": "V-Deco on the true r̄ (oracle)",
     "qcentral": "Q-Central",
     "qindependent_nbr": "Q-Independent, neighbourhood reward (α = 0.9)",
     "vdeco": "V-Deco",
@@ -192,7 +193,8 @@ QUEUE_PAIRS = [("qdeco", "vindependent"), ("vdeco", "vindependent"), ("qdecentra
                ("qdeco_terms", "vindependent"), ("vdeco_terms", "vindependent"),
                ("qdeco_terms_qest", "qdeco_terms"), ("qdeco_terms_qest", "qdeco"),
                ("qdeco_terms_qest", "vindependent"), ("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"),
-               ("qdeco_oracle", "vindependent")]  # fmt: skip
+               ("qdeco_oracle", "vindependent"), ("vdeco", "vdeco_oracle"), ("vdeco_terms", "vdeco_oracle"),
+               ("vdeco_oracle", "vindependent")]  # fmt: skip
 
 
 def traffic_queue_paired(load_record: Load, markdown: Markdown) -> str:

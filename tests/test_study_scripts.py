@@ -93,6 +93,24 @@ def test_cacc_study_trains_reports_and_reads_back(tmp_path):
         cacc.included_runs([kept], wanted, cacc.run_key, cacc.check_settings)
 
 
+@pytest.mark.parametrize("study", ["cacc_study", "traffic_study"])
+def test_every_study_variant_names_a_learner_and_the_oracles_learn_from_the_team_reward(study):
+    if study == "traffic_study":
+        pytest.importorskip("sb3_deco_envs.sumo", reason="needs sumo-rl and SUMO: pip install sb3_deco[sumo]")
+    module = load_example(study)
+    oracles = load_example("oracle_learners")
+    import sb3_deco
+
+    for name, spec in module.VARIANTS.items():
+        learner = oracles.learner_class(spec[1])
+        family = sb3_deco.QDeco if name.startswith("q") else sb3_deco.VDeco
+        if name.endswith("_oracle"):
+            assert issubclass(learner, family) and learner.reward_source == "team", name
+            assert not learner.uses_reward_estimator and learner.consensus_on == ()
+        elif spec[1] in ("QDeco", "VDeco"):  # Deco's other variants learn from its estimate
+            assert learner.reward_source != "team" and learner.uses_reward_estimator, name
+
+
 @pytest.mark.scripts
 def test_traffic_study_trains_reports_and_reads_back(tmp_path):
     pytest.importorskip("sb3_deco_envs.sumo", reason="needs sumo-rl and SUMO: pip install sb3_deco[sumo]")
