@@ -338,23 +338,27 @@ def compare(records: list[dict], scenario: str) -> list[dict]:
 
 def plot(summary: dict, budget: int, path: str) -> None:
     scenarios = list(summary)
-    fig, axes = plt.subplots(2, len(scenarios), figsize=(7 * len(scenarios), 9), squeeze=False)
+    n_rows = max(len(summary[sc]["variants"]) + len(summary[sc]["references"]) for sc in scenarios)
+    fig, axes = plt.subplots(2, len(scenarios), figsize=(7 * len(scenarios) + 4, 6 + 0.22 * n_rows), squeeze=False)
     x = (np.arange(N_BINS) + 0.5) * budget / N_BINS
+    colours = plt.get_cmap("tab20")  # an int picks one of 20: the default cycle repeats after ten
+    order = {key: i for i, key in enumerate(VARIANTS)}  # one colour per variant in every panel
+    handles: dict[str, Any] = {}  # one legend for every panel: scenarios may hold different variants
     for col, scenario in enumerate(scenarios):
         rows, refs = summary[scenario]["variants"], summary[scenario]["references"]
         ax = axes[0, col]
-        colours = plt.get_cmap("tab20")  # an int picks one of 20: the default cycle repeats after ten
-        for i, row in enumerate(rows):
+        for row in rows:
             if any(v is not None for v in row["curve_mean"]):
                 style = "--" if row["variant"].startswith("v") else "-"
                 mean = np.array(row["curve_mean"], dtype=float)
-                ax.plot(x, mean, lw=1.5, ls=style, marker="o", ms=3, color=colours(i % 20), label=row["label"])
+                colour = colours(order[row["variant"]] % 20)
+                (handles[row["label"]],) = ax.plot(x, mean, lw=1.5, ls=style, marker="o", ms=3, color=colour)
         for name in ("ovm(0.5, 0.5)", "uniform random"):
-            ax.axhline(refs[name]["team_return"], color="k", ls=":" if "random" in name else "-.", lw=1, label=name)
+            line = ax.axhline(refs[name]["team_return"], color="k", ls=":" if "random" in name else "-.", lw=1)
+            handles[name] = line
         ax.set(title=f"{scenario}: training episodes", xlabel="joint env steps", ylabel="team return (mean over seeds)")
         ax.set_xlim(0, budget)
         ax.set_yscale("symlog", linthresh=1e4)
-        ax.legend(fontsize=7)
         ax = axes[1, col]
         labels = [r["label"] for r in rows] + list(refs)
         values = [r["team_return"] for r in rows] + [refs[n]["team_return"] for n in refs]
@@ -363,7 +367,8 @@ def plot(summary: dict, budget: int, path: str) -> None:
         ax.set_xscale("symlog", linthresh=1e4)
         ax.set(title=f"{scenario}: evaluation team return (mean ± SE over seeds)", xlabel="team return")
         ax.tick_params(axis="y", labelsize=7)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1 - 3.5 / fig.get_figwidth(), 1))
+    fig.legend(list(handles.values()), list(handles), loc="upper right", fontsize=7)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
