@@ -395,7 +395,7 @@ def plot(rows: list[dict], net: str, budget: int, path: str) -> None:
     right.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3)
     right.invert_yaxis()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # the legend below the bars reaches past the panel
     plt.close(fig)
 
 
