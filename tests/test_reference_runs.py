@@ -8,9 +8,10 @@ returns). A refactor of the learner must keep them all: a float read back from J
 What the equality assumes: the torch build the file was made with (``torch`` in the file; another build, or its
 MKL, may round differently), one thread, and the pinned environment of ``make_reference_runs.PINNED_ENV`` (MKL's
 reproducible mode, ATen's scalar kernels), which each rerun gets in a fresh interpreter. With it, one CPU gives the
-same bits whatever code MKL is held to (AVX2, SSE4.2), but an AVX-512 CPU and an AVX2-only one still differ in
-the last bits of the trained policies (every logged value, estimate and return agrees): each CPU class has its own
-file (``make_reference_runs.REFERENCE_FILES``), made from one commit, and a CPU of a class without one skips.
+same bits whatever code MKL is held to (AVX2, SSE4.2), but an Intel AVX-512 CPU and an AVX2 one (an AMD CPU with
+AVX-512 among them) still differ in the last bits of the trained policies (every logged value, estimate and return
+agrees): each CPU class has its own file (``make_reference_runs.REFERENCE_FILES``, ``cpu_class``), made from one
+commit, and a CPU of a class without one skips.
 
 Each rerun costs an interpreter start and a few seconds of training: the whole set is ``slow``; two (stacked Q-Deco
 on Spread and the linear experiment) run by default, in one interpreter.

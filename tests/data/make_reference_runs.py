@@ -57,16 +57,26 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 def cpu_class() -> str:
     """
-    :return: ``"avx512"`` on an x86 CPU with AVX-512, ``"avx2"`` on one with AVX2 only, else ``"other"``. The runs'
-        policy bits differ between the first two even under :data:`PINNED_ENV` (the last bits of the actor-critic
-        update's parameters; every logged value, estimate and return is the same), so each class has its own file
+    :return: ``"avx512"`` on an Intel x86 CPU with AVX-512, ``"avx2"`` on one with AVX2 only or on an AMD CPU with
+        AVX2 (with or without AVX-512), else ``"other"``. The runs' policy bits differ between the first two even
+        under :data:`PINNED_ENV` (the last bits of the actor-critic update's parameters; every logged value,
+        estimate and return is the same), so each class has its own file. An AMD EPYC with AVX-512 gave the AVX2
+        file's bits, not the AVX-512 file's: the kernels chosen for it are those of an AVX2 CPU
     """
     try:
         with open("/proc/cpuinfo") as f:
-            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+            lines = f.read().splitlines()
     except OSError:
-        flags = []
-    return "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else "other"
+        lines = []
+    fields = {}
+    for line in lines:  # the first processor's fields
+        if not line.strip():
+            break
+        key, _, value = line.partition(":")
+        fields[key.strip()] = value.strip()
+    flags = fields.get("flags", "").split()
+    intel = fields.get("vendor_id") == "GenuineIntel"
+    return "avx512" if "avx512f" in flags and intel else "avx2" if "avx2" in flags else "other"
 
 
 #: The file of the CPU class the file was made on (the first record came from an AVX-512 CPU).
