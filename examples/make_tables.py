@@ -29,6 +29,8 @@ from spread_tables import (
     CRITIC_RECORD,
     ESTIMATE_LABELS,
     ESTIMATE_RECORD,
+    OBS_LABELS,
+    OBS_RECORD,
     ORACLE_LABELS,
     ORACLE_RECORD,
     PRESET_COMPARISONS,
@@ -425,6 +427,11 @@ TABLES: dict[str, tuple[str, Callable[[], str]]] = {
     "spread-estimate-paired": (
         "docs/studies/spread.md",
         lambda: spread_critic_paired(load_record, markdown, ESTIMATE_RECORD, ESTIMATE_LABELS),
+    ),
+    "spread-obs": ("docs/studies/spread.md", lambda: spread_searched(load_record, markdown, OBS_RECORD, OBS_LABELS)),
+    "spread-obs-paired": (
+        "docs/studies/spread.md",
+        lambda: spread_critic_paired(load_record, markdown, OBS_RECORD, OBS_LABELS),
     ),
     "spread-oracle": (
         "docs/studies/spread.md",

@@ -67,6 +67,10 @@ CRITIC_LABELS = {"qdeco_terms": "Q-Deco, per-agent terms, decomposed critic, 4 c
 #: Q-Deco on the terms with the step's counterfactual from the estimate (``q_advantage="estimate"``), 10 seeds.
 ESTIMATE_RECORD = "spread_searched_qest"
 ESTIMATE_LABELS = {"qdeco_terms": "Q-Deco, per-agent terms, the step from the estimate"}
+#: Q-Deco on the terms with its critic on the agent's own observation (``critic_input="obs"``, from the settings file
+#: ``docs/studies/data/tune_spread_obs/qdeco.yml``), 10 seeds.
+OBS_RECORD = "spread_searched_obs"
+OBS_LABELS = {"qdeco_terms": "Q-Deco, per-agent terms, critic on the own observation"}
 CRITIC_COMPARED = ("qdeco_terms", "qdeco", "vindependent")
 #: Q-Deco and V-Deco with the true team reward ``r̄`` in place of the consensus estimate, at their Deco's searched
 #: settings (``spread_paper.py --variants qdeco_oracle vdeco_oracle``): how far any estimate of ``r̄`` could move them.
