@@ -106,11 +106,7 @@ COMPARISONS = [
 COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco")]
 COMPARISONS += [("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"), ("qdeco_terms_dc4", "vindependent")]
 COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
-COMPARISONS += [
-    (f"{f}deco{kind}", other)
-    for f in "qv"
-    for kind, other in (("", f"{f}deco_oracle"), ("_terms", f"{f}deco_oracle"), ("_oracle", "vindependent"))
-]
+COMPARISONS += oracle_learners.COMPARISONS
 #: One preset for every learner (the library's Spread preset; 128 steps x 8 copies per rollout).
 PRESET: dict[str, Any] = dict(
     n_steps=128, batch_size=256, n_epochs=4, learning_rate=3e-4, critic_learning_rate=1e-3,

@@ -29,6 +29,15 @@ class VDecoOnTeamReward(sb3_deco.VDeco):
     reward_source = "team"
 
 
+#: The study scripts' pairs for the oracles (variant keys): Deco and Deco on the terms against the oracle of their
+#: family, and each oracle against IPPO.
+COMPARISONS = [
+    (f"{f}deco{kind}", other)
+    for f in "qv"
+    for kind, other in (("", f"{f}deco_oracle"), ("_terms", f"{f}deco_oracle"), ("_oracle", "vindependent"))
+]
+
+
 def learner_class(name: str) -> Any:
     """:return: the learner class ``name``: sb3_deco's, or one of this module's oracles"""
     return getattr(sb3_deco, name, None) or globals()[name]

@@ -80,11 +80,7 @@ COMPARISONS = [
     for other in (f"{family}decentral", f"{family}central", f"{family}independent", f"{family}independent_nbr")
 ] + [(f"{f}deco_{kind}", f"{f}deco") for kind in ("kappa", "terms") for f in ("q", "v")]
 COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
-COMPARISONS += [
-    (f"{f}deco{kind}", other)
-    for f in "qv"
-    for kind, other in (("", f"{f}deco_oracle"), ("_terms", f"{f}deco_oracle"), ("_oracle", "vindependent"))
-]
+COMPARISONS += oracle_learners.COMPARISONS
 METRICS = ("delay", "trip_time", "waiting_time", "return")
 #: sumo-rl's rewards of one signal; the first is its default (the change in accumulated waiting time).
 REWARD_FNS = ("diff-waiting-time", "queue", "pressure", "average-speed")
