@@ -82,21 +82,24 @@ VARIANTS: dict[str, tuple[str, str, bool, bool]] = {
     "vdeco_terms": ("V-Deco, per-agent terms", "VDeco", False, False),
     "qdeco_terms_dc4": ("Q-Deco, per-agent terms, decomposed critic, 4 critic-only epochs", "QDeco", False, False),
     "qdeco_terms_qest": ("Q-Deco, per-agent terms, the step from the estimate", "QDeco", False, False),
+    "qdeco_terms_obs": ("Q-Deco, per-agent terms, critic on the own observation", "QDeco", False, False),
     "qdeco_oracle": ("Q-Deco on the true r̄ (oracle)", "QDecoOnTeamReward", False, False),
     "vdeco_oracle": ("V-Deco on the true r̄ (oracle)", "VDecoOnTeamReward", False, False),
 }
 #: Each variant's learner options beyond the presets: Eq. 5 with the critic's own Q(s, a^i) as its first term; the
 #: state-value-plus-own-action-advantage critic with 4 critic-only epochs per rollout; the step's counterfactual from
-#: the reward estimate and the critic for what follows (``q_advantage="estimate"``).
+#: the reward estimate and the critic for what follows (``q_advantage="estimate"``); the critic on the vehicle's own
+#: observation in place of the global state (``critic_input="obs"``).
 OPTIONS: dict[str, dict[str, Any]] = {
     "qdeco_eq5": {"q_advantage": "critic"},
     "qdeco_k_eq5": {"q_advantage": "critic"},
     "qdeco_terms_dc4": {"policy_kwargs": {"critic_architecture": "decomposed"}, "critic_epochs": 4},
     "qdeco_terms_qest": {"q_advantage": "estimate"},
+    "qdeco_terms_obs": {"critic_input": "obs"},
 }
 #: The variants whose reward estimate is a sum of per-agent terms (``EstimatorConfig(form="terms")``, the terms
 #: reading the vehicles within ``--kappa`` hops): their fit is the form's own (Adam), not the joint preset's SGD.
-TERMS = ("qdeco_terms", "vdeco_terms", "qdeco_terms_dc4", "qdeco_terms_qest")
+TERMS = ("qdeco_terms", "vdeco_terms", "qdeco_terms_dc4", "qdeco_terms_qest", "qdeco_terms_obs")
 #: Deco against its counterparts, paired per seed on the evaluation episodes.
 COMPARISONS = [
     (f"{f}deco", f"{f}{other}")
@@ -105,7 +108,9 @@ COMPARISONS = [
 ] + [("qdeco", "qdeco_eq5"), ("qdeco_eq5", "qdecentral"), ("qdeco_k", "qdeco_k_eq5")]
 COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco")]
 COMPARISONS += [("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"), ("qdeco_terms_dc4", "vindependent")]
-COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
+COMPARISONS += [
+    (f"qdeco_terms_{kind}", other) for kind in ("qest", "obs") for other in ("qdeco_terms", "qdeco", "vindependent")
+]
 COMPARISONS += oracle_learners.COMPARISONS
 #: One preset for every learner (the library's Spread preset; 128 steps x 8 copies per rollout).
 PRESET: dict[str, Any] = dict(

@@ -52,13 +52,19 @@ from tune_spread import code_version  # noqa: E402
 
 #: name -> (label, algorithm class name in sb3_deco or oracle_learners, options): "nbr" trains on neighbourhood rewards,
 #: "kappa" uses κ-hop estimators, "terms" the reward estimate as a sum of per-agent terms (``form="terms"``),
-#: "qest" the step's own effect from the reward estimate and the critic for what follows (``q_advantage="estimate"``);
+#: "qest" the step's own effect from the reward estimate and the critic for what follows (``q_advantage="estimate"``),
+#: "obs" the critic on the signal's own observation in place of the global state (``critic_input="obs"``);
 #: an oracle (``oracle_learners``) learns from the true team reward in place of the estimate
 VARIANTS: dict[str, tuple[str, str, dict[str, bool]]] = {
     "qdeco": ("Q-Deco", "QDeco", {}),
     "qdeco_kappa": ("Q-Deco, κ-hop estimator", "QDeco", {"kappa": True}),
     "qdeco_terms": ("Q-Deco, per-agent terms", "QDeco", {"terms": True}),
     "qdeco_terms_qest": ("Q-Deco, per-agent terms, the step from the estimate", "QDeco", {"terms": True, "qest": True}),
+    "qdeco_terms_obs": (
+        "Q-Deco, per-agent terms, critic on the own observation",
+        "QDeco",
+        {"terms": True, "obs": True},
+    ),
     "qdeco_oracle": ("Q-Deco on the true r̄ (oracle)", "QDecoOnTeamReward", {}),
     "qdecentral": ("Q-Decentral", "QDecentral", {}),
     "qcentral": ("Q-Central", "QCentral", {}),
@@ -79,7 +85,9 @@ COMPARISONS = [
     for family in ("q", "v")
     for other in (f"{family}decentral", f"{family}central", f"{family}independent", f"{family}independent_nbr")
 ] + [(f"{f}deco_{kind}", f"{f}deco") for kind in ("kappa", "terms") for f in ("q", "v")]
-COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
+COMPARISONS += [
+    (f"qdeco_terms_{kind}", other) for kind in ("qest", "obs") for other in ("qdeco_terms", "qdeco", "vindependent")
+]
 COMPARISONS += oracle_learners.COMPARISONS
 METRICS = ("delay", "trip_time", "waiting_time", "return")
 #: sumo-rl's rewards of one signal; the first is its default (the change in accumulated waiting time).
@@ -229,6 +237,8 @@ def one_run(job: dict) -> dict:
         extra: dict[str, Any] = {"estimator": {"form": "terms"}} if options.get("terms") else {}  # form's defaults
         if options.get("qest"):
             extra["q_advantage"] = "estimate"
+        if options.get("obs"):
+            extra["critic_input"] = "obs"
         learner = oracle_learners.learner_class(algo)
         team = sb3_deco.DecoTeam(
             learner, factory, graph, n_envs=copies["n_envs"], seed=job["seed"],
@@ -342,6 +352,7 @@ FAMILY_COLOURS = {
     "deco_kappa": "tab:brown",
     "deco_terms": "tab:olive",
     "deco_terms_qest": "tab:cyan",
+    "deco_terms_obs": "tab:gray",
     "deco_oracle": "tab:pink",
     "decentral": "tab:orange",
     "central": "tab:green",
