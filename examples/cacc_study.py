@@ -342,8 +342,10 @@ def plot(summary: dict, budget: int, path: str) -> None:
     n_rows = max(len(summary[sc]["variants"]) + len(summary[sc]["references"]) for sc in scenarios)
     fig, axes = plt.subplots(2, len(scenarios), figsize=(7 * len(scenarios) + 4, 6 + 0.22 * n_rows), squeeze=False)
     x = (np.arange(N_BINS) + 0.5) * budget / N_BINS
-    colours = plt.get_cmap("tab20")  # an int picks one of 20: the default cycle repeats after ten
-    order = {key: i for i, key in enumerate(VARIANTS)}  # one colour per variant in every panel
+    # One colour per variant in every panel: tab20's twenty, then Dark2's eight (the default cycle repeats after ten).
+    palette = [*plt.get_cmap("tab20").colors, *plt.get_cmap("Dark2").colors]
+    assert len(VARIANTS) <= len(palette), "more variants than colours"
+    order = {key: i for i, key in enumerate(VARIANTS)}
     handles: dict[str, Any] = {}  # one legend for every panel: scenarios may hold different variants
     for col, scenario in enumerate(scenarios):
         rows, refs = summary[scenario]["variants"], summary[scenario]["references"]
@@ -352,7 +354,7 @@ def plot(summary: dict, budget: int, path: str) -> None:
             if any(v is not None for v in row["curve_mean"]):
                 style = "--" if row["variant"].startswith("v") else "-"
                 mean = np.array(row["curve_mean"], dtype=float)
-                colour = colours(order[row["variant"]] % 20)
+                colour = palette[order[row["variant"]]]
                 (handles[row["label"]],) = ax.plot(x, mean, lw=1.5, ls=style, marker="o", ms=3, color=colour)
         for name in ("ovm(0.5, 0.5)", "uniform random"):
             line = ax.axhline(refs[name]["team_return"], color="k", ls=":" if "random" in name else "-.", lw=1)

@@ -96,6 +96,7 @@ CACC_LABELS = {
     "vdeco_terms": "V-Deco, per-agent terms (κ = 1)",
     "qdeco_terms_dc4": "Q-Deco, per-agent terms (κ = 1), decomposed critic, 4 critic-only epochs",
     "qdeco_terms_qest": "Q-Deco, per-agent terms (κ = 1), the step from the estimate",
+    "qdeco_terms_obs": "Q-Deco, per-agent terms (κ = 1), critic on the own observation",
     "qdeco_oracle": "Q-Deco on the true r̄ (oracle)",
     "vdeco_oracle": "V-Deco on the true r̄ (oracle)",
 }
@@ -116,7 +117,9 @@ CACC_COMPARISONS = [
 CACC_COMPARISONS += [("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco"), ("qdeco_terms", "vindependent"),
                      ("vdeco_terms", "vindependent"), ("qdeco_terms_dc4", "qdeco_terms"), ("qdeco_terms_dc4", "qdeco"),
                      ("qdeco_terms_dc4", "vindependent")]  # fmt: skip
-CACC_COMPARISONS += [("qdeco_terms_qest", other) for other in ("qdeco_terms", "qdeco", "vindependent")]
+CACC_COMPARISONS += [
+    (f"qdeco_terms_{kind}", other) for kind in ("qest", "obs") for other in ("qdeco_terms", "qdeco", "vindependent")
+]
 CACC_COMPARISONS += [
     (f"{f}deco{kind}", other)
     for f in "qv"

@@ -19,6 +19,7 @@ TRAFFIC_LABELS = {
     "qdeco_kappa": "Q-Deco, κ-hop estimator (κ = 1)",
     "qdeco_terms": "Q-Deco, per-agent terms",
     "qdeco_terms_qest": "Q-Deco, per-agent terms, the step from the estimate",
+    "qdeco_terms_obs": "Q-Deco, per-agent terms, critic on the own observation",
     "qdeco_oracle": "Q-Deco on the true r̄ (oracle)",
     "vdeco_oracle": "V-Deco on the true r̄ (oracle)",
     "qcentral": "Q-Central",
@@ -186,13 +187,14 @@ def traffic_default_paired(load_record: Load, markdown: Markdown) -> str:
 
 
 #: The normalised ``queue`` reward's comparisons: each learner against IPPO, Q-Deco against Q-Decentral, and what
-#: the per-agent terms and the step from the estimate change, and Q-Deco against itself on the true team reward
-#: (where those runs exist).
+#: the per-agent terms, the step from the estimate and the critic on the own observation change, and Q-Deco against
+#: itself on the true team reward (where those runs exist).
 QUEUE_PAIRS = [("qdeco", "vindependent"), ("vdeco", "vindependent"), ("qdecentral", "vindependent"),
                ("qdeco", "qdecentral"), ("qdeco_terms", "qdeco"), ("vdeco_terms", "vdeco"),
                ("qdeco_terms", "vindependent"), ("vdeco_terms", "vindependent"),
                ("qdeco_terms_qest", "qdeco_terms"), ("qdeco_terms_qest", "qdeco"),
-               ("qdeco_terms_qest", "vindependent"), ("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"),
+               ("qdeco_terms_qest", "vindependent"), ("qdeco_terms_obs", "qdeco_terms"), ("qdeco_terms_obs", "qdeco"),
+               ("qdeco_terms_obs", "vindependent"), ("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"),
                ("qdeco_oracle", "vindependent"), ("vdeco", "vdeco_oracle"), ("vdeco_terms", "vdeco_oracle"),
                ("vdeco_oracle", "vindependent")]  # fmt: skip
 
