@@ -65,6 +65,7 @@ VARIANTS: dict[str, tuple[str, str, dict[str, bool]]] = {
         "QDeco",
         {"terms": True, "obs": True},
     ),
+    "qdeco_obs": ("Q-Deco, critic on the own observation", "QDeco", {"obs": True}),
     "qdeco_oracle": ("Q-Deco on the true r̄ (oracle)", "QDecoOnTeamReward", {}),
     "qdecentral": ("Q-Decentral", "QDecentral", {}),
     "qcentral": ("Q-Central", "QCentral", {}),
@@ -88,6 +89,7 @@ COMPARISONS = [
 COMPARISONS += [
     (f"qdeco_terms_{kind}", other) for kind in ("qest", "obs") for other in ("qdeco_terms", "qdeco", "vindependent")
 ]
+COMPARISONS += [("qdeco_obs", "qdeco"), ("qdeco_obs", "vindependent"), ("qdeco_terms_obs", "qdeco_obs")]
 COMPARISONS += oracle_learners.COMPARISONS
 METRICS = ("delay", "trip_time", "waiting_time", "return")
 #: sumo-rl's rewards of one signal; the first is its default (the change in accumulated waiting time).
@@ -353,6 +355,7 @@ FAMILY_COLOURS = {
     "deco_terms": "tab:olive",
     "deco_terms_qest": "tab:cyan",
     "deco_terms_obs": "tab:gray",
+    "deco_obs": "black",
     "deco_oracle": "tab:pink",
     "decentral": "tab:orange",
     "central": "tab:green",

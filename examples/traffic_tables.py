@@ -20,6 +20,7 @@ TRAFFIC_LABELS = {
     "qdeco_terms": "Q-Deco, per-agent terms",
     "qdeco_terms_qest": "Q-Deco, per-agent terms, the step from the estimate",
     "qdeco_terms_obs": "Q-Deco, per-agent terms, critic on the own observation",
+    "qdeco_obs": "Q-Deco, critic on the own observation",
     "qdeco_oracle": "Q-Deco on the true r̄ (oracle)",
     "vdeco_oracle": "V-Deco on the true r̄ (oracle)",
     "qcentral": "Q-Central",
@@ -194,7 +195,9 @@ QUEUE_PAIRS = [("qdeco", "vindependent"), ("vdeco", "vindependent"), ("qdecentra
                ("qdeco_terms", "vindependent"), ("vdeco_terms", "vindependent"),
                ("qdeco_terms_qest", "qdeco_terms"), ("qdeco_terms_qest", "qdeco"),
                ("qdeco_terms_qest", "vindependent"), ("qdeco_terms_obs", "qdeco_terms"), ("qdeco_terms_obs", "qdeco"),
-               ("qdeco_terms_obs", "vindependent"), ("qdeco", "qdeco_oracle"), ("qdeco_terms", "qdeco_oracle"),
+               ("qdeco_terms_obs", "vindependent"), ("qdeco_obs", "qdeco"),
+               ("qdeco_obs", "vindependent"), ("qdeco_terms_obs", "qdeco_obs"), ("qdeco", "qdeco_oracle"),
+               ("qdeco_terms", "qdeco_oracle"),
                ("qdeco_oracle", "vindependent"), ("vdeco", "vdeco_oracle"), ("vdeco_terms", "vdeco_oracle"),
                ("vdeco_oracle", "vindependent")]  # fmt: skip
 
